@@ -1,0 +1,148 @@
+"""The bilateral rig contract: two FR3 arms (leader, follower) and cameras, at 1 kHz.
+
+Implemented by the MuJoCo FR3 rig (``hardware.mujoco_fr3``), the real FR3 adapter
+(``hardware.franka``) and :class:`hardware.fake.FakeRig` for tests. Shaped like a lerobot robot:
+a config dataclass separate from the device, feature descriptions readable while disconnected,
+connect/disconnect, read state, send commands.
+
+Torque commands are *gravity-free*: the arm's firmware (or the simulator's equivalent) adds its
+own gravity compensation, as the FR3 does.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from hardware.session import ChannelLayout, SessionMetadata, SessionSpec
+
+N_JOINTS = 7
+CONTROL_HZ = 1000.0
+
+
+@dataclass
+class ArmState:
+    """One arm at one control cycle. Joint vectors (7,), pose ``[p (m), quat xyzw]`` (7,)."""
+
+    q: np.ndarray
+    dq: np.ndarray
+    tau_J: np.ndarray  # measured link-side joint torque, N m (includes gravity)
+    tau_cmd: np.ndarray  # last commanded gravity-free torque, N m
+    pose: np.ndarray  # TCP pose in this arm's base frame
+
+
+@dataclass
+class BilateralState:
+    t: float  # s since connect / session start
+    leader: ArmState
+    follower: ArmState
+
+
+@dataclass
+class CameraConfig:
+    name: str
+    width: int = 224
+    height: int = 224
+
+
+@dataclass
+class RigConfig:
+    """Settings shared by every rig."""
+
+    control_hz: float = CONTROL_HZ
+    cameras: list[CameraConfig] = field(
+        default_factory=lambda: [CameraConfig("scene"), CameraConfig("wrist")]
+    )
+
+
+class SessionSink(Protocol):
+    """Where a rig writes a session while it runs (the MCAP writer implements this)."""
+
+    def write_state(self, t: float, sample: np.ndarray) -> None:
+        """One control cycle: ``sample`` is the flat vector laid out as the sink's layout."""
+
+    def write_frame(self, camera: str, t: float, rgb: np.ndarray) -> None:
+        """One camera frame, RGB uint8 (H, W, 3)."""
+
+    def write_event(self, t: float, name: str, payload: dict) -> None:
+        """A discrete event (phase change, protective stop, ...)."""
+
+
+class SinkFactory(Protocol):
+    def __call__(self, metadata: SessionMetadata, layout: ChannelLayout) -> SessionSink: ...
+
+
+class BilateralRig(abc.ABC):
+    """A leader/follower pair of 7-dof arms with cameras."""
+
+    name: str = "rig"
+
+    def __init__(self, config: RigConfig | None = None) -> None:
+        self.config = config or RigConfig()
+
+    # -- descriptions (valid while disconnected) --------------------------------------------
+    @property
+    def state_features(self) -> dict[str, int]:
+        """Recorded channel name -> width, see :data:`hardware.session.STATE_CHANNELS`."""
+        from hardware.session import STATE_CHANNELS
+
+        return dict(STATE_CHANNELS)
+
+    @property
+    def camera_features(self) -> dict[str, tuple[int, int, int]]:
+        """Camera name -> (height, width, 3)."""
+        return {c.name: (c.height, c.width, 3) for c in self.config.cameras}
+
+    @property
+    def settings(self) -> dict:
+        """Rig settings stored in every session's metadata."""
+        return {"name": self.name, "control_hz": self.config.control_hz}
+
+    # -- lifecycle ----------------------------------------------------------------------------
+    @property
+    @abc.abstractmethod
+    def is_connected(self) -> bool: ...
+
+    @abc.abstractmethod
+    def connect(self) -> None: ...
+
+    @abc.abstractmethod
+    def disconnect(self) -> None: ...
+
+    def __enter__(self) -> BilateralRig:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.disconnect()
+
+    # -- 1 kHz I/O ------------------------------------------------------------------------------
+    @abc.abstractmethod
+    def read_state(self) -> BilateralState: ...
+
+    @abc.abstractmethod
+    def send_torques(self, leader: np.ndarray, follower: np.ndarray) -> None:
+        """Gravity-free joint torque commands (7,) N m for both arms, applied next cycle."""
+
+    @abc.abstractmethod
+    def step(self) -> None:
+        """Advance one control cycle (simulation: one physics step; hardware: wait for it)."""
+
+    @abc.abstractmethod
+    def capture_frames(self) -> dict[str, np.ndarray]:
+        """Camera name -> RGB uint8 (H, W, 3)."""
+
+    # -- sessions -------------------------------------------------------------------------------
+    @abc.abstractmethod
+    def record_session(self, spec: SessionSpec, open_sink: SinkFactory) -> dict:
+        """Run the session program for ``spec.kind`` and stream it to a sink; returns a summary.
+
+        The rig calls ``open_sink(metadata, layout)`` once, then writes every control cycle.
+        """
+
+    def _check_connected(self) -> None:
+        if not self.is_connected:
+            raise RuntimeError(f"{self.name}: not connected; call connect() first")

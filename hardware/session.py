@@ -1,0 +1,231 @@
+"""What a recording session is: its kind, its instruction, its metadata and its recorded arrays.
+
+A session is one MCAP file. Its 1 kHz state is a set of named *channels*, each a fixed-width float
+vector per control cycle (see :data:`STATE_CHANNELS`); simulators add ground-truth channels under
+the ``truth.`` prefix that a real rig cannot provide. Downstream code reads a session as a
+:class:`SessionRecording` of aligned numpy arrays, never the file.
+
+Conventions: time in seconds since session start; joint quantities (7,) in rad, rad/s, N m;
+poses ``[x, y, z, qx, qy, qz, qw]`` (7,) of the TCP in the arm's base frame (m, unit quaternion);
+wrenches ``[fx, fy, fz, tx, ty, tz]`` (6,) in the follower base frame (N, N m), force exerted BY the
+tool ON the environment.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+MANNERS = ("normally", "firmly")
+REFERENTS = ("left", "right")
+
+
+class SessionKind(str, enum.Enum):
+    STATIC_CALIBRATION = "static_calibration"
+    FREE_SPACE_SWEEP = "free_space_sweep"
+    DEMONSTRATION = "demonstration"
+
+
+class Phase(enum.IntEnum):
+    """Demonstration phase, recorded per sample as ground truth (``truth.phase``)."""
+
+    HOLD = 0  # initial still hold used for the per-session wrench bias
+    APPROACH = 1
+    PRE_CONTACT = 2
+    CONTACT = 3
+    WIPING = 4
+    RETRACT = 5
+    MOVING = 6  # calibration / sweep motion
+    STILL = 7  # calibration pose held still
+
+
+def instruction_for(referent: str, manner: str) -> str:
+    """The task string, e.g. ``"wipe the left mark firmly"``."""
+    if referent not in REFERENTS:
+        raise ValueError(f"referent: expected one of {REFERENTS}, found {referent!r}")
+    if manner not in MANNERS:
+        raise ValueError(f"manner: expected one of {MANNERS}, found {manner!r}")
+    return f"wipe the {referent} mark {manner}"
+
+
+#: Channels every rig records at the control rate: name -> width.
+STATE_CHANNELS: dict[str, int] = {
+    "leader.q": 7,
+    "leader.dq": 7,
+    "leader.tau_J": 7,
+    "leader.tau_cmd": 7,
+    "leader.pose": 7,
+    "follower.q": 7,
+    "follower.dq": 7,
+    "follower.tau_J": 7,
+    "follower.tau_cmd": 7,
+    "follower.pose": 7,
+    "phase": 1,
+    "calibration_pose": 1,  # index of the static pose being held, -1 otherwise
+}
+
+#: Ground-truth channels a simulator adds (absent on real hardware).
+TRUTH_CHANNELS: dict[str, int] = {
+    "truth.contact_wrench": 6,  # true wrench of the eraser on the board, base frame, about the TCP
+    "truth.intent_pose": 7,  # operator's intended hand pose
+    "truth.hand_stiffness": 6,  # operator hand stiffness, [N/m x3, N m/rad x3], base frame axes
+    "truth.hand_damping": 6,
+    "truth.intended_force": 1,  # normal force the operator aims for (N)
+    "truth.ink_remaining": 2,  # fraction of ink left on [left, right] marks
+}
+
+
+@dataclass(frozen=True)
+class ChannelLayout:
+    """Ordered channel names and widths: how a flat per-cycle sample vector is split."""
+
+    channels: tuple[tuple[str, int], ...]
+
+    @classmethod
+    def of(cls, widths: dict[str, int]) -> ChannelLayout:
+        return cls(tuple(widths.items()))
+
+    @property
+    def width(self) -> int:
+        return sum(w for _, w in self.channels)
+
+    def slices(self) -> dict[str, slice]:
+        out, start = {}, 0
+        for name, w in self.channels:
+            out[name] = slice(start, start + w)
+            start += w
+        return out
+
+    def to_json(self) -> str:
+        return json.dumps([[n, w] for n, w in self.channels])
+
+    @classmethod
+    def from_json(cls, text: str) -> ChannelLayout:
+        return cls(tuple((str(n), int(w)) for n, w in json.loads(text)))
+
+
+@dataclass(frozen=True)
+class SessionSpec:
+    """What to record. ``session_id`` is also the Dagster partition key."""
+
+    session_id: str
+    kind: SessionKind
+    seed: int
+    duration_s: float | None = None  # None: the kind's default
+    operator: str | None = None  # demonstration only
+    referent: str | None = None
+    manner: str | None = None
+    held_out: bool = False  # free-space sweeps kept out of the RFF fit
+    speed: str | None = None  # free-space sweep: "slow" | "fast"
+    cameras: bool = True
+    camera_hz: float = 30.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "kind", SessionKind(self.kind))
+        if self.kind is SessionKind.DEMONSTRATION:
+            instruction_for(self.referent or "", self.manner or "")
+            if not self.operator:
+                raise ValueError(f"session {self.session_id}: demonstration needs an operator")
+
+    @property
+    def instruction(self) -> str | None:
+        if self.kind is SessionKind.DEMONSTRATION:
+            return instruction_for(self.referent, self.manner)  # type: ignore[arg-type]
+        return None
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["kind"] = self.kind.value
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> SessionSpec:
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+
+@dataclass(frozen=True)
+class SessionMetadata:
+    """Stored in the MCAP ``session`` metadata record."""
+
+    spec: SessionSpec
+    rig: dict[str, Any]  # rig name and settings (rates, gains, model, payload truth where simulated)
+    software_version: str
+    control_hz: float = 1000.0
+    created_at: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_record(self) -> dict[str, str]:
+        """Flat string map for ``mcap`` metadata."""
+        return {
+            "spec": json.dumps(self.spec.to_dict()),
+            "rig": json.dumps(self.rig),
+            "software_version": self.software_version,
+            "control_hz": repr(self.control_hz),
+            "created_at": self.created_at,
+            "extra": json.dumps(self.extra),
+        }
+
+    @classmethod
+    def from_record(cls, rec: dict[str, str]) -> SessionMetadata:
+        return cls(
+            spec=SessionSpec.from_dict(json.loads(rec["spec"])),
+            rig=json.loads(rec["rig"]),
+            software_version=rec["software_version"],
+            control_hz=float(rec["control_hz"]),
+            created_at=rec.get("created_at", ""),
+            extra=json.loads(rec.get("extra", "{}")),
+        )
+
+
+@dataclass
+class CameraStream:
+    """Frames of one camera: timestamps (F,) s and JPEG bytes, decoded on demand."""
+
+    t: np.ndarray
+    jpeg: list[bytes]
+
+    def decode(self, i: int) -> np.ndarray:
+        """RGB uint8 (H, W, 3) of frame ``i``."""
+        import io
+
+        from PIL import Image
+
+        return np.asarray(Image.open(io.BytesIO(self.jpeg[i])).convert("RGB"))
+
+
+@dataclass
+class SessionRecording:
+    """A session read back: aligned 1 kHz arrays plus camera streams.
+
+    ``channels[name]`` is (N, width) float64 for every recorded channel; ``t`` is (N,).
+    ``complete`` is False when the file ended without its closing record (a crash prefix).
+    """
+
+    metadata: SessionMetadata
+    t: np.ndarray
+    channels: dict[str, np.ndarray]
+    cameras: dict[str, CameraStream]
+    complete: bool
+    events: list[tuple[float, str, dict[str, Any]]] = field(default_factory=list)
+
+    @property
+    def spec(self) -> SessionSpec:
+        return self.metadata.spec
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        try:
+            return self.channels[name]
+        except KeyError:
+            raise KeyError(
+                f"session {self.spec.session_id}: no channel {name!r}; recorded: {sorted(self.channels)}"
+            ) from None
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.t.shape[0])
