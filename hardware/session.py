@@ -229,3 +229,20 @@ class SessionRecording:
     @property
     def n_samples(self) -> int:
         return int(self.t.shape[0])
+
+
+@dataclass(frozen=True)
+class SessionRef:
+    """A recorded session in storage: what downstream assets receive instead of the arrays."""
+
+    session_id: str
+    path: str  # UPath string of the MCAP file
+    spec: SessionSpec
+    n_samples: int
+    duration_s: float
+    size_bytes: int
+    complete: bool
+
+    @property
+    def kind(self) -> SessionKind:
+        return self.spec.kind

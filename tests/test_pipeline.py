@@ -1,0 +1,117 @@
+"""The Dagster code location: graph shape, campaign registration, one partition end to end."""
+
+import json
+import os
+from pathlib import Path
+
+import dagster as dg
+import numpy as np
+import pytest
+
+from hardware.campaign import CampaignPlan
+from pipelines.campaign import register_plan
+from pipelines.definitions import build_definitions, defs
+from resources.rig import FakeRigResource
+from resources.storage import ProjectStorage
+
+SNAPSHOT = Path(__file__).parent / "snapshots" / "asset_graph.json"
+
+
+def graph_snapshot(d: dg.Definitions) -> dict:
+    graph = d.resolve_asset_graph()
+    nodes = {}
+    for key in sorted(graph.get_all_asset_keys(), key=lambda k: k.to_user_string()):
+        node = graph.get(key)
+        nodes[key.to_user_string()] = {
+            "deps": sorted(p.to_user_string() for p in node.parent_keys),
+            "partitions": type(node.partitions_def).__name__ if node.partitions_def else None,
+            "group": node.group_name,
+            "checks": sorted(c.name for c in node.check_keys),
+        }
+    return {
+        "assets": nodes,
+        "jobs": sorted(j.name for j in d.resolve_all_job_defs() if not j.name.startswith("__")),
+        "schedules": sorted(s.name for s in (d.schedules or [])),
+        "sensors": sorted(s.name for s in (d.sensors or [])),
+    }
+
+
+def test_asset_graph_snapshot():
+    snap = graph_snapshot(defs)
+    if os.environ.get("UPDATE_SNAPSHOTS") == "1" or not SNAPSHOT.exists():
+        SNAPSHOT.write_text(json.dumps(snap, indent=2, sort_keys=True) + "\n")
+        if os.environ.get("UPDATE_SNAPSHOTS") != "1":
+            pytest.fail(f"snapshot written to {SNAPSHOT}; review and commit it")
+    assert snap == json.loads(SNAPSHOT.read_text()), "asset graph changed; rerun with UPDATE_SNAPSHOTS=1"
+
+
+def test_definitions_validate():
+    dg.Definitions.validate_loadable(defs)
+
+
+def test_campaign_ids_are_stable_and_unique():
+    plan = CampaignPlan()
+    ids = [s.session_id for s in plan.sessions()]
+    assert len(ids) == len(set(ids))
+    assert [s.seed for s in plan.sessions()] == [s.seed for s in CampaignPlan().sessions()]
+    assert sum(s.held_out for s in plan.sessions()) == 2
+    assert ids[0] == "calib-s000" and "demo-op1-right-firmly-e00" in ids
+
+
+@pytest.fixture()
+def instance(tmp_path):
+    with dg.instance_for_test(temp_dir=str(tmp_path / "home")) as inst:
+        yield inst
+
+
+def test_session_partition_materializes_and_rerecords_identically(tmp_path, instance):
+    data = tmp_path / "data"
+    d = build_definitions(str(data), rig=FakeRigResource(camera_width=32, camera_height=24))
+    storage = ProjectStorage(base_dir=str(data))
+    plan = CampaignPlan(calibration_sessions=1, sweeps_per_speed=1, held_out_sweeps_per_speed=0,
+                        sweep_duration_s=1.0, operators=("op0",), demonstration_duration_s=2.0)
+    ids = register_plan(plan, storage, instance)
+    assert set(instance.get_dynamic_partitions("sessions")) == set(ids)
+    job = d.resolve_implicit_global_asset_job_def()
+    sid = "demo-op0-left-firmly-e00"
+    key = dg.AssetKey("recorded_session")
+    from hardware.recording import read_session
+
+    res = job.execute_in_process(instance=instance, partition_key=sid, asset_selection=[key])
+    assert res.success
+    path = storage.session_path(sid)
+    first = read_session(path)
+    mat = instance.get_latest_materialization_event(key).asset_materialization
+    assert mat.partition == sid and mat.metadata["samples"].value == first.n_samples > 1000
+    assert first.complete and first.spec.instruction == "wipe the left mark firmly"
+    # Re-running the partition re-records exactly that session (deterministic for its seed).
+    res = job.execute_in_process(instance=instance, partition_key=sid, asset_selection=[key])
+    assert res.success
+    second = read_session(path)
+    assert second.channels.keys() == first.channels.keys()
+    for name in first.channels:
+        np.testing.assert_array_equal(first[name], second[name], err_msg=name)
+
+
+def test_sensor_requests_each_registered_session_once(tmp_path, instance):
+    from pipelines.campaign import campaign_recording_sensor
+
+    data = tmp_path / "data"
+    storage = ProjectStorage(base_dir=str(data))
+    ids = register_plan(CampaignPlan(operators=("op0",)), storage, instance)
+    ctx = dg.build_sensor_context(instance=instance, resources={"storage": storage})
+    requests = campaign_recording_sensor(ctx)
+    assert sorted(r.partition_key for r in requests) == sorted(ids)
+    assert len({r.run_key for r in requests}) == len(ids)
+
+
+def test_unregistered_partition_fails_with_how_to(tmp_path, instance):
+    data = tmp_path / "data"
+    d = build_definitions(str(data), rig=FakeRigResource())
+    instance.add_dynamic_partitions("sessions", ["demo-op9-left-firmly-e00"])
+    job = d.resolve_implicit_global_asset_job_def()
+    res = job.execute_in_process(instance=instance, partition_key="demo-op9-left-firmly-e00",
+                                 asset_selection=[dg.AssetKey("recorded_session")], raise_on_error=False)
+    assert not res.success
+    failure = [e for e in res.all_events if e.is_step_failure][0]
+    assert "register_campaign" in str(failure.step_failure_data.error.message)
