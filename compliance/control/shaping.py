@@ -1,0 +1,322 @@
+"""Stiffness shaping for the variable-impedance controller: log-space rate limit, bounds, energy tank.
+
+Per control cycle (:meth:`StiffnessShaper.step`), for a per-axis stiffness target ``k*`` (6,)
+[N/m x3, N m/rad x3] expressed in the contact frame:
+
+1. Tank refill with the power dissipated by the damper over the last cycle,
+   ``E <- min(E + dt sum_i d_i edot_i^2, E_max)`` with ``d_i = 2 zeta sqrt(k_i)`` of the applied
+   stiffness (passivity bookkeeping of Ferraguti et al. 2013, Schindlbeck and Haddadin 2015).
+2. Rate limit in log space from the limiter state ``s``:
+   ``s' = s + clip(log k* - s, -gamma dt, gamma dt)`` (gamma = 3 /s).
+3. Clamp to the realizable range, ``s' <- clip(s', log k_min, log k_max)`` (50..1500 N/m,
+   5..100 N m/rad). The limiter state is kept inside the bounds so that a long out-of-range
+   target cannot wind it up and delay the return.
+4. Energy tank gate: an increase on axis i costs ``0.5 (k_new,i - k_old,i) e_i^2`` (the extra
+   spring energy at the current error). ``tank_mode="atomic"`` (default) applies the whole
+   increase vector only if the tank holds the summed cost; ``"per_axis"`` pays axes in index
+   order 0..5, each only if the remaining energy covers it. Decreases always pass and neither
+   drain nor credit the tank. The tank never goes negative.
+5. On a veto the limiter state of the vetoed axes is reset to the applied value, so the next
+   step ramps from what the arm actually has.
+
+Every step's target, applied k, tank energy, cost and vetoes are logged (``record=True``).
+
+Frames: the policy and the labels give diagonal K in the contact frame; the controller runs in
+the base frame. :func:`contact_to_base_stiffness` gives ``K_base = R diag(k) R^T`` per 3x3 block
+and :func:`diagonal_gains` its diagonal (the authors' CRISP stack takes diagonal gains) plus the
+dropped off-diagonal fraction ``||offdiag(K_base)||_F / ||K_base||_F``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from compliance.control.rotations import check_rotation
+
+__all__ = [
+    "K_MIN",
+    "K_MAX",
+    "ShapingConfig",
+    "ShapingStep",
+    "ShapingLog",
+    "StiffnessShaper",
+    "contact_to_base_stiffness",
+    "diagonal_gains",
+    "contact_from_base",
+]
+
+#: Controller-realizable stiffness bounds [N/m x3, N m/rad x3].
+K_MIN = np.array([50.0, 50.0, 50.0, 5.0, 5.0, 5.0])
+K_MAX = np.array([1500.0, 1500.0, 1500.0, 100.0, 100.0, 100.0])
+
+
+def _vec6(v, name: str, positive: bool = True) -> np.ndarray:
+    a = np.broadcast_to(np.asarray(v, dtype=float), (6,)).copy() if np.ndim(v) == 0 else np.asarray(v, dtype=float)
+    if a.shape != (6,):
+        raise ValueError(f"{name}: expected a scalar or shape (6,), found {a.shape}")
+    if not np.all(np.isfinite(a)) or (positive and np.any(a <= 0)):
+        raise ValueError(f"{name}: expected finite{' positive' if positive else ''} values, found {a}")
+    return a
+
+
+@dataclass
+class ShapingConfig:
+    """Settings of :class:`StiffnessShaper`."""
+
+    dt: float = 1e-3
+    """Control period (s)."""
+    gamma: float | np.ndarray | None = 3.0
+    """Log-space rate bound |d log k / dt| (1/s), scalar or (6,); None disables the limiter."""
+    k_min: np.ndarray = field(default_factory=lambda: K_MIN.copy())
+    k_max: np.ndarray = field(default_factory=lambda: K_MAX.copy())
+    tank: bool = True
+    """Gate increases with the energy tank."""
+    tank_initial: float = 1.0
+    """E0 (J)."""
+    tank_max: float = 5.0
+    """E_max (J)."""
+    tank_mode: str = "atomic"
+    """"atomic" (whole increase vector or nothing) or "per_axis" (axes paid in index order)."""
+    damping_ratio: float = 1.0
+    """zeta of the controller's damping d = 2 zeta sqrt(k), used for the refill power."""
+    record: bool = True
+    """Keep a per-step log."""
+
+    def validate(self) -> None:
+        if not self.dt > 0:
+            raise ValueError(f"ShapingConfig.dt: expected > 0 s, found {self.dt}")
+        if self.gamma is not None:
+            _vec6(self.gamma, "ShapingConfig.gamma")
+        lo = _vec6(self.k_min, "ShapingConfig.k_min")
+        hi = _vec6(self.k_max, "ShapingConfig.k_max")
+        if np.any(lo > hi):
+            raise ValueError(f"ShapingConfig.k_min: expected <= k_max elementwise, found k_min={lo}, k_max={hi}")
+        if not (0 <= self.tank_initial <= self.tank_max):
+            raise ValueError(
+                f"ShapingConfig.tank_initial: expected 0 <= E0 <= tank_max ({self.tank_max}), found {self.tank_initial}"
+            )
+        if self.tank_mode not in ("atomic", "per_axis"):
+            raise ValueError(f"ShapingConfig.tank_mode: expected 'atomic' or 'per_axis', found {self.tank_mode!r}")
+        if not self.damping_ratio >= 0:
+            raise ValueError(f"ShapingConfig.damping_ratio: expected >= 0, found {self.damping_ratio}")
+
+
+@dataclass(slots=True)
+class ShapingStep:
+    """One shaping step (arrays (6,), contact frame)."""
+
+    k_target: np.ndarray
+    k_limited: np.ndarray
+    """After rate limit and clamp, before the tank."""
+    k_applied: np.ndarray
+    cost: float
+    """Energy paid this step (J)."""
+    refill: float
+    """Energy added by dissipation this step before the cap (J)."""
+    vetoed: np.ndarray
+    """bool (6,): increases refused by the tank."""
+    energy: float
+    """Tank energy after the step (J)."""
+
+
+@dataclass
+class ShapingLog:
+    """Per-step record, arrays stacked over N steps."""
+
+    k_target: np.ndarray  # (N, 6)
+    k_applied: np.ndarray  # (N, 6)
+    energy: np.ndarray  # (N,) J, after each step
+    cost: np.ndarray  # (N,) J
+    vetoed: np.ndarray  # (N, 6) bool
+
+    @property
+    def n_vetoes(self) -> int:
+        """Number of steps with at least one vetoed axis."""
+        return int(np.any(self.vetoed, axis=1).sum())
+
+
+class StiffnessShaper:
+    """Rate limit, clamp and energy-tank gating of per-axis stiffness targets (module docstring)."""
+
+    def __init__(self, config: ShapingConfig | None = None) -> None:
+        self.config = config if config is not None else ShapingConfig()
+        self.config.validate()
+        c = self.config
+        self._k_min = _vec6(c.k_min, "k_min")
+        self._k_max = _vec6(c.k_max, "k_max")
+        self._log_min = np.log(self._k_min)
+        self._log_max = np.log(self._k_max)
+        self._step_bound = None if c.gamma is None else _vec6(c.gamma, "gamma") * c.dt
+        self._two_zeta_dt = 2.0 * c.damping_ratio * c.dt
+        self.last: ShapingStep | None = None
+        self.reset()
+
+    # ---------------------------------------------------------------------------------------
+    def reset(self, k0: np.ndarray | None = None, energy: float | None = None) -> None:
+        """Start at stiffness ``k0`` (6,) (clamped to the bounds; default ``k_min``) and tank ``energy`` J (default E0)."""
+        k = self._k_min.copy() if k0 is None else np.clip(_vec6(k0, "k0"), self._k_min, self._k_max)
+        e = self.config.tank_initial if energy is None else float(energy)
+        if not (0 <= e <= self.config.tank_max):
+            raise ValueError(f"energy: expected 0 <= E <= {self.config.tank_max} J, found {energy}")
+        self._k = k
+        self._sqrt_k = np.sqrt(k)
+        self._state = np.log(k)
+        self._energy = e
+        self.last = None
+        self._log: dict[str, list] = {"k_target": [], "k_applied": [], "energy": [], "cost": [], "vetoed": []}
+
+    @property
+    def k(self) -> np.ndarray:
+        """Applied stiffness (6,)."""
+        return self._k.copy()
+
+    @property
+    def energy(self) -> float:
+        """Tank energy (J)."""
+        return self._energy
+
+    @property
+    def limiter_state(self) -> np.ndarray:
+        """Rate limiter state, log k (6,)."""
+        return self._state.copy()
+
+    # ---------------------------------------------------------------------------------------
+    def step(self, k_target: np.ndarray, e: np.ndarray | None = None, edot: np.ndarray | None = None) -> np.ndarray:
+        """Shape one cycle's target; returns the applied stiffness (6,).
+
+        Args:
+            k_target: requested stiffness (6,) > 0, contact frame [N/m x3, N m/rad x3].
+            e: pose error (6,) [m, rad] in the same frame (prices increases); None -> zero.
+            edot: error rate (6,) [m/s, rad/s] in the same frame (refills the tank); None -> zero.
+        """
+        c = self.config
+        kt = np.asarray(k_target, dtype=float)
+        if kt.shape != (6,):
+            raise ValueError(f"k_target: expected shape (6,), found {kt.shape}")
+        if not (kt.min() > 0 and math.isfinite(kt @ kt)):
+            raise ValueError(f"k_target: expected finite positive stiffnesses, found {kt}")
+
+        refill = 0.0
+        if c.tank and edot is not None:
+            ed = np.asarray(edot, dtype=float)
+            if ed.shape != (6,):
+                raise ValueError(f"edot: expected shape (6,), found {ed.shape}")
+            refill = self._two_zeta_dt * float(self._sqrt_k @ (ed * ed))
+            if not math.isfinite(refill):
+                raise ValueError(f"edot: expected finite values, found {ed}")
+            self._energy = min(self._energy + refill, c.tank_max)
+
+        log_t = np.log(kt)
+        if self._step_bound is None:
+            s = log_t
+        else:
+            b = self._step_bound
+            s = self._state + (log_t - self._state).clip(-b, b)
+        s = s.clip(self._log_min, self._log_max)
+        k_lim = np.exp(s)
+
+        k_old = self._k
+        inc = k_lim > k_old
+        cost = 0.0
+        vetoed = np.zeros(6, dtype=bool)
+        k_new = k_lim
+        if c.tank and inc.any():
+            if e is None:
+                e2 = np.zeros(6)
+            else:
+                ea = np.asarray(e, dtype=float)
+                if ea.shape != (6,):
+                    raise ValueError(f"e: expected shape (6,), found {ea.shape}")
+                e2 = ea * ea
+            axis_cost = np.where(inc, 0.5 * (k_lim - k_old) * e2, 0.0)
+            if not math.isfinite(axis_cost.sum()):
+                raise ValueError(f"e: expected finite values, found {e}")
+            if c.tank_mode == "atomic":
+                total = float(axis_cost.sum())
+                if total <= self._energy:
+                    cost = total
+                else:
+                    vetoed = inc
+            else:
+                energy = self._energy
+                for i in np.flatnonzero(inc):
+                    ci = float(axis_cost[i])
+                    if ci <= energy:
+                        energy -= ci
+                        cost += ci
+                    else:
+                        vetoed[i] = True
+            if vetoed.any():
+                k_new = np.where(vetoed, k_old, k_lim)
+                s = np.where(vetoed, np.log(k_old), s)
+            self._energy = max(self._energy - cost, 0.0)
+
+        self._state = s
+        self._k = k_new
+        self._sqrt_k = np.sqrt(k_new)
+        self.last = ShapingStep(kt, k_lim, k_new, cost, refill, vetoed, self._energy)
+        if c.record:
+            log = self._log
+            log["k_target"].append(kt)
+            log["k_applied"].append(k_new)
+            log["energy"].append(self._energy)
+            log["cost"].append(cost)
+            log["vetoed"].append(vetoed)
+        return k_new.copy()
+
+    def step_log(self, log_k_target: np.ndarray, e: np.ndarray | None = None, edot: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`step` with the target given as log k (6,) (the policy's action space)."""
+        return self.step(np.exp(np.asarray(log_k_target, dtype=float)), e, edot)
+
+    def log(self) -> ShapingLog:
+        """The per-step record since the last :meth:`reset` (empty arrays if ``record=False``)."""
+        L = self._log
+        n = len(L["energy"])
+        return ShapingLog(
+            k_target=np.array(L["k_target"]).reshape(n, 6),
+            k_applied=np.array(L["k_applied"]).reshape(n, 6),
+            energy=np.array(L["energy"], dtype=float),
+            cost=np.array(L["cost"], dtype=float),
+            vetoed=np.array(L["vetoed"], dtype=bool).reshape(n, 6),
+        )
+
+
+# -- frames --------------------------------------------------------------------------------------
+def contact_to_base_stiffness(k_contact: np.ndarray, R_base_from_contact: np.ndarray) -> np.ndarray:
+    """Base-frame stiffness (6, 6): ``blockdiag(R diag(k_t) R^T, R diag(k_r) R^T)``.
+
+    ``k_contact`` (6,) per-axis stiffness in the contact frame; ``R_base_from_contact`` (3, 3)
+    has the contact axes (x, y in-plane, z normal) as columns in base coordinates.
+    """
+    k = np.asarray(k_contact, dtype=float)
+    if k.shape != (6,):
+        raise ValueError(f"k_contact: expected shape (6,), found {k.shape}")
+    R = check_rotation(R_base_from_contact, "R_base_from_contact")
+    K = np.zeros((6, 6))
+    K[:3, :3] = (R * k[:3]) @ R.T
+    K[3:, 3:] = (R * k[3:]) @ R.T
+    return K
+
+
+def diagonal_gains(K_base: np.ndarray) -> tuple[np.ndarray, float]:
+    """Diagonal of ``K_base`` (6,) and the dropped fraction ``||offdiag||_F / ||K||_F`` (0 for K = 0)."""
+    K = np.asarray(K_base, dtype=float)
+    if K.shape != (6, 6):
+        raise ValueError(f"K_base: expected shape (6, 6), found {K.shape}")
+    d = np.diag(K).copy()
+    total = float(np.sum(K * K))
+    off = total - float(d @ d)
+    frac = math.sqrt(max(off, 0.0) / total) if total > 0 else 0.0
+    return d, frac
+
+
+def contact_from_base(v_base: np.ndarray, R_base_from_contact: np.ndarray) -> np.ndarray:
+    """Express a base-frame 6-vector (pose error, twist) in the contact frame: R^T per 3-block; (6,)."""
+    v = np.asarray(v_base, dtype=float)
+    out = np.empty(6)
+    out[:3] = v[:3] @ R_base_from_contact
+    out[3:] = v[3:] @ R_base_from_contact
+    return out
