@@ -1,0 +1,82 @@
+"""Sensorless wrench estimation and masked compliance labels (Dagster-free numerics).
+
+Array-level functions are the core; ``*_from_recording`` helpers read a
+:class:`hardware.session.SessionRecording`.
+"""
+
+from compliance.identification.benchmark import (
+    N_BENCHMARK_FEATURES,
+    BenchmarkResult,
+    BenchmarkSession,
+    benchmark_features,
+    benchmark_session,
+    fitted_constant_stiffness,
+    offline_benchmark,
+    split_by_session,
+)
+from compliance.identification.contact_frame import (
+    ContactFrame,
+    ContactFrameError,
+    fit_contact_frame,
+    rotate_wrench,
+)
+from compliance.identification.labels import (
+    K_BOUNDS,
+    ComplianceLabels,
+    extract_labels,
+    labels_from_recording,
+    pose6_from_pose7,
+    pose_error,
+    sample_rate,
+)
+from compliance.identification.mask import (
+    SIGMA_E_DEFAULT,
+    IdentifiabilityMask,
+    contact_fraction,
+    identifiability_mask,
+)
+from compliance.identification.payload import (
+    PayloadEstimate,
+    PayloadIdentificationError,
+    StaticPoses,
+    gravity_regressor,
+    identify_payload,
+    payload_torque,
+    static_pose_means,
+    static_pose_means_from_recording,
+)
+from compliance.identification.stats import GroupComparison, cohens_d, compare_groups, geometric_mean, mann_whitney
+from compliance.identification.stiffness import (
+    StiffnessFit,
+    fit_stiffness,
+    fit_stiffness_reference,
+    window_condition_number,
+)
+from compliance.identification.wrench import (
+    STAGES,
+    NoiseFloor,
+    RffRidge,
+    WrenchEstimator,
+    WrenchStages,
+    estimate_wrench_from_recording,
+    fit_bias_model,
+    initial_hold_mask,
+    noise_floor,
+    session_bias,
+    stage_rmse,
+)
+
+__all__ = [
+    "N_BENCHMARK_FEATURES", "BenchmarkResult", "BenchmarkSession", "benchmark_features", "benchmark_session",
+    "fitted_constant_stiffness", "offline_benchmark", "split_by_session",
+    "ContactFrame", "ContactFrameError", "fit_contact_frame", "rotate_wrench",
+    "K_BOUNDS", "ComplianceLabels", "extract_labels", "labels_from_recording", "pose6_from_pose7", "pose_error",
+    "sample_rate",
+    "SIGMA_E_DEFAULT", "IdentifiabilityMask", "contact_fraction", "identifiability_mask",
+    "PayloadEstimate", "PayloadIdentificationError", "StaticPoses", "gravity_regressor", "identify_payload",
+    "payload_torque", "static_pose_means", "static_pose_means_from_recording",
+    "GroupComparison", "cohens_d", "compare_groups", "geometric_mean", "mann_whitney",
+    "StiffnessFit", "fit_stiffness", "fit_stiffness_reference", "window_condition_number",
+    "STAGES", "NoiseFloor", "RffRidge", "WrenchEstimator", "WrenchStages", "estimate_wrench_from_recording",
+    "fit_bias_model", "initial_hold_mask", "noise_floor", "session_bias", "stage_rmse",
+]
