@@ -258,8 +258,8 @@ class FakeRig(BilateralRig):
             arg = 2 * np.pi * freq[None] * t[:, None, None] + ph0[None]
             wave = (amp[None] * (np.sin(arg) - np.sin(ph0)[None])).sum(1)
             dwave = (amp[None] * 2 * np.pi * freq[None] * np.cos(arg)).sum(1)
-            # Ramp in and out over 0.5 s so the sweep starts and ends at rest.
-            r = min(0.5, duration / 4)
+            # Ramp in and out (slowly: the wave is not zero at the end) to start and end at rest.
+            r = min(1.5, duration / 4)
             env, denv = _min_jerk(np.minimum(t, duration - t) / r)
             denv = denv / r * np.where(t < duration / 2, 1.0, -1.0)
             q = np.clip(Q_HOME + env[:, None] * wave, lo, hi)
@@ -301,9 +301,11 @@ class FakeRig(BilateralRig):
             elif ph is Phase.WIPING:
                 ts = t[idx] - start
                 w = 2 * np.pi * wipe_f
-                env, _ = _min_jerk(np.minimum(ts, d - ts) / min(0.25, d / 4))
+                r = min(0.25, d / 4)
+                env, denv = _min_jerk(np.minimum(ts, d - ts) / r)
+                denv = denv / r * np.where(ts < d / 2, 1.0, -1.0)
                 q[idx, 0] += 0.08 * env * np.sin(w * ts)
-                dq[idx, 0] += 0.08 * env * w * np.cos(w * ts)  # envelope slope neglected (small)
+                dq[idx, 0] += 0.08 * (env * w * np.cos(w * ts) + denv * np.sin(w * ts))
                 force[idx] = f_n
             phase[idx] = float(ph)
             start, q_prev = start + d, goal

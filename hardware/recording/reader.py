@@ -231,7 +231,7 @@ def read_session(path: str | os.PathLike) -> SessionRecording:
         if bad.size:
             i = int(bad[0]) + 1
             raise RecordingError(
-                f"{path}: non-monotonic time: t[{i}] = {t[i]!r} s is not after t[{i - 1}] = {t[i - 1]!r} s"
+                f"{path}: non-monotonic time: t[{i}] = {float(t[i])!r} s is not after t[{i - 1}] = {float(t[i - 1])!r} s"
             )
     channels = {name: np.ascontiguousarray(samples[:, s]) for name, s in layout.slices().items()}
 
@@ -259,7 +259,7 @@ def validate_recording(rec: SessionRecording, required_channels: Mapping[str, in
         raise RecordingError(f"session {sid}: t: expected shape (N,), found {rec.t.shape}")
     if n > 1 and not np.all(np.diff(rec.t) > 0):
         i = int(np.flatnonzero(~(np.diff(rec.t) > 0))[0]) + 1
-        raise RecordingError(f"session {sid}: non-monotonic time at sample {i}: {rec.t[i]!r} after {rec.t[i - 1]!r}")
+        raise RecordingError(f"session {sid}: non-monotonic time at sample {i}: {float(rec.t[i])!r} s after {float(rec.t[i - 1])!r} s")
     req = dict(required_channels) if isinstance(required_channels, Mapping) else {k: None for k in required_channels}
     for name, w in req.items():
         expected = (n, w) if w is not None else (n, "*")
