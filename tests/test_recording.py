@@ -491,3 +491,40 @@ def test_writer_overhead_and_size(tmp_path, capsys):
     # Loose bound: the 2-core machine is shared; the measured figure is the report.
     assert per_call_us < 60.0
     assert with_cam > without
+
+
+def test_corrupt_chunk_is_reported(demo, tmp_path):
+    path, _, _ = demo
+    with open(path, "rb") as f:
+        chunk = make_reader(f).get_summary().chunk_indexes[3]
+    raw = bytearray(path.read_bytes())
+    raw[chunk.chunk_start_offset + chunk.chunk_length - 100] ^= 0xFF  # inside the compressed records
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(raw))
+    with pytest.raises(RecordingError, match=rf"bad\.mcap: corrupt MCAP record \(opcode 0x6\) at byte {chunk.chunk_start_offset}"):
+        read_session(bad)
+
+
+def test_killed_process_leaves_a_readable_prefix(tmp_path):
+    """A writer process that dies without closing (os._exit skips every flush and finaliser)."""
+    import subprocess
+    import sys
+
+    path = tmp_path / "k.mcap"
+    script = f"""
+import os, numpy as np
+from hardware.recording import McapSessionWriter
+from hardware.session import STATE_CHANNELS, ChannelLayout, SessionKind, SessionMetadata, SessionSpec
+layout = ChannelLayout.of(STATE_CHANNELS)
+md = SessionMetadata(SessionSpec("k", SessionKind.FREE_SPACE_SWEEP, seed=0), {{"name": "t"}}, "0.1.0")
+w = McapSessionWriter.open({str(path)!r}, md, layout, flush_interval_s=0.1)
+for i in range(1555):
+    w.write_state(i / 1000, np.full(layout.width, float(i)))
+os._exit(0)
+"""
+    subprocess.run([sys.executable, "-c", script], check=True, timeout=60)
+    assert not path.exists()
+    rec = read_session(path.with_name("k.mcap.partial"))
+    assert not rec.complete
+    assert 1400 <= rec.n_samples <= 1555
+    np.testing.assert_array_equal(rec["follower.q"][:, 0], np.arange(rec.n_samples, dtype=float))

@@ -127,6 +127,7 @@ __all__ = [
     "PoseInFrame",
     "StateBlock",
     "Wrench",
+    "file_descriptor_proto",
     "file_descriptor_set",
 ]
 
