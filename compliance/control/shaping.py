@@ -216,9 +216,12 @@ class StiffnessShaper:
             b = self._step_bound
             s = self._state + (log_t - self._state).clip(-b, b)
         s = s.clip(self._log_min, self._log_max)
-        k_lim = np.exp(s)
-
         k_old = self._k
+        k_lim = np.exp(s)
+        # exp(log k) round-off must not read as a change (an "increase" would be priced and vetoed).
+        same = np.abs(k_lim - k_old) <= 1e-12 * k_old
+        if same.any():
+            k_lim = np.where(same, k_old, k_lim)
         inc = k_lim > k_old
         cost = 0.0
         vetoed = np.zeros(6, dtype=bool)
