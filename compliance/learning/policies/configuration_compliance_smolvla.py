@@ -1,0 +1,91 @@
+"""Config of "compliance_smolvla" (Ours): SmolVLA + force-history token, [x_eq, log K] by flow matching.
+
+The other compliance policies subclass this config and change which outputs are learned and how.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from lerobot.configs import PreTrainedConfig
+from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+
+from ..backbone import TinySmolVLMSpec, resolve_backbone
+
+FIXED_STIFFNESS = [300.0, 300.0, 300.0, 20.0, 20.0, 20.0]  # N/m, N m/rad (Fixed-K baseline)
+LOG_K_OUTPUTS = ("flow", "head", "none")
+
+
+@PreTrainedConfig.register_subclass("compliance_smolvla")
+@dataclass
+class ComplianceSmolVLAConfig(SmolVLAConfig):
+    """SmolVLA settings plus the compliance extensions.
+
+    backbone: "tiny" | "smolvlm2-500m" | a directory (SmolVLMConfig + SmolVLMProcessor); resolved into
+      ``vlm_model_name``, ``load_vlm_weights`` and the image side (``resize_imgs_with_padding``).
+    use_force_token: prepend the force-history token to the action-expert sequence.
+    log_k_output: "flow" (log K decoded through the shared flow target), "head" (linear head on the
+      suffix features), "none" (pose only; K from ``stiffness_source``).
+    force_dropout_p: probability of zeroing the force token in training; wrench_bias_max: the
+      U(-b, b) N | N m bias added to the raw force history in training.
+    stiffness_source / fitted_stiffness: for log_k_output == "none": "fixed" uses FIXED_STIFFNESS,
+      "fitted" the given 6 constants (N/m x3, N m/rad x3).
+    """
+
+    chunk_size: int = 32
+    n_action_steps: int = 32
+    backbone: str = "tiny"
+    tiny_image_size: int = 64
+    use_force_token: bool = True
+    log_k_output: str = "flow"
+    force_history_len: int = 20
+    force_dropout_p: float = 0.15
+    wrench_bias_max: float = 1.0
+    huber_delta: float = 1.0
+    log_k_loss_weight: float = 1.0
+    stiffness_source: str = "fixed"
+    fixed_stiffness: list[float] = field(default_factory=lambda: list(FIXED_STIFFNESS))
+    fitted_stiffness: list[float] | None = None
+    # Paper recipe: constant learning rate (the SmolVLA preset is cosine with warm-up).
+    constant_lr: bool = True
+
+    def __post_init__(self):
+        if self.log_k_output not in LOG_K_OUTPUTS:
+            raise ValueError(f"log_k_output: expected one of {LOG_K_OUTPUTS}, found {self.log_k_output!r}")
+        if not 0.0 <= self.force_dropout_p <= 1.0:
+            raise ValueError(f"force_dropout_p: expected a probability in [0, 1], found {self.force_dropout_p}")
+        if self.wrench_bias_max < 0:
+            raise ValueError(f"wrench_bias_max: expected >= 0, found {self.wrench_bias_max}")
+        if self.huber_delta <= 0:
+            raise ValueError(f"huber_delta: expected > 0, found {self.huber_delta}")
+        if self.stiffness_source not in ("fixed", "fitted"):
+            raise ValueError(f"stiffness_source: expected 'fixed' or 'fitted', found {self.stiffness_source!r}")
+        for name in ("fixed_stiffness", "fitted_stiffness"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if len(value) != 6 or not all(math.isfinite(v) and v > 0 for v in value):
+                raise ValueError(f"{name}: expected 6 positive finite stiffnesses, found {value}")
+        if self.log_k_output == "none" and self.stiffness_source == "fitted" and self.fitted_stiffness is None:
+            raise ValueError("fitted_stiffness: required (6 values) when stiffness_source == 'fitted'")
+        resolved = resolve_backbone(self.backbone, TinySmolVLMSpec(image_size=self.tiny_image_size))
+        self.vlm_model_name = resolved.vlm_model_name
+        self.load_vlm_weights = resolved.load_vlm_weights
+        self.resize_imgs_with_padding = (resolved.image_size, resolved.image_size)
+        self.num_vlm_layers = min(self.num_vlm_layers, resolved.num_text_layers)
+        super().__post_init__()
+
+    @property
+    def flow_action_dim(self) -> int:
+        """Dims decoded by flow matching: 12 ([x_eq, log K]) for "flow", else 6 (x_eq)."""
+        return 12 if self.log_k_output == "flow" else 6
+
+    def execution_stiffness(self) -> list[float] | None:
+        """Constant K (6,) used at execution for pose-only outputs, else None (K is predicted)."""
+        if self.log_k_output != "none":
+            return None
+        return list(self.fitted_stiffness if self.stiffness_source == "fitted" else self.fixed_stiffness)
+
+    def get_scheduler_preset(self):
+        return None if self.constant_lr else super().get_scheduler_preset()

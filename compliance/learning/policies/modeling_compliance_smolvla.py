@@ -1,0 +1,299 @@
+"""Compliance policies on lerobot's SmolVLA: the force-history token and the compliance losses.
+
+``ComplianceFlowMatching`` subclasses lerobot's ``VLAFlowMatching`` (same VLM + action expert, same
+prefix embedding, same flow-matching path x_t = t noise + (1 - t) actions, target u = noise - actions)
+and adds (i) a force-history token placed first in the action-expert (suffix) sequence, (ii) a
+linear log K head on the suffix features (Hybrid), and (iii) per-dimension losses: L1 on the x_eq
+dims, Huber on the log K dims at masked timesteps only.
+
+Batches reaching ``forward`` are the output of the policy's preprocessor: images in [0, 1], state
+and ``action`` normalised (MEAN_STD, log K dims with masked-label statistics), the task tokenised,
+``observation.force_history`` raw in N | N m (the policy standardises it with its own buffers after
+the training-time bias injection, which is defined in newtons), plus ``action.log_k_mask`` (B, H, 6)
+bool and ``action_is_pad`` (B, H).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch import Tensor, nn
+
+from lerobot.policies.common.flow_matching import euler_integrate
+from lerobot.policies.common.vla_utils import make_att_2d_masks, pad_vector
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy, VLAFlowMatching
+from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
+
+from ..force_encoder import ForceHistoryEncoder, augment_force_history
+from .configuration_compliance_smolvla import ComplianceSmolVLAConfig
+
+FORCE_KEY = "observation.force_history"
+MASK_KEY = "action.log_k_mask"
+X_EQ = slice(0, 6)
+LOG_K = slice(6, 12)
+
+
+def masked_huber(pred: Tensor, target: Tensor, mask: Tensor, delta: float) -> Tensor:
+    """Mean Huber loss over True entries of ``mask``; exactly 0 (with zero gradient) when none is True."""
+    per = F.huber_loss(pred, target, reduction="none", delta=delta)
+    m = mask.to(per.dtype)
+    return (per * m).sum() / m.sum().clamp_min(1.0)
+
+
+class ComplianceFlowMatching(VLAFlowMatching):
+    """VLAFlowMatching with an optional force token first in the suffix and an optional log K head."""
+
+    def __init__(self, config: ComplianceSmolVLAConfig):
+        super().__init__(config)
+        width = self.vlm_with_expert.expert_hidden_size
+        self.force_encoder = ForceHistoryEncoder(width) if config.use_force_token else None
+        self.log_k_head = nn.Linear(width, 6) if config.log_k_output == "head" else None
+
+    def embed_suffix(self, noisy_actions: Tensor, timestep: Tensor, force_token: Tensor | None = None):
+        """Suffix = [force token?, action tokens]; the force token opens its own attention block."""
+        embs, pad_masks, att_masks = super().embed_suffix(noisy_actions, timestep)
+        if force_token is None:
+            return embs, pad_masks, att_masks
+        b = embs.shape[0]
+        token = force_token.to(embs.dtype)[:, None, :]
+        embs = torch.cat([token, embs], dim=1)
+        pad_masks = torch.cat([torch.ones(b, 1, dtype=torch.bool, device=embs.device), pad_masks], dim=1)
+        att_masks = torch.cat([torch.ones(b, 1, dtype=att_masks.dtype, device=embs.device), att_masks], dim=1)
+        return embs, pad_masks, att_masks
+
+    def prefix_cache(self, images, img_masks, lang_tokens, lang_masks, state):
+        """Run the VLM over the prefix once; returns (prefix_pad_masks, key/value cache)."""
+        prefix_embs, prefix_pad_masks, prefix_att_masks = self.embed_prefix(
+            images, img_masks, lang_tokens, lang_masks, state=state
+        )
+        att_2d = make_att_2d_masks(prefix_pad_masks, prefix_att_masks)
+        position_ids = torch.cumsum(prefix_pad_masks, dim=1) - 1
+        _, past_key_values = self.vlm_with_expert.forward(
+            attention_mask=att_2d,
+            position_ids=position_ids,
+            past_key_values=None,
+            inputs_embeds=[prefix_embs, None],
+            use_cache=True,
+        )
+        return prefix_pad_masks, past_key_values
+
+    def suffix_features(self, prefix_pad_masks, past_key_values, x_t, timestep, force_token=None) -> Tensor:
+        """Action-expert output (B, H, width) float32 for noisy actions x_t at ``timestep`` (B,)."""
+        suffix_embs, suffix_pad_masks, suffix_att_masks = self.embed_suffix(x_t, timestep, force_token)
+        b, suffix_len = suffix_pad_masks.shape
+        prefix_len = prefix_pad_masks.shape[1]
+        prefix_2d = prefix_pad_masks[:, None, :].expand(b, suffix_len, prefix_len)
+        full_att = torch.cat([prefix_2d, make_att_2d_masks(suffix_pad_masks, suffix_att_masks)], dim=2)
+        position_ids = prefix_pad_masks.sum(dim=-1)[:, None] + torch.cumsum(suffix_pad_masks, dim=1) - 1
+        outputs, _ = self.vlm_with_expert.forward(
+            attention_mask=full_att,
+            position_ids=position_ids,
+            past_key_values=past_key_values,
+            inputs_embeds=[None, suffix_embs],
+            use_cache=True,
+        )
+        # Self-attention layers append the suffix K/V to the cache; restore the prefix.
+        past_key_values.crop(prefix_len)
+        return outputs[1][:, -self.config.chunk_size :].to(torch.float32)
+
+    def train_outputs(self, images, img_masks, lang_tokens, lang_masks, state, actions, noise, time, force_token):
+        """One training pass: returns (v_t, u_t, suffix features); actions padded (B, H, max_action_dim)."""
+        t = time[:, None, None]
+        x_t = t * noise + (1 - t) * actions
+        u_t = noise - actions
+        prefix_embs, prefix_pad, prefix_att = self.embed_prefix(images, img_masks, lang_tokens, lang_masks, state=state)
+        suffix_embs, suffix_pad, suffix_att = self.embed_suffix(x_t, time, force_token)
+        pad_masks = torch.cat([prefix_pad, suffix_pad], dim=1)
+        att_masks = torch.cat([prefix_att, suffix_att], dim=1)
+        (_, suffix_out), _ = self.vlm_with_expert.forward(
+            attention_mask=make_att_2d_masks(pad_masks, att_masks),
+            position_ids=torch.cumsum(pad_masks, dim=1) - 1,
+            past_key_values=None,
+            inputs_embeds=[prefix_embs, suffix_embs],
+            use_cache=False,
+        )
+        feats = suffix_out[:, -self.config.chunk_size :].to(torch.float32)
+        return self.action_out_proj(feats), u_t, feats
+
+    def sample(self, images, img_masks, lang_tokens, lang_masks, state, noise, force_token):
+        """Euler-integrate the flow from ``noise`` (B, H, max_action_dim); returns (actions, last-step features)."""
+        prefix_pad, cache = self.prefix_cache(images, img_masks, lang_tokens, lang_masks, state)
+
+        def velocity(x_t, timestep):
+            return self.action_out_proj(self.suffix_features(prefix_pad, cache, x_t, timestep, force_token))
+
+        actions = euler_integrate(velocity, noise, self.config.num_steps)
+        feats = None
+        if self.log_k_head is not None:
+            # The head reads the expert at the end of the path (t -> 0), where x_t is the sampled action.
+            t_end = torch.full((noise.shape[0],), 1e-3, dtype=torch.float32, device=noise.device)
+            feats = self.suffix_features(prefix_pad, cache, actions, t_end, force_token)
+        return actions, feats
+
+
+class _CompliancePolicyBase(SmolVLAPolicy):
+    """Shared implementation of the five compliance policies (subclasses only fix config/name)."""
+
+    config_class = ComplianceSmolVLAConfig
+    name = "compliance_smolvla"
+
+    def __init__(self, config: ComplianceSmolVLAConfig, dataset_stats: dict | None = None, **kwargs):
+        # SmolVLAPolicy.__init__ would build a plain VLAFlowMatching (a second VLM); build ours instead.
+        PreTrainedPolicy.__init__(self, config)
+        config.validate_features()
+        self.config = config
+        if config.action_feature is None or config.action_feature.shape[0] != 12:
+            found = None if config.action_feature is None else tuple(config.action_feature.shape)
+            raise ValueError(f"output_features['action']: expected shape (12,), found {found}")
+        if config.use_force_token and FORCE_KEY not in (config.input_features or {}):
+            raise ValueError(f"input_features: {FORCE_KEY!r} is required when use_force_token is set")
+        self.init_rtc_processor()
+        self.model = ComplianceFlowMatching(config)
+        # Physical-unit statistics (saved with the weights): action (12,) and force axes (6,).
+        self.register_buffer("action_mean", torch.zeros(12))
+        self.register_buffer("action_std", torch.ones(12))
+        self.register_buffer("force_mean", torch.zeros(6))
+        self.register_buffer("force_std", torch.ones(6))
+        if dataset_stats is not None:
+            self.set_statistics(dataset_stats)
+        self.reset()
+
+    # ----- statistics ---------------------------------------------------------------------------
+    def set_statistics(self, stats: dict) -> None:
+        """Copy action mean/std (12,) and per-axis force mean/std (from (20, 6) stats) into buffers."""
+        def t(x):
+            return torch.as_tensor(x, dtype=torch.float32).reshape(-1)
+
+        if ACTION in stats:
+            self.action_mean.copy_(t(stats[ACTION]["mean"]))
+            self.action_std.copy_(t(stats[ACTION]["std"]).clamp_min(1e-8))
+        if FORCE_KEY in stats:
+            mean = torch.as_tensor(stats[FORCE_KEY]["mean"], dtype=torch.float32).reshape(-1, 6)
+            std = torch.as_tensor(stats[FORCE_KEY]["std"], dtype=torch.float32).reshape(-1, 6)
+            self.force_mean.copy_(mean.mean(0))
+            # Pool per-sample variances with the spread of per-sample means (law of total variance).
+            var = (std**2).mean(0) + ((mean - mean.mean(0)) ** 2).mean(0)
+            self.force_std.copy_(var.sqrt().clamp_min(1e-3))
+
+    # ----- pieces -------------------------------------------------------------------------------
+    def force_token(self, batch: dict[str, Tensor], train: bool) -> Tensor | None:
+        """(B, width) token from the raw force history, with bias injection and dropout in training."""
+        if self.model.force_encoder is None:
+            return None
+        force = batch[FORCE_KEY]
+        force = force[:, -1] if force.ndim == 4 else force
+        keep = None
+        if train:
+            force, keep = augment_force_history(force, self.config.force_dropout_p, self.config.wrench_bias_max)
+        z = (force - self.force_mean) / self.force_std
+        token = self.model.force_encoder(z.to(torch.float32))
+        if keep is not None:
+            token = token * keep[:, None].to(token.dtype)
+        return token
+
+    def _flow_targets(self, batch: dict[str, Tensor]) -> Tensor:
+        actions = batch[ACTION][..., : self.config.flow_action_dim]
+        return pad_vector(actions, self.config.max_action_dim)
+
+    # ----- training -----------------------------------------------------------------------------
+    def forward(self, batch: dict[str, Tensor], noise=None, time=None, reduction: str = "mean"):
+        """Loss on a preprocessed batch; returns (loss, logging dict) (per-sample (B,) if reduction="none")."""
+        images, img_masks = self.prepare_images(batch)
+        state = self.prepare_state(batch)
+        actions = self._flow_targets(batch)
+        b, h = actions.shape[:2]
+        if noise is None:
+            noise = self.model.sample_noise(actions.shape, actions.device)
+        if time is None:
+            time = self.model.sample_time(b, actions.device)
+        v_t, u_t, feats = self.model.train_outputs(
+            images, img_masks, batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], state,
+            actions, noise, time, self.force_token(batch, train=self.training),
+        )
+        valid = ~batch["action_is_pad"] if "action_is_pad" in batch else torch.ones(b, h, dtype=torch.bool, device=v_t.device)
+        valid_f = valid.to(v_t.dtype)
+        l1 = (v_t[..., X_EQ] - u_t[..., X_EQ]).abs().mean(-1)  # (B, H)
+        per_sample_x = (l1 * valid_f).sum(1) / valid_f.sum(1).clamp_min(1.0)
+        loss_x = (l1 * valid_f).sum() / valid_f.sum().clamp_min(1.0)
+
+        mask = batch[MASK_KEY].to(torch.bool) & valid[..., None] if MASK_KEY in batch else None
+        loss_k = v_t.new_zeros(())
+        per_sample_k = v_t.new_zeros(b)
+        if self.config.log_k_output != "none":
+            if mask is None:
+                raise KeyError(f"batch[{MASK_KEY!r}]: required to train log K ({self.config.log_k_output})")
+            if self.config.log_k_output == "flow":
+                pred, target = v_t[..., LOG_K], u_t[..., LOG_K]
+            else:
+                pred, target = self.model.log_k_head(feats), batch[ACTION][..., LOG_K]
+            loss_k = masked_huber(pred, target, mask, self.config.huber_delta)
+            per = F.huber_loss(pred, target, reduction="none", delta=self.config.huber_delta) * mask
+            per_sample_k = per.sum((1, 2)) / mask.sum((1, 2)).clamp_min(1)
+        w = self.config.log_k_loss_weight
+        info = {"loss_x_eq": float(loss_x.detach()), "loss_log_k": float(loss_k.detach())}
+        if reduction == "none":
+            per_sample = per_sample_x + w * per_sample_k
+            info["loss"] = float(per_sample.mean().detach())
+            return per_sample, info
+        loss = loss_x + w * loss_k
+        info["loss"] = float(loss.detach())
+        return loss, info
+
+    # ----- inference ----------------------------------------------------------------------------
+    def _get_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
+        """Normalised 12-dim chunk (B, H, 12); pose-only policies fill log K from their constant K."""
+        images, img_masks = self.prepare_images(batch)
+        state = self.prepare_state(batch)
+        b = state.shape[0]
+        if noise is None:
+            noise = self.model.sample_noise((b, self.config.chunk_size, self.config.max_action_dim), state.device)
+        sampled, feats = self.model.sample(
+            images, img_masks, batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], state,
+            noise, self.force_token(batch, train=False),
+        )
+        out = torch.empty(b, self.config.chunk_size, 12, dtype=torch.float32, device=state.device)
+        out[..., X_EQ] = sampled[..., X_EQ]
+        if self.config.log_k_output == "flow":
+            out[..., LOG_K] = sampled[..., LOG_K]
+        elif self.config.log_k_output == "head":
+            out[..., LOG_K] = self.model.log_k_head(feats)
+        else:
+            log_k = torch.log(torch.as_tensor(self.config.execution_stiffness(), dtype=torch.float32, device=out.device))
+            out[..., LOG_K] = (log_k - self.action_mean[LOG_K]) / self.action_std[LOG_K]
+        return out
+
+    @torch.no_grad()
+    def predict_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> dict[str, Tensor]:
+        """Chunk in physical units from a preprocessed batch: {"x_eq": (B, H, 6) m | rad, base frame;
+        "log_k": (B, H, 6) ln(N/m) | ln(N m/rad), contact frame}."""
+        self.eval()
+        norm = self._get_action_chunk(dict(batch), noise)
+        phys = norm * self.action_std + self.action_mean
+        if self.config.log_k_output == "none":
+            # Exact constants, not a round trip through the statistics.
+            phys[..., LOG_K] = torch.log(torch.as_tensor(self.config.execution_stiffness(), dtype=phys.dtype, device=phys.device))
+        return {"x_eq": phys[..., X_EQ], "log_k": phys[..., LOG_K]}
+
+    def get_optim_params(self):
+        return [p for p in self.parameters() if p.requires_grad]
+
+
+class ComplianceSmolVLAPolicy(_CompliancePolicyBase):
+    """Ours: force token in, [x_eq, log K] through the shared flow-matching target."""
+
+    config_class = ComplianceSmolVLAConfig
+    name = "compliance_smolvla"
+
+
+def stiffness_from_log_k(log_k: Tensor) -> Tensor:
+    """K = exp(log K), elementwise (N/m, N m/rad)."""
+    return torch.exp(log_k)
+
+
+__all__ = [
+    "ComplianceFlowMatching",
+    "ComplianceSmolVLAPolicy",
+    "masked_huber",
+    "stiffness_from_log_k",
+]
