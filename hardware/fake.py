@@ -101,10 +101,15 @@ class FakeRig(BilateralRig):
 
     name = "fake"
 
-    def __init__(self, config: FakeRigConfig | None = None) -> None:
-        super().__init__(config or FakeRigConfig())
-        if not isinstance(self.config, FakeRigConfig):
-            raise TypeError(f"config: expected FakeRigConfig, found {type(self.config).__name__}")
+    def __init__(self, config: RigConfig | None = None) -> None:
+        """``config``: a :class:`FakeRigConfig`, or a plain :class:`RigConfig` (fake defaults for the rest)."""
+        if config is None:
+            config = FakeRigConfig()
+        elif not isinstance(config, FakeRigConfig):
+            if not isinstance(config, RigConfig):
+                raise TypeError(f"config: expected FakeRigConfig or RigConfig, found {type(config).__name__}")
+            config = FakeRigConfig(control_hz=config.control_hz, cameras=list(config.cameras))
+        super().__init__(config)
         self._connected = False
         self._model: Fr3Model | None = None
         self._dt = 1.0 / self.config.control_hz
@@ -269,16 +274,20 @@ class FakeRig(BilateralRig):
         return _Program(q=q, dq=dq, phase=phase, calibration_pose=cal, contact_force=force)
 
     def _plan_demo(self, spec, t, duration, rng, lo, hi):
-        wipe_s = duration - sum(d for _, d in _DEMO_FIXED) - _DEMO_RETRACT_S
-        if wipe_s < _MIN_WIPING_S:
+        fixed = sum(d for _, d in _DEMO_FIXED) + _DEMO_RETRACT_S
+        nominal_min = fixed + _MIN_WIPING_S
+        if duration < 0.1 * nominal_min:
             raise ValueError(
-                f"session {spec.session_id}: duration_s: expected >= "
-                f"{duration - wipe_s + _MIN_WIPING_S:.1f} s for a demonstration, found {duration}"
+                f"session {spec.session_id}: duration_s: expected >= {0.1 * nominal_min:.2f} s "
+                f"for a demonstration, found {duration}"
             )
+        # Below the nominal minimum every phase shrinks in proportion (short test sessions).
+        scale = min(1.0, duration / nominal_min)
+        wipe_s = duration - scale * fixed
         side = 1.0 if spec.referent == "left" else -1.0
         q_above = np.clip(Q_HOME + np.array([0.25 * side, 0.25, 0, 0.15, 0, -0.1, 0]) + rng.uniform(-0.05, 0.05, 7), lo, hi)
         q_down = np.clip(q_above + np.array([0.0, 0.12, 0.0, -0.05, 0.0, 0.15, 0.0]), lo, hi)
-        segments = [*_DEMO_FIXED, (Phase.WIPING, wipe_s), (Phase.RETRACT, _DEMO_RETRACT_S)]
+        segments = [*((ph, scale * d) for ph, d in _DEMO_FIXED), (Phase.WIPING, wipe_s), (Phase.RETRACT, scale * _DEMO_RETRACT_S)]
         targets = {Phase.HOLD: Q_HOME, Phase.APPROACH: q_above, Phase.PRE_CONTACT: q_down,
                    Phase.CONTACT: q_down, Phase.WIPING: q_down, Phase.RETRACT: Q_HOME}
         n = t.shape[0]

@@ -9,7 +9,7 @@ import pytest
 from compliance.robot_model import Q_HOME, Fr3Model
 from hardware.fake import D_Q, K_Q, FakeRig, FakeRigConfig, MemorySink
 from hardware.recording import mcap_sink_factory, read_session
-from hardware.rig import BilateralRig
+from hardware.rig import BilateralRig, CameraConfig, RigConfig
 from hardware.session import STATE_CHANNELS, Phase, SessionKind, SessionSpec
 
 DEMO = dict(operator="op1", referent="left", manner="firmly")
@@ -62,6 +62,10 @@ def test_contract_lifecycle_and_io():
         }
         assert frames["scene"].std() > 10  # a gradient, not a blank image
     assert not rig.is_connected
+    plain = FakeRig(RigConfig(cameras=[CameraConfig("scene", 32, 24)]))
+    assert isinstance(plain.config, FakeRigConfig) and plain.camera_features == {"scene": (24, 32, 3)}
+    with plain:
+        assert plain.capture_frames()["scene"].shape == (24, 32, 3)
     with pytest.raises(ValueError, match="follower_time_constant_s: expected > 0"):
         FakeRigConfig(follower_time_constant_s=0.0)
 
@@ -138,8 +142,17 @@ def test_demonstration_phases_and_events(demo):
     np.testing.assert_array_equal(hold, np.broadcast_to(Q_HOME, hold.shape))
     np.testing.assert_allclose(demo["leader.q"][-1], Q_HOME, atol=1e-8)  # retracted home (last cycle 1 ms short)
     assert np.all(demo["calibration_pose"] == -1)
-    with pytest.raises(ValueError, match=r"duration_s: expected >= 4\.5 s for a demonstration, found 3\.0"):
-        FakeRig().plan(SessionSpec("x", SessionKind.DEMONSTRATION, seed=0, duration_s=3.0, **DEMO))
+    with pytest.raises(ValueError, match=r"duration_s: expected >= 0\.45 s for a demonstration, found 0\.3"):
+        FakeRig().plan(SessionSpec("x", SessionKind.DEMONSTRATION, seed=0, duration_s=0.3, **DEMO))
+
+
+def test_short_demonstration_scales_every_phase():
+    prog = FakeRig().plan(SessionSpec("x", SessionKind.DEMONSTRATION, seed=0, duration_s=2.25, **DEMO))
+    counts = {Phase(int(p)): int(n) for p, n in zip(*np.unique(prog.phase, return_counts=True))}
+    # Half the nominal 4.5 s program: HOLD 1 -> 0.5 s, ..., WIPING 0.5 -> 0.25 s.
+    assert counts == {Phase.HOLD: 500, Phase.APPROACH: 500, Phase.PRE_CONTACT: 250,
+                      Phase.CONTACT: 250, Phase.WIPING: 250, Phase.RETRACT: 500}
+    assert prog.contact_force.max() == FakeRigConfig().contact_force_n["firmly"]
 
 
 def test_static_calibration_holds_fifteen_poses():
