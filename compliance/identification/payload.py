@@ -130,8 +130,9 @@ def identify_payload(
     g0 = np.stack([model.gravity(qn) for qn in qs])
     b = (taus - g0).reshape(-1)
     col = np.linalg.norm(A, axis=0)
-    if np.any(col == 0):
-        names = [UNKNOWN_NAMES[i] for i in np.flatnonzero(col == 0)]
+    dead = col <= 1e-9 * col.max()  # a numerically zero column would be blown up by the scaling
+    if np.any(dead):
+        names = [UNKNOWN_NAMES[i] for i in np.flatnonzero(dead)]
         raise PayloadIdentificationError(f"payload regressor rank-deficient: {names} not excited by any pose")
     As = A / col
     _, s, vt = np.linalg.svd(As, full_matrices=False)
@@ -203,7 +204,7 @@ def static_pose_means(
         pid = idx[a]
         if pid < 0:
             continue
-        keep = np.flatnonzero(t[a:b] >= t[a] + settle_s) + a
+        keep = np.flatnonzero(t[a:b] >= t[a] + settle_s - 1e-9) + a
         if keep.size < min_samples:
             raise ValueError(f"calibration pose {pid} (t={t[a]:.3f} s): expected >= {min_samples} samples "
                              f"after the {settle_s} s settle, found {keep.size}")

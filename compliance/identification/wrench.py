@@ -80,7 +80,9 @@ class RffRidge:
     def features(self, X: np.ndarray) -> np.ndarray:
         """Feature matrix (N, D) of a fitted model."""
         self._require_fitted()
-        X = self._check_X(X, True)
+        return self._features(self._check_X(X, True))
+
+    def _features(self, X: np.ndarray) -> np.ndarray:
         z = (X - self.mean_) / self.scale_
         return np.sqrt(2.0 / self.n_features) * np.cos(z @ self.omega_ + self.phase_)
 
@@ -110,7 +112,7 @@ class RffRidge:
         PtY = np.zeros((D, self.n_outputs_))
         psum = np.zeros(D)
         for s in range(0, n, chunk):
-            P = self.features(X[s:s + chunk])
+            P = self._features(X[s:s + chunk])
             G += P.T @ P
             PtY += P.T @ Y2[s:s + chunk]
             psum += P.sum(0)
@@ -135,7 +137,7 @@ class RffRidge:
         X = self._check_X(X, True)
         out = np.empty((X.shape[0], self.n_outputs_))
         for s in range(0, X.shape[0], chunk):
-            out[s:s + chunk] = self.features(X[s:s + chunk]) @ self.coef_ + self.intercept_
+            out[s:s + chunk] = self._features(X[s:s + chunk]) @ self.coef_ + self.intercept_
         return out[:, 0] if self._y_1d else out
 
     def _require_fitted(self) -> None:
@@ -326,7 +328,8 @@ def initial_hold_mask(phase: np.ndarray, t: np.ndarray, *, hold_s: float = 1.0, 
     if dur < min_hold_s:
         raise ValueError(f"phase: initial hold lasts {dur:.3f} s, expected >= {min_hold_s} s")
     mask = np.zeros(ph.size, dtype=bool)
-    mask[:stop] = t[:stop] >= t[stop - 1] - hold_s
+    half_dt = 0.5 * float(np.median(np.diff(t[:stop]))) if stop > 1 else 0.0
+    mask[:stop] = t[:stop] > t[stop - 1] - hold_s + half_dt  # the last round(hold_s / dt) samples
     return mask
 
 
