@@ -70,6 +70,9 @@ class SessionSink(Protocol):
     def write_event(self, t: float, name: str, payload: dict) -> None:
         """A discrete event (phase change, protective stop, ...)."""
 
+    def close(self, complete: bool = True, reason: str = "") -> object:
+        """End the session; ``complete=False`` marks an aborted one (the prefix stays readable)."""
+
 
 class SinkFactory(Protocol):
     def __call__(self, metadata: SessionMetadata, layout: ChannelLayout) -> SessionSink: ...
@@ -140,7 +143,9 @@ class BilateralRig(abc.ABC):
     def record_session(self, spec: SessionSpec, open_sink: SinkFactory) -> dict:
         """Run the session program for ``spec.kind`` and stream it to a sink; returns a summary.
 
-        The rig calls ``open_sink(metadata, layout)`` once, then writes every control cycle.
+        The rig calls ``open_sink(metadata, layout)`` once, writes every control cycle, and closes
+        the sink: ``close(complete=True)`` at the end, ``close(complete=False, reason=...)`` when the
+        session raises (then re-raises).
         """
 
     def _check_connected(self) -> None:

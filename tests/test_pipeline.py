@@ -60,7 +60,7 @@ def test_campaign_ids_are_stable_and_unique():
 
 @pytest.fixture()
 def instance(tmp_path):
-    with dg.instance_for_test(temp_dir=str(tmp_path / "home")) as inst:
+    with dg.instance_for_test() as inst:
         yield inst
 
 
