@@ -109,6 +109,8 @@ class TemporalEnsembler:
         self._chunks: list[_Chunk] = []
         self._dim: int | None = None
         self._cache: dict[int, np.ndarray] = {}
+        self.version = 0
+        """Incremented whenever the buffer changes (lets callers cache derived quantities)."""
 
     # -- buffer ---------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -116,6 +118,7 @@ class TemporalEnsembler:
         self._chunks.clear()
         self._cache.clear()
         self._dim = None
+        self.version += 1
 
     def add_chunk(self, actions: np.ndarray, query_step: int, start_step: int | None = None) -> None:
         """Buffer a chunk ``actions`` (H, D) queried at action step ``query_step``.
@@ -141,6 +144,7 @@ class TemporalEnsembler:
         if self.max_chunks is not None and len(self._chunks) > self.max_chunks:
             del self._chunks[: len(self._chunks) - self.max_chunks]
         self._cache.clear()
+        self.version += 1
 
     def prune(self, before_step: int) -> int:
         """Drop chunks that predict no step >= ``before_step``; returns how many were dropped."""
@@ -149,6 +153,7 @@ class TemporalEnsembler:
         if dropped:
             self._chunks = keep
             self._cache = {k: v for k, v in self._cache.items() if k >= before_step}
+            self.version += 1
         return dropped
 
     @property
@@ -325,6 +330,7 @@ class PolicyRunner:
         self._cycle = 0
         self._pending: list[tuple[int, int, np.ndarray]] = []
         self._hold: np.ndarray | None = None
+        self._segment: tuple | None = None
         self.n_queries = 0
         self.n_starved = 0
 
@@ -337,6 +343,7 @@ class PolicyRunner:
         self._cycle = 0
         self._pending.clear()
         self.ensembler.reset()
+        self._segment = None
         self.n_queries = 0
         self.n_starved = 0
 
@@ -349,6 +356,22 @@ class PolicyRunner:
     def pending(self) -> int:
         """Queries issued whose chunks have not landed yet."""
         return len(self._pending)
+
+    def _make_segment(self, n: int) -> tuple:
+        """(n, version, a_n, a_{n+1} - a_n or None, R_n, log(R_n^T R_{n+1}) or None) for step n."""
+        ens = self.ensembler
+        try:
+            a0 = ens.query(n)
+        except UncoveredStepError:
+            return (n, ens.version, None, None, None, None)
+        if not ens.covers(n + 1):
+            return (n, ens.version, a0, None, None, None)
+        a1 = ens.query(n + 1)
+        rs = ens.rotation_slice
+        if rs is None or self.config.rotation_interpolation != "slerp":
+            return (n, ens.version, a0, a1 - a0, None, None)
+        R0 = pin.exp3(a0[rs])
+        return (n, ens.version, a0, a1 - a0, R0, pin.log3(R0.T @ pin.exp3(a1[rs])))
 
     def tick(self, observe: Callable[[], Any] | None = None) -> RunnerOutput:
         """Run control cycle :attr:`cycle`; returns its :class:`RunnerOutput` and advances the cycle."""
@@ -373,21 +396,18 @@ class PolicyRunner:
             landed += 1
         ens = self.ensembler
         starved = False
-        try:
-            a0 = ens.query(n)
-        except UncoveredStepError:
-            a0 = None
-        if a0 is None:
+        seg = self._segment
+        if seg is None or seg[0] != n or seg[1] != ens.version:
+            seg = self._segment = self._make_segment(n)
+        if seg[2] is None:
             starved = True
             self.n_starved += 1
             setpoint = self._hold.copy()
         else:
-            if alpha > 0.0 and ens.covers(n + 1):
-                setpoint = interpolate_action(
-                    a0, ens.query(n + 1), alpha, ens.rotation_slice, self.config.rotation_interpolation == "slerp"
-                )
-            else:
-                setpoint = a0
+            _, _, a0, da, R0, w = seg
+            setpoint = a0 + alpha * da if da is not None else a0.copy()
+            if w is not None and alpha > 0.0:
+                setpoint[ens.rotation_slice] = pin.log3(R0 @ pin.exp3(alpha * w))
             self._hold = setpoint
         self._cycle = c + 1
         return RunnerOutput(setpoint.copy(), c, n, alpha, queried, landed, starved)

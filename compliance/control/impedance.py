@@ -231,9 +231,15 @@ class CartesianImpedanceController:
             xd_eq: equilibrium twist [v, w] (6,) m/s, rad/s in the base frame; None -> zero.
         """
         c = self.config
-        q = self._check_joint_vector(q, "q")
-        dq = self._check_joint_vector(dq, "dq")
-        p_eq, R_eq = as_position_rotation(x_eq, "x_eq")
+        q = np.asarray(q, dtype=float)
+        dq = np.asarray(dq, dtype=float)
+        if q.shape != (N_JOINTS,) or dq.shape != (N_JOINTS,) or not math.isfinite(q @ q + dq @ dq):
+            self._check_joint_vector(q, "q")
+            self._check_joint_vector(dq, "dq")
+        if type(x_eq) is np.ndarray and x_eq.shape == (6,) and math.isfinite(x_eq @ x_eq):
+            p_eq, R_eq = x_eq[:3], pin.exp3(x_eq[3:])  # fast path for [p, rotvec]
+        else:
+            p_eq, R_eq = as_position_rotation(x_eq, "x_eq")
         K = np.asarray(K, dtype=float)
         full = K.ndim == 2
         if K.shape == (6,):

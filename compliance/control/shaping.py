@@ -149,7 +149,9 @@ class StiffnessShaper:
         self._k_max = _vec6(c.k_max, "k_max")
         self._log_min = np.log(self._k_min)
         self._log_max = np.log(self._k_max)
-        self._step_bound = None if c.gamma is None else _vec6(c.gamma, "gamma") * c.dt
+        self._bound_list = None if c.gamma is None else (_vec6(c.gamma, "gamma") * c.dt).tolist()
+        self._log_min_list = self._log_min.tolist()
+        self._log_max_list = self._log_max.tolist()
         self._two_zeta_dt = 2.0 * c.damping_ratio * c.dt
         self.last: ShapingStep | None = None
         self.reset()
@@ -162,8 +164,8 @@ class StiffnessShaper:
         if not (0 <= e <= self.config.tank_max):
             raise ValueError(f"energy: expected 0 <= E <= {self.config.tank_max} J, found {energy}")
         self._k = k
-        self._sqrt_k = np.sqrt(k)
-        self._state = np.log(k)
+        self._k_list = k.tolist()
+        self._state_list = np.log(k).tolist()
         self._energy = e
         self.last = None
         self._log: dict[str, list] = {"k_target": [], "k_applied": [], "energy": [], "cost": [], "vetoed": []}
@@ -181,7 +183,7 @@ class StiffnessShaper:
     @property
     def limiter_state(self) -> np.ndarray:
         """Rate limiter state, log k (6,)."""
-        return self._state.copy()
+        return np.array(self._state_list)
 
     # ---------------------------------------------------------------------------------------
     def step(self, k_target: np.ndarray, e: np.ndarray | None = None, edot: np.ndarray | None = None) -> np.ndarray:
@@ -199,67 +201,70 @@ class StiffnessShaper:
         if not (kt.min() > 0 and math.isfinite(kt @ kt)):
             raise ValueError(f"k_target: expected finite positive stiffnesses, found {kt}")
 
+        # Six axes: plain float arithmetic is several times faster than numpy on (6,) arrays.
+        k_old = self._k_list
         refill = 0.0
         if c.tank and edot is not None:
             ed = np.asarray(edot, dtype=float)
             if ed.shape != (6,):
                 raise ValueError(f"edot: expected shape (6,), found {ed.shape}")
-            refill = self._two_zeta_dt * float(self._sqrt_k @ (ed * ed))
+            refill = self._two_zeta_dt * sum(math.sqrt(k) * v * v for k, v in zip(k_old, ed.tolist()))
             if not math.isfinite(refill):
                 raise ValueError(f"edot: expected finite values, found {ed}")
             self._energy = min(self._energy + refill, c.tank_max)
 
-        log_t = np.log(kt)
-        if self._step_bound is None:
-            s = log_t
-        else:
-            b = self._step_bound
-            s = self._state + (log_t - self._state).clip(-b, b)
-        s = s.clip(self._log_min, self._log_max)
-        k_old = self._k
-        k_lim = np.exp(s)
-        # exp(log k) round-off must not read as a change (an "increase" would be priced and vetoed).
-        same = np.abs(k_lim - k_old) <= 1e-12 * k_old
-        if same.any():
-            k_lim = np.where(same, k_old, k_lim)
-        inc = k_lim > k_old
+        bound = self._bound_list
+        s_new = []
+        k_lim = []
+        for i, kti in enumerate(kt.tolist()):
+            si = math.log(kti)
+            if bound is not None:
+                prev = self._state_list[i]
+                si = min(max(si, prev - bound[i]), prev + bound[i])
+            si = min(max(si, self._log_min_list[i]), self._log_max_list[i])
+            ki = math.exp(si)
+            # exp(log k) round-off must not read as a change (an "increase" would be priced and vetoed).
+            if abs(ki - k_old[i]) <= 1e-12 * k_old[i]:
+                ki = k_old[i]
+            s_new.append(si)
+            k_lim.append(ki)
+
         cost = 0.0
-        vetoed = np.zeros(6, dtype=bool)
+        vetoed = [False] * 6
         k_new = k_lim
-        if c.tank and inc.any():
-            if e is None:
-                e2 = np.zeros(6)
-            else:
-                ea = np.asarray(e, dtype=float)
-                if ea.shape != (6,):
-                    raise ValueError(f"e: expected shape (6,), found {ea.shape}")
-                e2 = ea * ea
-            axis_cost = np.where(inc, 0.5 * (k_lim - k_old) * e2, 0.0)
-            if not math.isfinite(axis_cost.sum()):
+        inc = [k_lim[i] > k_old[i] for i in range(6)]
+        if c.tank and any(inc):
+            e2 = [0.0] * 6 if e is None else [v * v for v in self._vec_list(e, "e")]
+            axis_cost = [0.5 * (k_lim[i] - k_old[i]) * e2[i] if inc[i] else 0.0 for i in range(6)]
+            if not math.isfinite(sum(axis_cost)):
                 raise ValueError(f"e: expected finite values, found {e}")
             if c.tank_mode == "atomic":
-                total = float(axis_cost.sum())
+                total = sum(axis_cost)
                 if total <= self._energy:
                     cost = total
                 else:
                     vetoed = inc
             else:
                 energy = self._energy
-                for i in np.flatnonzero(inc):
-                    ci = float(axis_cost[i])
-                    if ci <= energy:
-                        energy -= ci
-                        cost += ci
+                for i in range(6):
+                    if not inc[i]:
+                        continue
+                    if axis_cost[i] <= energy:
+                        energy -= axis_cost[i]
+                        cost += axis_cost[i]
                     else:
                         vetoed[i] = True
-            if vetoed.any():
-                k_new = np.where(vetoed, k_old, k_lim)
-                s = np.where(vetoed, np.log(k_old), s)
+            if any(vetoed):
+                k_new = [k_old[i] if vetoed[i] else k_lim[i] for i in range(6)]
+                s_new = [math.log(k_old[i]) if vetoed[i] else s_new[i] for i in range(6)]
             self._energy = max(self._energy - cost, 0.0)
 
-        self._state = s
+        self._state_list = s_new
+        self._k_list = k_new
+        k_new = np.array(k_new)
+        k_lim = np.array(k_lim)
+        vetoed = np.array(vetoed, dtype=bool)
         self._k = k_new
-        self._sqrt_k = np.sqrt(k_new)
         self.last = ShapingStep(kt, k_lim, k_new, cost, refill, vetoed, self._energy)
         if c.record:
             log = self._log
@@ -269,6 +274,13 @@ class StiffnessShaper:
             log["cost"].append(cost)
             log["vetoed"].append(vetoed)
         return k_new.copy()
+
+    @staticmethod
+    def _vec_list(v, name: str) -> list[float]:
+        a = np.asarray(v, dtype=float)
+        if a.shape != (6,):
+            raise ValueError(f"{name}: expected shape (6,), found {a.shape}")
+        return a.tolist()
 
     def step_log(self, log_k_target: np.ndarray, e: np.ndarray | None = None, edot: np.ndarray | None = None) -> np.ndarray:
         """:meth:`step` with the target given as log k (6,) (the policy's action space)."""
