@@ -176,7 +176,7 @@ def _last_checkpoint(out_dir: Path) -> Path | None:
     return ckpt if (ckpt / "training_state.pt").is_file() else None
 
 
-def _save_checkpoint(out_dir, step, policy, pre, post, optimizer, losses, data_gen) -> Path:
+def _save_checkpoint(out_dir, step, policy, pre, post, optimizer, losses) -> Path:
     ckpt_root = out_dir / "checkpoints"
     ckpt_root.mkdir(parents=True, exist_ok=True)
     name = f"{step:06d}"
@@ -195,7 +195,6 @@ def _save_checkpoint(out_dir, step, policy, pre, post, optimizer, losses, data_g
             "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
             "numpy_rng": np.random.get_state(),
             "python_rng": random.getstate(),
-            "data_rng": data_gen.get_state(),
         },
         tmp / "training_state.pt",
     )
@@ -290,7 +289,6 @@ def train_policy(
         delta_timestamps=chunk_delta_timestamps(cfg.chunk_size), video_backend=VIDEO_BACKEND,
     )
     optimizer = cfg.get_optimizer_preset().build(policy.get_optim_params())
-    data_gen = torch.Generator().manual_seed(seed)
 
     start_step, losses, resumed_from = 0, [], None
     last = _last_checkpoint(out_dir) if resume else None
@@ -306,20 +304,24 @@ def train_policy(
             torch.cuda.set_rng_state_all(state["cuda_rng"])
         np.random.set_state(state["numpy_rng"])
         random.setstate(state["python_rng"])
-        data_gen.set_state(state["data_rng"])
         resumed_from = start_step
         log(f"resumed {policy_name} from step {start_step} ({last})")
 
     n = len(dataset)
-    loader = torch.utils.data.DataLoader(
-        dataset,
-        batch_size=min(prof.batch_size, n),
-        shuffle=True,
-        drop_last=True,
-        generator=data_gen,
-        num_workers=prof.num_workers,
-        pin_memory=dev.startswith("cuda"),
-    )
+    bs = min(prof.batch_size, n)
+    per_epoch = n // bs
+
+    def epoch_loader(epoch: int, skip: int):
+        # The permutation depends only on (seed, epoch), so a resumed run sees the same batches.
+        gen = torch.Generator().manual_seed(seed * 1_000_003 + epoch)
+        perm = torch.randperm(n, generator=gen)[: per_epoch * bs].view(per_epoch, bs)
+        return torch.utils.data.DataLoader(
+            dataset,
+            batch_sampler=perm[skip:].tolist(),
+            num_workers=prof.num_workers,
+            pin_memory=dev.startswith("cuda"),
+        )
+
     policy.train()
     ckpt = last
     t0 = time.perf_counter()
@@ -328,7 +330,7 @@ def train_policy(
     step = start_step
     try:
         while step < prof.steps:
-            for raw in loader:
+            for raw in epoch_loader(step // per_epoch, step % per_epoch):
                 if step >= prof.steps:
                     break
                 batch = prepare_batch(raw, pre, dev)
@@ -350,7 +352,7 @@ def train_policy(
                         f"grad {float(grad_norm):.3f} {rate:.2f} steps/s ETA {_format_eta((prof.steps - step) / rate)}"
                     )
                 if step % prof.save_every == 0 or step == prof.steps:
-                    ckpt = _save_checkpoint(out_dir, step, policy, pre, post, optimizer, losses, data_gen)
+                    ckpt = _save_checkpoint(out_dir, step, policy, pre, post, optimizer, losses)
     finally:
         bar.close()
     seconds = time.perf_counter() - t0

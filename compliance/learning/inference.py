@@ -1,0 +1,101 @@
+"""Load a trained compliance policy checkpoint and predict an action chunk from one observation."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .episode import CAMERAS, FORCE_HISTORY_LEN, STATE_DIM, WRENCH_DIM
+
+
+def load_policy(checkpoint_dir: str | Path, device: str | None = None):
+    """(policy, preprocessor, postprocessor) from a ``pretrained_model`` directory written by training.
+
+    The backbone is re-resolved from the saved ``backbone`` choice (so a tiny-backbone checkpoint
+    loads on any machine); the tokenizer step is pointed at that resolved backbone.
+    """
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    from . import policies  # noqa: F401  (registers the compliance policy types)
+
+    checkpoint_dir = Path(checkpoint_dir)
+    if not (checkpoint_dir / "config.json").is_file():
+        raise FileNotFoundError(f"{checkpoint_dir}: no config.json (expected a save_pretrained directory)")
+    dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    cfg = PreTrainedConfig.from_pretrained(checkpoint_dir)
+    cfg.device = dev
+    policy = get_policy_class(cfg.type).from_pretrained(checkpoint_dir, config=cfg)
+    policy.to(dev).eval()
+    pre, post = make_pre_post_processors(
+        cfg,
+        pretrained_path=str(checkpoint_dir),
+        preprocessor_overrides={
+            "tokenizer_processor": {"tokenizer_name": cfg.vlm_model_name},
+            "device_processor": {"device": dev},
+        },
+    )
+    return policy, pre, post
+
+
+def observation_batch(
+    images: dict[str, np.ndarray],
+    state: np.ndarray,
+    force_history: np.ndarray,
+    task: str,
+) -> dict:
+    """Raw single observation -> the unbatched dict the preprocessor expects.
+
+    images: camera -> (H, W, 3) uint8; state (20,); force_history (20, 6) N | N m; task str.
+    """
+    if set(images) != set(CAMERAS):
+        raise ValueError(f"images: expected cameras {list(CAMERAS)}, found {sorted(images)}")
+    obs = {}
+    for cam in CAMERAS:
+        img = np.asarray(images[cam])
+        if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+            raise ValueError(f"images[{cam!r}]: expected (H, W, 3) uint8, found {img.shape} {img.dtype}")
+        obs[f"observation.images.{cam}"] = torch.from_numpy(img).permute(2, 0, 1).float() / 255.0
+    state = np.asarray(state, dtype=np.float32)
+    if state.shape != (STATE_DIM,):
+        raise ValueError(f"state: expected shape ({STATE_DIM},), found {state.shape}")
+    force = np.asarray(force_history, dtype=np.float32)
+    if force.shape != (FORCE_HISTORY_LEN, WRENCH_DIM):
+        raise ValueError(f"force_history: expected shape ({FORCE_HISTORY_LEN}, {WRENCH_DIM}), found {force.shape}")
+    if not (np.all(np.isfinite(state)) and np.all(np.isfinite(force))):
+        raise ValueError("state / force_history: expected finite values")
+    obs["observation.state"] = torch.from_numpy(state)
+    obs["observation.force_history"] = torch.from_numpy(force)
+    obs["task"] = task
+    return obs
+
+
+class ChunkPredictor:
+    """A loaded checkpoint that turns one raw observation into a chunk in physical units."""
+
+    def __init__(self, checkpoint_dir: str | Path, device: str | None = None):
+        self.policy, self.preprocessor, self.postprocessor = load_policy(checkpoint_dir, device)
+        self.config = self.policy.config
+
+    @property
+    def chunk_size(self) -> int:
+        return int(self.config.chunk_size)
+
+    @torch.no_grad()
+    def predict(
+        self,
+        images: dict[str, np.ndarray],
+        state: np.ndarray,
+        force_history: np.ndarray,
+        task: str,
+        noise: torch.Tensor | None = None,
+    ) -> dict[str, np.ndarray]:
+        """{"x_eq": (H, 6) m | rad base frame, "log_k": (H, 6) ln(N/m) | ln(N m/rad) contact frame}.
+
+        ``noise`` (1, H, max_action_dim) fixes the flow-matching start (deterministic output).
+        """
+        batch = self.preprocessor(observation_batch(images, state, force_history, task))
+        out = self.policy.predict_chunk(batch, noise=noise)
+        return {k: v[0].detach().cpu().numpy().astype(np.float64) for k, v in out.items()}
