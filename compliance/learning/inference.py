@@ -49,6 +49,7 @@ def observation_batch(
     """Raw single observation -> the unbatched dict the preprocessor expects.
 
     images: camera -> (H, W, 3) uint8; state (20,); force_history (20, 6) N | N m; task str.
+    The force history is returned already batched (1, 20, 6).
     """
     if set(images) != set(CAMERAS):
         raise ValueError(f"images: expected cameras {list(CAMERAS)}, found {sorted(images)}")
@@ -67,7 +68,8 @@ def observation_batch(
     if not (np.all(np.isfinite(state)) and np.all(np.isfinite(force))):
         raise ValueError("state / force_history: expected finite values")
     obs["observation.state"] = torch.from_numpy(state)
-    obs["observation.force_history"] = torch.from_numpy(force)
+    # lerobot's AddBatchDimension step batches state and images only; the force history gets it here.
+    obs["observation.force_history"] = torch.from_numpy(force)[None]
     obs["task"] = task
     return obs
 

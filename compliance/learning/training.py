@@ -58,7 +58,6 @@ PROFILES: dict[str, TrainProfile] = {
     # A CPU-sized profile: tiny random SmolVLM at 64 px, a few minutes per policy on 2 cores.
     "demo": TrainProfile(
         steps=200, batch_size=8, backbone="tiny", save_every=50, log_every=10, num_workers=0,
-        config_overrides={"num_steps": 4},
     ),
 }
 
@@ -318,6 +317,8 @@ def train_policy(
         return torch.utils.data.DataLoader(
             dataset,
             batch_sampler=perm[skip:].tolist(),
+            # Own generator: the loader's worker base seed must not consume the global torch RNG.
+            generator=torch.Generator().manual_seed(seed * 1_000_003 + epoch),
             num_workers=prof.num_workers,
             pin_memory=dev.startswith("cuda"),
         )

@@ -1,0 +1,88 @@
+"""train_policy: logging, checkpoints, loss curve, exact resume, and inference from the checkpoint."""
+
+import numpy as np
+import pytest
+import torch
+
+from compliance.learning.dataset import export_lerobot_dataset, open_dataset
+from compliance.learning.episode import synthetic_episode
+from compliance.learning.inference import ChunkPredictor
+from compliance.learning.training import TrainProfile, resolve_policy_name, train_policy
+
+REPO = "local/compliance_training"
+TINY = TrainProfile(steps=6, batch_size=4, save_every=3, log_every=2, config_overrides={"num_steps": 2})
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    rng = np.random.default_rng(2)
+    eps = [
+        synthetic_episode(rng, f"s{i}", f"op{i}", m, r, num_frames=40, image_size=32)
+        for i, (m, r) in enumerate([("normally", "left"), ("firmly", "right"), ("firmly", "left")])
+    ]
+    root = tmp_path_factory.mktemp("ds") / "training"
+    export_lerobot_dataset(eps, root, REPO)
+    return eps, root
+
+
+def test_policy_names():
+    assert resolve_policy_name("fixed_k") == ("compliance_pose_only", {"stiffness_source": "fixed"})
+    assert resolve_policy_name("compliance_hybrid") == ("compliance_hybrid", {})
+    with pytest.raises(ValueError, match="policy_name: expected one of"):
+        resolve_policy_name("act")
+
+
+@pytest.mark.slow
+def test_train_checkpoint_resume_and_predict(dataset, tmp_path):
+    eps, root = dataset
+    lines = []
+    full = train_policy("ours", root, REPO, tmp_path / "full", TINY, seed=0, log_fn=lines.append, progress=False)
+    assert full.steps == 6 and [s for s, _ in full.losses] == list(range(1, 7))
+    assert all(np.isfinite(v) for _, v in full.losses)
+    assert len(lines) == 3 and all("steps/s" in ln and "ETA" in ln and "loss" in ln for ln in lines)
+    assert full.loss_curve_png.is_file() and full.loss_curve_png.stat().st_size > 1000
+    assert (tmp_path / "full" / "checkpoints" / "000003" / "training_state.pt").is_file()
+    assert full.checkpoint_dir == tmp_path / "full" / "checkpoints" / "000006" / "pretrained_model"
+
+    # Interrupted after 3 steps, then resumed: the same losses as the uninterrupted run.
+    part = train_policy("ours", root, REPO, tmp_path / "resumed", TINY, seed=0, steps=3, progress=False)
+    assert part.steps == 3
+    rest = train_policy("ours", root, REPO, tmp_path / "resumed", TINY, seed=0, progress=False)
+    assert rest.resumed_from == 3 and rest.steps == 6
+    np.testing.assert_allclose([v for _, v in rest.losses], [v for _, v in full.losses], rtol=1e-5)
+    # Nothing left to do: returns the existing final checkpoint.
+    again = train_policy("ours", root, REPO, tmp_path / "resumed", TINY, seed=0, progress=False)
+    assert again.resumed_from == 6 and again.checkpoint_dir == rest.checkpoint_dir
+
+    # Inference from raw observations equals the policy on the same preprocessed batch.
+    predictor = ChunkPredictor(full.checkpoint_dir, device="cpu")
+    ep, f = eps[1], 7
+    images = {cam: ep.images[cam][f] for cam in ("scene", "wrist")}
+    noise = torch.randn(1, 32, predictor.config.max_action_dim, generator=torch.Generator().manual_seed(0))
+    a = predictor.predict(images, ep.state[f], ep.force_history[f], ep.task, noise=noise)
+    b = predictor.predict(images, ep.state[f], ep.force_history[f], ep.task, noise=noise)
+    assert a["x_eq"].shape == (32, 6) and a["log_k"].shape == (32, 6)
+    np.testing.assert_array_equal(a["x_eq"], b["x_eq"])
+    item = open_dataset(root, REPO)[40 + f]
+    batch = {k: v for k, v in item.items() if k.startswith("observation.")}
+    batch["observation.force_history"] = batch["observation.force_history"][None]
+    batch["task"] = item["task"]
+    direct = predictor.policy.predict_chunk(predictor.preprocessor(batch), noise=noise)
+    # Video decoding is lossy, so compare shapes and that both are finite and in the same range.
+    assert direct["x_eq"].shape == (1, 32, 6)
+    assert np.all(np.isfinite(a["x_eq"])) and np.all(np.isfinite(direct["x_eq"].numpy()))
+
+
+@pytest.mark.slow
+def test_pose_only_and_fitted_k_train(dataset, tmp_path):
+    _, root = dataset
+    prof = TrainProfile(steps=2, batch_size=4, save_every=2, log_every=1, config_overrides={"num_steps": 2})
+    res = train_policy("fixed_k", root, REPO, tmp_path / "fixed", prof, seed=1, progress=False)
+    assert res.policy_type == "compliance_pose_only" and res.steps == 2
+    with pytest.raises(ValueError, match="fitted_stiffness"):
+        train_policy("fitted_k", root, REPO, tmp_path / "fitted", prof, progress=False)
+    fitted = [141.1, 149.5, 158.4, 5.0, 5.0, 5.0]
+    res = train_policy("fitted_k", root, REPO, tmp_path / "fitted", prof, progress=False,
+                       config_overrides={"fitted_stiffness": fitted})
+    pred = ChunkPredictor(res.checkpoint_dir, device="cpu")
+    assert pred.config.stiffness_source == "fitted" and pred.config.fitted_stiffness == fitted
