@@ -7,6 +7,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from upath import UPath
+
 import dagster as dg
 
 from hardware.campaign import check_session_id
@@ -15,6 +17,23 @@ from resources.rig import RigResource
 from resources.storage import ProjectStorage, atomic_write_bytes, publish_file
 
 sessions_partitions = dg.DynamicPartitionsDefinition(name="sessions")
+_RECORDING_CACHE: dict[tuple[str, int], object] = {}
+
+
+def load_recording(ref: SessionRef):
+    """The :class:`SessionRecording` behind a ref, validated; cached per process (path, size)."""
+    from hardware.recording import read_session
+
+    path = UPath(ref.path)
+    key = (ref.path, ref.size_bytes)
+    if key not in _RECORDING_CACHE:
+        with ProjectStorage(base_dir=str(path.parent.parent)).local_file(path) as local:
+            rec = read_session(local)
+        if not rec.complete:
+            raise dg.Failure(f"{ref.path}: recording is incomplete; re-record session {ref.session_id}")
+        _RECORDING_CACHE.clear()  # keep one session's arrays resident, not the campaign's
+        _RECORDING_CACHE[key] = rec
+    return _RECORDING_CACHE[key]
 
 
 def spec_fingerprint(spec: SessionSpec) -> str:

@@ -6,7 +6,9 @@ import dataclasses
 import dagster as dg
 
 from assets.recording import read_spec, recorded_session, sessions_partitions, spec_fingerprint, write_spec
+from assets.identification import demonstrations_partitions
 from hardware.campaign import PLANS, CampaignPlan
+from hardware.session import SessionKind
 from resources.storage import ProjectStorage
 
 
@@ -41,10 +43,12 @@ def register_plan(plan: CampaignPlan, storage: ProjectStorage, instance: dg.Dags
     for spec in specs:
         write_spec(storage, spec)
     ids = [s.session_id for s in specs]
-    existing = set(instance.get_dynamic_partitions(sessions_partitions.name))
-    new = [i for i in ids if i not in existing]
-    if new:
-        instance.add_dynamic_partitions(sessions_partitions.name, new)
+    demos = [s.session_id for s in specs if s.kind is SessionKind.DEMONSTRATION]
+    for partitions, keys in ((sessions_partitions, ids), (demonstrations_partitions, demos)):
+        existing = set(instance.get_dynamic_partitions(partitions.name))
+        new = [k for k in keys if k not in existing]
+        if new:
+            instance.add_dynamic_partitions(partitions.name, new)
     return ids
 
 

@@ -24,6 +24,30 @@ def _materialized_partitions(instance, asset_key) -> set[str]:
     return set(instance.get_materialized_partitions(asset_key))
 
 
+def materialization_stages(defs, exclude=frozenset()):
+    """Assets in dependency order, grouped into runs: consecutive assets sharing a partitions
+    definition (or all unpartitioned) go into one run per partition key. Yields (keys, name|None)."""
+    from graphlib import TopologicalSorter
+
+    graph = defs.resolve_asset_graph()
+    keys = [k for k in graph.get_all_asset_keys() if k not in exclude and graph.get(k).is_materializable]
+    order = TopologicalSorter({k: [p for p in graph.get(k).parent_keys if p in keys] for k in keys})
+    order.prepare()
+    stages: list[tuple[list, str | None]] = []
+    while order.is_active():
+        ready = sorted(order.get_ready(), key=lambda k: k.to_user_string())
+        by_partitions: dict = {}
+        for k in ready:
+            by_partitions.setdefault(getattr(graph.get(k).partitions_def, "name", None), []).append(k)
+        for name, group in by_partitions.items():
+            if stages and stages[-1][1] == name:
+                stages[-1][0].extend(group)  # one run may hold a dependency chain
+            else:
+                stages.append((group, name))
+        order.done(*ready)
+    yield from stages
+
+
 def run_demo(plan_name: str, force: bool) -> int:
     home = ensure_dagster_home()
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -54,13 +78,19 @@ def run_demo(plan_name: str, force: bool) -> int:
             print(f"recording {sid} failed; see `dagster dev -w workspace.yaml` (run {result.run_id})",
                   file=sys.stderr)
             return 1
-    downstream = [k for k in job.asset_layer.executable_asset_keys if k != session_key]
-    if downstream:
-        print(f"materializing {len(downstream)} downstream assets ...", flush=True)
-        result = job.execute_in_process(instance=instance, asset_selection=downstream, raise_on_error=False)
-        if not result.success:
-            print(f"downstream run {result.run_id} failed", file=sys.stderr)
-            return 1
+    for stage_keys, partitions in materialization_stages(defs, exclude={session_key}):
+        keys = instance.get_dynamic_partitions(partitions) if partitions else [None]
+        names = ", ".join(k.to_user_string() for k in stage_keys)
+        for key in tqdm(keys, desc=names[:60], unit="partition" if partitions else "run", leave=True):
+            result = job.execute_in_process(instance=instance, asset_selection=stage_keys, partition_key=key,
+                                            raise_on_error=False)
+            if not result.success:
+                print(f"materializing {names} ({key or 'unpartitioned'}) failed; run {result.run_id}",
+                      file=sys.stderr)
+                for event in result.all_events:
+                    if event.is_step_failure:
+                        print(event.event_specific_data.error.message, file=sys.stderr)
+                return 1
     print(f"\ndone in {time.perf_counter() - started:.0f} s")
     print(f"  recordings (MCAP, open in Foxglove): {storage.root / 'sessions'}")
     print(f"  figures and tables:                  {storage.root / 'artifacts'}")

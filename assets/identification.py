@@ -1,0 +1,309 @@
+"""Sensorless wrench estimation and compliance labels as assets (thin wrappers over compliance.identification).
+
+Session-level assets are partitioned by ``demonstrations`` (a subset of ``sessions``, same keys);
+calibration, bias model and noise floor pool every session of their kind.
+"""
+
+import json
+
+import dagster as dg
+import numpy as np
+
+from assets.recording import load_recording, recorded_session
+from compliance import identification as ident
+from compliance.evaluation import figures
+from compliance.robot_model import Fr3Model
+from hardware.session import Phase, SessionKind, SessionRef
+from resources.storage import ProjectStorage
+
+demonstrations_partitions = dg.DynamicPartitionsDefinition(name="demonstrations")
+ALL_SESSIONS = dg.AssetIn("recorded_session", metadata={"allow_missing_partitions": True})
+SAME_SESSION = dg.AssetIn("recorded_session", partition_mapping=dg.IdentityPartitionMapping())
+ALL_LABELS = dg.AssetIn("compliance_labels", metadata={"allow_missing_partitions": True})
+STILL = (int(Phase.HOLD), int(Phase.STILL))
+
+PAYLOAD_MASS_TOL = 0.05  # relative
+PAYLOAD_COM_TOL_M = 0.005
+MAX_PLANARITY = 0.15
+
+
+def _of_kind(refs: dict[str, SessionRef], kind: SessionKind, held_out: bool | None = None) -> list[SessionRef]:
+    out = [r for _, r in sorted(refs.items()) if r.kind is kind and (held_out is None or r.spec.held_out == held_out)]
+    return out
+
+
+def _tcp_offset(recording) -> float:
+    rig = recording.metadata.rig
+    if "tcp_offset" not in rig:
+        raise dg.Failure(f"session {recording.spec.session_id}: rig settings lack 'tcp_offset' "
+                         f"(found keys {sorted(rig)})")
+    return float(rig["tcp_offset"])
+
+
+def _payload_truth(recording) -> dict | None:
+    return recording.metadata.rig.get("payload_truth")
+
+
+def _png(context, storage: ProjectStorage, asset: str, name: str, data: bytes) -> dg.MetadataValue:
+    path = storage.write_artifact(asset, name, data)
+    return dg.MetadataValue.path(str(path))
+
+
+def _json(obj) -> dg.MetadataValue:
+    return dg.MetadataValue.json(json.loads(json.dumps(obj, default=lambda o: np.asarray(o).tolist())))
+
+
+def _estimator(recording, payload, rff) -> ident.WrenchEstimator:
+    return ident.WrenchEstimator(Fr3Model(tcp_offset=_tcp_offset(recording)), payload=payload, rff=rff)
+
+
+@dg.asset(group_name="identification", ins={"recorded_session": ALL_SESSIONS})
+def payload_calibration(context: dg.AssetExecutionContext, recorded_session: dict[str, SessionRef]
+                        ) -> ident.PayloadEstimate:
+    """Tool mass and centre of mass from the static calibration poses (least squares on the gravity regressor)."""
+    calib = _of_kind(recorded_session, SessionKind.STATIC_CALIBRATION)
+    if not calib:
+        raise dg.Failure("payload_calibration: no static_calibration session recorded")
+    q, tau, n = [], [], 0
+    model = None
+    truth = None
+    for ref in calib:
+        rec = load_recording(ref)
+        poses = ident.static_pose_means_from_recording(rec)
+        q.append(poses.q)
+        tau.append(poses.tau)
+        n += len(poses.pose_id)
+        model = model or Fr3Model(tcp_offset=_tcp_offset(rec))
+        truth = truth or _payload_truth(rec)
+    est = ident.identify_payload(model, np.concatenate(q), np.concatenate(tau))
+    meta = {
+        "mass_kg": round(est.mass, 4),
+        "com_flange_m": _json(est.com),
+        "poses": n,
+        "rms_residual_Nm": round(est.rms_residual, 5),
+        "condition_number": round(est.condition_number, 2),
+        "sessions": [r.session_id for r in calib],
+    }
+    if truth:
+        meta["true_mass_kg"] = float(truth["mass_kg"])
+        meta["mass_error_pct"] = round(100 * abs(est.mass - truth["mass_kg"]) / truth["mass_kg"], 3)
+        meta["com_error_mm"] = round(1000 * float(np.linalg.norm(est.com - np.asarray(truth["com_flange_m"]))), 3)
+    context.add_output_metadata(meta)
+    return est
+
+
+@dg.asset_check(asset=payload_calibration, additional_ins={"recorded_session": ALL_SESSIONS},
+                description="Identified tool mass and CoM against the simulator's true eraser.")
+def payload_error(payload_calibration: ident.PayloadEstimate, recorded_session: dict[str, SessionRef]):
+    calib = _of_kind(recorded_session, SessionKind.STATIC_CALIBRATION)
+    truth = _payload_truth(load_recording(calib[0])) if calib else None
+    if not truth:
+        return dg.AssetCheckResult(passed=True, metadata={"note": "rig has no payload ground truth (real arm)"})
+    rel = abs(payload_calibration.mass - truth["mass_kg"]) / truth["mass_kg"]
+    com = float(np.linalg.norm(payload_calibration.com - np.asarray(truth["com_flange_m"])))
+    return dg.AssetCheckResult(
+        passed=bool(rel <= PAYLOAD_MASS_TOL and com <= PAYLOAD_COM_TOL_M),
+        metadata={"mass_error_rel": rel, "mass_threshold": PAYLOAD_MASS_TOL,
+                  "com_error_m": com, "com_threshold_m": PAYLOAD_COM_TOL_M},
+    )
+
+
+def _sweep_stages(ref: SessionRef, payload, rff):
+    rec = load_recording(ref)
+    stages = ident.estimate_wrench_from_recording(rec, _estimator(rec, payload, rff), still_phases=STILL,
+                                                  require_hold=False)
+    return rec, stages
+
+
+@dg.asset(group_name="identification", ins={"recorded_session": ALL_SESSIONS})
+def rff_bias_model(context: dg.AssetExecutionContext, recorded_session: dict[str, SessionRef],
+                   payload_calibration: ident.PayloadEstimate) -> ident.RffRidge:
+    """Random-Fourier-feature ridge model of the residual wrench bias on (q, dq), fitted on free-space sweeps."""
+    train = _of_kind(recorded_session, SessionKind.FREE_SPACE_SWEEP, held_out=False)
+    if not train:
+        raise dg.Failure("rff_bias_model: no free_space_sweep session that is not held out")
+    q, dq, w = [], [], []
+    for ref in train:
+        rec, stages = _sweep_stages(ref, payload_calibration, None)
+        q.append(rec["follower.q"])
+        dq.append(rec["follower.dq"])
+        w.append(stages.session_bias)
+    model = ident.fit_bias_model(q, dq, w)
+    W = np.concatenate(w)
+    resid = W - model.predict(np.hstack([np.concatenate(q), np.concatenate(dq)]))
+    context.add_output_metadata({
+        "sessions": [r.session_id for r in train],
+        "samples": int(W.shape[0]),
+        "train_rms_before": _json(np.sqrt(np.mean(W**2, 0)).round(4)),
+        "train_rms_after": _json(np.sqrt(np.mean(resid**2, 0)).round(4)),
+        "params": _json(model.get_params()),
+    })
+    return model
+
+
+@dg.asset(group_name="identification", ins={"recorded_session": ALL_SESSIONS})
+def free_space_noise_floor(context: dg.AssetExecutionContext, recorded_session: dict[str, SessionRef],
+                           payload_calibration: ident.PayloadEstimate, rff_bias_model: ident.RffRidge,
+                           storage: ProjectStorage) -> ident.NoiseFloor:
+    """Per-axis noise floor sigma_f = min(RMS raw, RMS bias-corrected) on held-out free-space sweeps."""
+    held = _of_kind(recorded_session, SessionKind.FREE_SPACE_SWEEP, held_out=True)
+    if not held:
+        raise dg.Failure("free_space_noise_floor: no held-out free_space_sweep session")
+    raw, corr = [], []
+    for ref in held:
+        _, stages = _sweep_stages(ref, payload_calibration, rff_bias_model)
+        raw.append(stages.session_bias)
+        corr.append(stages.rff)
+    nf = ident.noise_floor(raw, corr)
+    png = figures.noise_floor_bars(nf.rms_raw, nf.rms_corrected, nf.used_corrected)
+    context.add_output_metadata({
+        "sigma_f": _json(nf.sigma.round(4)),
+        "rms_raw": _json(nf.rms_raw.round(4)),
+        "rms_corrected": _json(nf.rms_corrected.round(4)),
+        "bias_model_helped": _json(nf.used_corrected),
+        "sessions": [r.session_id for r in held],
+        "figure": _png(context, storage, "free_space_noise_floor", "noise_floor.png", png),
+        "preview": dg.MetadataValue.md(_md_table(["axis", "raw", "corrected", "sigma_f"],
+                                                 [[a, f"{r:.3f}", f"{c:.3f}", f"{s:.3f}"] for a, r, c, s in
+                                                  zip(figures.FORCE_AXES, nf.rms_raw, nf.rms_corrected, nf.sigma)])),
+    })
+    return nf
+
+
+def _md_table(header: list[str], rows: list[list]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+@dg.asset(group_name="identification", partitions_def=demonstrations_partitions, ins={"recorded_session": SAME_SESSION})
+def session_wrench_bias(context: dg.AssetExecutionContext, recorded_session: SessionRef,
+                        payload_calibration: ident.PayloadEstimate) -> np.ndarray:
+    """Constant wrench offset (6,) of one demonstration, averaged over its initial 1 s still hold."""
+    rec = load_recording(recorded_session)
+    hold = ident.initial_hold_mask(rec["phase"], rec.t)
+    stages = _estimator(rec, payload_calibration, None).estimate(rec["follower.q"][hold], rec["follower.dq"][hold],
+                                                                 rec["follower.tau_J"][hold])
+    bias = stages.payload.mean(0)
+    context.add_output_metadata({"bias": _json(bias.round(4)), "hold_samples": int(hold.sum())})
+    return bias
+
+
+@dg.asset(group_name="identification", partitions_def=demonstrations_partitions, ins={"recorded_session": SAME_SESSION})
+def estimated_wrench(context: dg.AssetExecutionContext, recorded_session: SessionRef,
+                     payload_calibration: ident.PayloadEstimate, rff_bias_model: ident.RffRidge,
+                     session_wrench_bias: np.ndarray, storage: ProjectStorage) -> ident.WrenchStages:
+    """Contact wrench (N, 6) of one demonstration from joint torques, with every correction stage kept."""
+    rec = load_recording(recorded_session)
+    stages = _estimator(rec, payload_calibration, rff_bias_model).estimate(
+        rec["follower.q"], rec["follower.dq"], rec["follower.tau_J"], bias=session_wrench_bias)
+    meta = {"samples": int(rec.n_samples)}
+    truth = rec.channels.get("truth.contact_wrench")
+    if truth is not None:
+        rmse = ident.stage_rmse(stages, truth)
+        meta["rmse_vs_truth"] = dg.MetadataValue.md(_md_table(
+            ["stage", *figures.FORCE_AXES], [[s, *[f"{v:.3f}" for v in rmse[s]]] for s in ident.STAGES]))
+    png = figures.estimated_vs_true_force(rec.t, {"raw": stages.raw, "final": stages.final}, truth,
+                                          phase=rec["phase"][:, 0], title=recorded_session.session_id)
+    meta["figure"] = _png(context, storage, "estimated_wrench", f"{recorded_session.session_id}.png", png)
+    context.add_output_metadata(meta)
+    return stages
+
+
+@dg.asset(group_name="identification",
+          ins={"recorded_session": ALL_SESSIONS,
+               "estimated_wrench": dg.AssetIn(metadata={"allow_missing_partitions": True})})
+def contact_frames(context: dg.AssetExecutionContext, recorded_session: dict[str, SessionRef],
+                   estimated_wrench: dict[str, ident.WrenchStages]) -> dict[str, ident.ContactFrame]:
+    """Board frame per demonstration by SVD of firm-contact positions; pooled over demonstrations when one alone is rejected."""
+    positions, forces, frames, rows = {}, {}, {}, []
+    truth = None
+    for sid, stages in sorted(estimated_wrench.items()):
+        rec = load_recording(recorded_session[sid])
+        truth = truth if truth is not None else rec.metadata.rig.get("base_R_board")
+        positions[sid], forces[sid] = rec["follower.pose"][:, :3], stages.final[:, :3]
+    if not positions:
+        raise dg.Failure("contact_frames: no estimated_wrench partition materialized")
+    try:
+        pooled = ident.fit_contact_frame(np.concatenate(list(positions.values())),
+                                         np.concatenate(list(forces.values())))
+    except ident.ContactFrameError as err:
+        pooled, pooled_reason = None, str(err)
+    for sid in positions:
+        try:
+            frames[sid], source = ident.fit_contact_frame(positions[sid], forces[sid]), "own"
+        except ident.ContactFrameError as err:
+            if pooled is None:
+                raise dg.Failure(f"session {sid}: contact frame rejected ({err}) and the pooled fit too "
+                                 f"({pooled_reason})") from err
+            frames[sid], source = pooled, f"pooled ({err})"
+        rows.append([sid, source, f"{frames[sid].planarity:.4f}", frames[sid].n_points])
+    meta = {"frames": dg.MetadataValue.md(_md_table(["session", "frame", "planarity", "points"], rows))}
+    if pooled is not None:
+        meta["pooled_planarity"] = round(pooled.planarity, 5)
+        meta["pooled_normal"] = _json(pooled.normal.round(4))
+        if truth is not None:
+            n_true = np.asarray(truth)[:, 2]
+            meta["pooled_normal_error_deg"] = round(
+                float(np.degrees(np.arccos(np.clip(abs(pooled.normal @ n_true), 0, 1)))), 3)
+    context.add_output_metadata(meta)
+    return frames
+
+
+@dg.asset_check(asset=contact_frames, description="Every contact frame in use is planar enough to define a surface.")
+def contact_frame_planarity(contact_frames: dict[str, ident.ContactFrame]):
+    worst = max(f.planarity for f in contact_frames.values())
+    return dg.AssetCheckResult(passed=bool(worst <= MAX_PLANARITY),
+                               metadata={"worst_planarity": worst, "threshold": MAX_PLANARITY})
+
+
+@dg.asset(group_name="identification", partitions_def=demonstrations_partitions, ins={"recorded_session": SAME_SESSION})
+def compliance_labels(context: dg.AssetExecutionContext, recorded_session: SessionRef,
+                      estimated_wrench: ident.WrenchStages, contact_frames: dict[str, ident.ContactFrame],
+                      free_space_noise_floor: ident.NoiseFloor, storage: ProjectStorage) -> ident.ComplianceLabels:
+    """Masked per-axis log K (M, 6) at 30 Hz in the contact frame, by windowed regression on (e, e_dot, f)."""
+    rec = load_recording(recorded_session)
+    labels = ident.labels_from_recording(rec, sigma_f=free_space_noise_floor.sigma, wrench=estimated_wrench.final,
+                                         contact_frame=contact_frames[context.partition_key])
+    phase = rec["phase"][:, 0]
+    in_contact = np.isin(np.rint(phase[labels.frame_index]), (int(Phase.CONTACT), int(Phase.WIPING)))
+    cov = labels.mask[in_contact].mean(0) if in_contact.any() else np.zeros(6)
+    k = np.where(labels.mask, np.exp(labels.log_k), np.nan)
+    png = figures.stiffness_traces(labels.t, labels.log_k, labels.mask, t_phase=rec.t, phase=phase,
+                                   title=f"{recorded_session.session_id}: {recorded_session.spec.instruction}")
+    context.add_output_metadata({
+        "labels": int(labels.t.shape[0]),
+        "coverage_in_contact": _json(cov.round(3)),
+        "median_k_masked": _json([None if np.all(np.isnan(c)) else round(float(np.nanmedian(c)), 2) for c in k.T]),
+        "planarity": round(labels.planarity, 5),
+        "figure": _png(context, storage, "compliance_labels", f"{recorded_session.session_id}.png", png),
+    })
+    return labels
+
+
+@dg.asset_check(asset=compliance_labels, description="Labels are finite and inside the realizable stiffness bounds.")
+def labels_finite_in_bounds(compliance_labels: ident.ComplianceLabels):
+    lk = compliance_labels.log_k
+    lo, hi = np.log(compliance_labels.k_bounds[0]), np.log(compliance_labels.k_bounds[1])
+    finite = bool(np.all(np.isfinite(lk)))
+    inside = bool(np.all((lk >= lo - 1e-9) & (lk <= hi + 1e-9))) if finite else False
+    return dg.AssetCheckResult(passed=finite and inside, metadata={
+        "finite": finite, "inside_bounds": inside, "k_min_found": float(np.exp(lk.min())) if lk.size else 0.0,
+        "k_max_found": float(np.exp(lk.max())) if lk.size else 0.0,
+        "bounds": _json(compliance_labels.k_bounds)})
+
+
+MIN_TRANSLATIONAL_COVERAGE = 0.2
+
+
+@dg.asset_check(asset=compliance_labels, additional_ins={"recorded_session": SAME_SESSION},
+                description="Share of in-contact labels the identifiability mask keeps, per translational axis.")
+def mask_coverage_in_contact(compliance_labels: ident.ComplianceLabels, recorded_session: SessionRef):
+    rec = load_recording(recorded_session)
+    ph = np.rint(rec["phase"][compliance_labels.frame_index, 0])
+    in_contact = np.isin(ph, (int(Phase.CONTACT), int(Phase.WIPING)))
+    cov = compliance_labels.mask[in_contact].mean(0) if in_contact.any() else np.zeros(6)
+    return dg.AssetCheckResult(
+        passed=bool(np.all(cov[:3] >= MIN_TRANSLATIONAL_COVERAGE)),
+        metadata={"coverage": _json(cov.round(3)), "threshold_translational": MIN_TRANSLATIONAL_COVERAGE,
+                  "in_contact_labels": int(in_contact.sum())})

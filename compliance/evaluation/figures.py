@@ -1,0 +1,146 @@
+"""Figures as PNG bytes (matplotlib, headless). Each function takes plain arrays."""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+AXES = ("x", "y", "z", "rx", "ry", "rz")
+FORCE_AXES = ("fx", "fy", "fz", "tx", "ty", "tz")
+PHASE_COLOURS = {0: "#dddddd", 1: "#e8f1fb", 2: "#fdf2d9", 3: "#fbe0e0", 4: "#e2f5e2", 5: "#eeeeee"}
+PHASE_NAMES = {0: "hold", 1: "approach", 2: "pre-contact", 3: "contact", 4: "wiping", 5: "retract"}
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    _plt().close(fig)
+    return buf.getvalue()
+
+
+def _shade_phases(ax, t: np.ndarray, phase: np.ndarray | None) -> None:
+    if phase is None or len(t) == 0:
+        return
+    ph = np.rint(phase).astype(int)
+    edges = np.flatnonzero(np.diff(ph)) + 1
+    starts = np.r_[0, edges]
+    stops = np.r_[edges, len(ph)]
+    for a, b in zip(starts, stops):
+        ax.axvspan(t[a], t[b - 1], color=PHASE_COLOURS.get(int(ph[a]), "#ffffff"), lw=0, zorder=0)
+
+
+def stiffness_traces(t: np.ndarray, log_k: np.ndarray, mask: np.ndarray, *, t_phase: np.ndarray | None = None,
+                     phase: np.ndarray | None = None, title: str = "") -> bytes:
+    """K(t) per axis (log scale), masked-out labels faint, phases shaded."""
+    plt = _plt()
+    fig, axes = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True)
+    for row, (ax, idx, unit) in enumerate(zip(axes, (range(3), range(3, 6)), ("N/m", "N m/rad"))):
+        if t_phase is not None:
+            _shade_phases(ax, t_phase, phase)
+        for i in idx:
+            k = np.exp(log_k[:, i])
+            line, = ax.plot(t, np.where(mask[:, i], k, np.nan), lw=1.6, label=f"K_{AXES[i]}")
+            ax.plot(t, k, lw=0.6, alpha=0.25, color=line.get_color())
+        ax.set_yscale("log")
+        ax.set_ylabel(f"stiffness ({unit})")
+        ax.legend(loc="upper right", fontsize=8, ncol=3)
+    axes[-1].set_xlabel("time (s)")
+    axes[0].set_title(title or "extracted stiffness (solid: identifiable, faint: masked out)")
+    return _png(fig)
+
+
+def mask_coverage_by_manner(coverage: Mapping[str, np.ndarray]) -> bytes:
+    """Grouped bars: per-axis mask coverage within contact, one group per manner."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    names = list(coverage)
+    width = 0.8 / max(len(names), 1)
+    x = np.arange(6)
+    for j, name in enumerate(names):
+        ax.bar(x + (j - (len(names) - 1) / 2) * width, 100 * np.asarray(coverage[name]), width, label=name)
+    ax.set_xticks(x, [f"K_{a}" for a in AXES])
+    ax.set_ylabel("coverage within contact (%)")
+    ax.set_ylim(0, 100)
+    ax.legend()
+    ax.set_title("identifiability mask coverage")
+    return _png(fig)
+
+
+def noise_floor_bars(rms_raw: np.ndarray, rms_corrected: np.ndarray, used_corrected: np.ndarray) -> bytes:
+    """Raw vs bias-corrected free-space RMS per axis; hatched where the raw value is the floor."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    x = np.arange(6)
+    ax.bar(x - 0.2, rms_raw, 0.4, label="raw (session bias only)", color="#9aa9c2")
+    bars = ax.bar(x + 0.2, rms_corrected, 0.4, label="+ RFF bias model", color="#3a6fb0")
+    for b, used in zip(bars, used_corrected):
+        if not used:
+            b.set_hatch("//")
+    ax.set_xticks(x, [f"{a} ({'N' if i < 3 else 'N m'})" for i, a in enumerate(FORCE_AXES)])
+    ax.set_ylabel("held-out free-space RMS")
+    ax.legend()
+    ax.set_title("sensorless wrench noise floor (hatched: bias model did not help, raw used)")
+    return _png(fig)
+
+
+def estimated_vs_true_force(t: np.ndarray, stages: Mapping[str, np.ndarray], truth: np.ndarray | None,
+                            *, axes: Sequence[int] = (0, 1, 2), phase: np.ndarray | None = None,
+                            title: str = "") -> bytes:
+    """Force components over time: each estimation stage against the simulator's true wrench."""
+    plt = _plt()
+    fig, axs = plt.subplots(len(axes), 1, figsize=(9, 2.2 * len(axes)), sharex=True)
+    axs = np.atleast_1d(axs)
+    for ax, i in zip(axs, axes):
+        _shade_phases(ax, t, phase)
+        for name, w in stages.items():
+            ax.plot(t, w[:, i], lw=0.8, label=name)
+        if truth is not None:
+            ax.plot(t, truth[:, i], lw=1.2, color="k", ls="--", label="true")
+        ax.set_ylabel(f"{FORCE_AXES[i]} (N)")
+    axs[0].legend(loc="upper right", fontsize=7, ncol=5)
+    axs[0].set_title(title or "estimated vs true contact wrench")
+    axs[-1].set_xlabel("time (s)")
+    return _png(fig)
+
+
+def grouped_bars(values: Mapping[str, Sequence[float]], labels: Sequence[str], *, ylabel: str,
+                 title: str, log: bool = False) -> bytes:
+    """Generic grouped bar chart: ``values[group]`` has one value per label."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(labels) + 2), 3.5))
+    groups = list(values)
+    width = 0.8 / max(len(groups), 1)
+    x = np.arange(len(labels))
+    for j, g in enumerate(groups):
+        ax.bar(x + (j - (len(groups) - 1) / 2) * width, values[g], width, label=g)
+    ax.set_xticks(x, labels)
+    if log:
+        ax.set_yscale("log")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend()
+    return _png(fig)
+
+
+def replay_force(t: np.ndarray, demonstrated: np.ndarray, replayed: np.ndarray, *, title: str = "") -> bytes:
+    """Normal contact force of a demonstration and of its label replay through the controller."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(9, 3))
+    ax.plot(t, demonstrated, lw=1.0, label="demonstrated")
+    ax.plot(t, replayed, lw=1.0, label="replayed (x_eq = leader, K = labels)")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("normal force (N)")
+    ax.legend()
+    ax.set_title(title or "label replay")
+    return _png(fig)
