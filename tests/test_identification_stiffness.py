@@ -157,3 +157,11 @@ def test_shape_validation():
         fit_stiffness(e, e_dot, bad, fs=FS, k_bounds=(50, 1500))
     one = fit_stiffness(e[:, 0], e_dot[:, 0], 300 * e[:, 0], fs=FS, k_bounds=(50, 1500))
     assert one.log_k.shape[1] == 1
+
+
+@pytest.mark.parametrize("damping", ["critical", "free"])
+def test_newton_polish_reaches_full_bisection_precision(damping):
+    e, e_dot, f = _regimes(3000, seed=3)
+    fast = fit_stiffness(e, e_dot, f, fs=FS, k_bounds=(50, 1500), damping=damping)
+    slow = fit_stiffness(e, e_dot, f, fs=FS, k_bounds=(50, 1500), damping=damping, n_iter=60, n_grid=200)
+    assert np.abs(fast.log_k - slow.log_k).max() < 1e-10

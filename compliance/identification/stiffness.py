@@ -9,7 +9,8 @@ with ``d = 2 sqrt(k)`` (``damping="critical"``, the paper's text, unit mass) or 
 ``d_bounds`` (``damping="free"``, the authors' release; ``d`` is eliminated in closed form given
 ``k`` and clipped). The data term only needs six windowed sums (``See, Sed, Sdd, Sfe, Sfd, Sff``),
 taken from cumulative sums, so every window of every axis is solved at once: a dense grid in
-``u`` brackets the global minimum, then bisection on ``dQ/du`` refines it to ~1e-10.
+``u`` brackets the global minimum, bisection on ``dQ/du`` narrows the bracket and two Newton
+steps inside it polish ``log k`` to ~1e-12.
 
 :func:`fit_stiffness_reference` solves the same problem one window at a time with scipy directly
 on the raw samples; it exists to check :func:`fit_stiffness` and is far too slow for datasets.
@@ -187,26 +188,69 @@ def _gradient(u, S, u0, lam, damping, dlo, dhi):
     return g
 
 
-def _solve_u(S, lo_u, hi_u, u0, lam, damping, dlo, dhi, n_grid, n_iter):
+def _curvature(u, S, lam, damping, dlo, dhi):
+    """d^2 Q / du^2 of the profile objective (for the Newton polish)."""
+    k = np.exp(u)
+    if damping == "critical":
+        d = 2.0 * np.sqrt(k)  # dk/du = k, dd/du = d / 2
+        r_k = k * S["ee"] + d * S["ed"] - S["fe"]
+        r_d = k * S["ed"] + d * S["dd"] - S["fd"]
+        return (2 * k * r_k + 2 * k * (k * S["ee"] + 0.5 * d * S["ed"])
+                + 0.5 * d * r_d + d * (k * S["ed"] + 0.5 * d * S["dd"]) + 2 * lam)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        raw = np.where(S["dd"] > 0, (S["fd"] - k * S["ed"]) / S["dd"], dlo)
+        d_u = np.where((raw > dlo) & (raw < dhi), -k * S["ed"] / S["dd"], 0.0)
+    d = np.clip(raw, dlo, dhi)
+    return 2 * k * (k * S["ee"] + d * S["ed"] - S["fe"]) + 2 * k * (k * S["ee"] + d_u * S["ed"]) + 2 * lam
+
+
+_ORDER = ("ff", "fe", "fd", "ee", "ed", "dd")
+
+
+def _grid_objective(S, grid, u0, lam, damping, dlo, dhi):
+    """Objective (M, n, G) on the grid (n, G)."""
+    if damping == "critical":
+        # Q is linear in the six sums for a fixed k: one small matrix product per axis.
+        k = np.exp(grid)
+        d = 2.0 * np.sqrt(k)
+        C = np.stack([np.ones_like(k), -2 * k, -2 * d, k * k, 2 * k * d, d * d], axis=1)  # (n, 6, G)
+        St = np.stack([S[key] for key in _ORDER], axis=-1).transpose(1, 0, 2)  # (n, M, 6)
+        q = np.matmul(St, C).transpose(1, 0, 2)  # (M, n, G)
+        return q + (lam * (grid - u0[:, None]) ** 2)[None]
+    Sg = {key: v[..., None] for key, v in S.items()}
+    return _objective(grid[None], Sg, u0[None, :, None], lam, damping, dlo, dhi)
+
+
+def _solve_u(S, lo_u, hi_u, u0, lam, damping, dlo, dhi, n_grid, n_iter, n_newton=2):
     """Global minimiser of the profile objective in u for every (window, axis); shapes (M, n)."""
     M, n = S["ee"].shape
     frac = np.linspace(0.0, 1.0, n_grid)
-    grid = lo_u[None, :, None] + (hi_u - lo_u)[None, :, None] * frac  # (1, n, G)
-    Sg = {key: v[..., None] for key, v in S.items()}
-    q = _objective(grid, Sg, u0[None, :, None], lam, damping, dlo, dhi)  # (M, n, G)
-    j = np.argmin(q, axis=-1)
+    grid = lo_u[:, None] + (hi_u - lo_u)[:, None] * frac  # (n, G)
+    j = np.argmin(_grid_objective(S, grid, u0, lam, damping, dlo, dhi), axis=-1)
     step = (hi_u - lo_u)[None, :] / (n_grid - 1)
     a = lo_u[None, :] + np.maximum(j - 1, 0) * step
     b = lo_u[None, :] + np.minimum(j + 1, n_grid - 1) * step
     u0b = np.broadcast_to(u0, (M, n))
-    # Bisection on the sign of dQ/du: converges to the stationary point in [a, b], or to the
-    # bound when the objective is monotone there (bound-active labels).
+    # Bisection on the sign of dQ/du narrows the bracket around the stationary point (or the
+    # bound when the objective is monotone there), then Newton steps inside it polish.
     for _ in range(n_iter):
         mid = 0.5 * (a + b)
         pos = _gradient(mid, S, u0b, lam, damping, dlo, dhi) > 0
         b = np.where(pos, mid, b)
         a = np.where(pos, a, mid)
     u = 0.5 * (a + b)
+    for _ in range(n_newton):
+        g = _gradient(u, S, u0b, lam, damping, dlo, dhi)
+        h = _curvature(u, S, lam, damping, dlo, dhi)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            un = u - g / h
+        ok = (h > 0) & (un >= a) & (un <= b)
+        u = np.where(ok, un, u)
+    # Bound-active labels sit exactly on the bound.
+    lo_b, hi_b = np.broadcast_to(lo_u, (M, n)), np.broadcast_to(hi_u, (M, n))
+    at_lo = (j == 0) & (_gradient(lo_b, S, u0b, lam, damping, dlo, dhi) >= 0)
+    at_hi = (j == n_grid - 1) & (_gradient(hi_b, S, u0b, lam, damping, dlo, dhi) <= 0)
+    u = np.where(at_lo, lo_b, np.where(at_hi, hi_b, u))
     # Safeguard against a stationary point that is not the bracket's minimum.
     u_grid = lo_u[None, :] + j * step
     worse = _objective(u, S, u0b, lam, damping, dlo, dhi) > _objective(u_grid, S, u0b, lam, damping, dlo, dhi)
@@ -227,7 +271,7 @@ def fit_stiffness(
     damping: str = "critical",
     d_bounds: tuple[float, float] = (0.0, 500.0),
     n_grid: int = 48,
-    n_iter: int = 40,
+    n_iter: int = 16,
     chunk: int = 8192,
 ) -> StiffnessFit:
     """Per-axis stiffness/damping on trailing windows, all windows solved at once.
@@ -241,7 +285,8 @@ def fit_stiffness(
         lam: weight of ``(log k - log k_prior)^2``. ``k_prior``: scalar or (n_axes,);
             default the log-midpoint ``sqrt(lo hi)`` of the bounds.
         damping: ``"critical"`` (``d = 2 sqrt(k)``) or ``"free"`` (``d`` in ``d_bounds``).
-        n_grid, n_iter: grid points bracketing the minimum and bisection steps refining it.
+        n_grid, n_iter: grid points bracketing the minimum and bisection steps narrowing it
+            (two Newton steps then polish to ~1e-12).
         chunk: windows solved per block (bounds memory to ~chunk * n_axes * n_grid doubles).
 
     Returns:

@@ -1,0 +1,118 @@
+"""Offline benchmark, Fitted-K constants and manner statistics."""
+
+import numpy as np
+import pytest
+
+from compliance.identification.benchmark import (
+    N_BENCHMARK_FEATURES,
+    BenchmarkSession,
+    benchmark_features,
+    fitted_constant_stiffness,
+    offline_benchmark,
+    split_by_session,
+)
+from compliance.identification.stats import cohens_d, compare_groups, geometric_mean, mann_whitney
+
+
+def test_features_layout():
+    q = np.arange(14.0).reshape(2, 7)
+    X = benchmark_features(q, -q, "firmly", "left")
+    assert X.shape == (2, N_BENCHMARK_FEATURES) == (2, 20)
+    np.testing.assert_array_equal(X[:, :7], q)
+    np.testing.assert_array_equal(X[:, 7:14], -q)
+    np.testing.assert_array_equal(X[0, 14:], [0, 1, 0, 1, 0, 0])
+    np.testing.assert_array_equal(benchmark_features(q, q, None, "other")[0, 14:], [0, 0, 1, 0, 0, 1])
+
+
+def test_split_is_by_session_and_seeded():
+    ids = [f"demo-{i}" for i in range(8)]
+    s = split_by_session(ids, n_val=2, n_test=1, seed=3)
+    assert sorted(s) == sorted(ids)
+    assert sorted(s.values()).count("val") == 2 and list(s.values()).count("test") == 1
+    assert s == split_by_session(ids, n_val=2, n_test=1, seed=3)
+    with pytest.raises(ValueError, match="distinct sessions"):
+        split_by_session(ids[:2], n_val=1, n_test=1)
+
+
+def _sessions(n_sessions=8, m=300, seed=0):
+    """log k depends on manner (axes 0, 2) and smoothly on q (axis 0); axis 1 is pure noise."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n_sessions):
+        manner = ("normally", "firmly")[i % 2]
+        referent = ("left", "right")[(i // 2) % 2]
+        q = rng.uniform(-0.5, 0.5, (m, 7))
+        dq = rng.uniform(-0.2, 0.2, (m, 7))
+        firm = manner == "firmly"
+        lk = np.empty((m, 6))
+        lk[:, 0] = 5.0 + 0.6 * firm + 0.4 * np.sin(3 * q[:, 0]) + 0.05 * rng.standard_normal(m)
+        lk[:, 1] = 5.0 + 0.3 * rng.standard_normal(m)
+        lk[:, 2] = 5.2 + 0.5 * firm + 0.05 * rng.standard_normal(m)
+        lk[:, 3:] = np.log(5.0) + 0.01 * rng.standard_normal((m, 3))
+        mask = rng.uniform(size=(m, 6)) < 0.8
+        out.append(BenchmarkSession(f"s{i}", benchmark_features(q, dq, manner, referent), lk, mask))
+    return out
+
+
+def test_rff_beats_constant_where_there_is_signal():
+    sessions = _sessions()
+    split = {s.session_id: "train" for s in sessions} | {"s6": "val", "s3": "val", "s7": "test", "s2": "test"}
+    res = offline_benchmark(sessions, split, length_scales=(1.0, 3.0, 10.0), ridges=(1e-2, 1.0), n_features=128)
+    assert res.improvement[0] > 2.0 and res.improvement[2] > 2.0
+    assert 0.8 < res.improvement[1] < 1.1  # no signal: no real gain
+    assert res.aggregate_improvement > 1.5
+    # Constant baseline is the training mean, evaluated exactly on the masked test rows.
+    train = [s for s in sessions if split[s.session_id] == "train"]
+    test = [s for s in sessions if split[s.session_id] == "test"]
+    for ax in range(6):
+        mean = np.concatenate([s.log_k[s.mask[:, ax], ax] for s in train]).mean()
+        yt = np.concatenate([s.log_k[s.mask[:, ax], ax] for s in test])
+        np.testing.assert_allclose(res.rmse_constant[ax], np.sqrt(np.mean((yt - mean) ** 2)), rtol=1e-12)
+        assert res.n_test[ax] == yt.size
+    best = np.nanargmin(res.val_rmse[0])
+    assert res.best_length_scale[0] == (1.0, 3.0, 10.0)[best // 2]
+    assert set(res.to_dict()) >= {"rmse_constant", "rmse_rff", "improvement", "aggregate_improvement"}
+
+
+def test_benchmark_split_errors():
+    sessions = _sessions(n_sessions=3)
+    with pytest.raises(ValueError, match="no session assigned to 'test'"):
+        offline_benchmark(sessions, {"s0": "train", "s1": "val", "s2": "val"})
+    with pytest.raises(ValueError, match=r"split\['s2'\]"):
+        offline_benchmark(sessions, {"s0": "train", "s1": "val"})
+
+
+def test_fitted_constant_is_validation_log_mean():
+    rng = np.random.default_rng(1)
+    lk = np.log(rng.uniform(50, 1500, (400, 6)))
+    mask = rng.uniform(size=(400, 6)) < 0.6
+    k = fitted_constant_stiffness([lk[:200], lk[200:]], [mask[:200], mask[200:]])
+    # Brute force over a fine grid of constants: the log-RMSE minimiser.
+    grid = np.linspace(np.log(50), np.log(1500), 20001)
+    for ax in range(6):
+        y = lk[mask[:, ax], ax]
+        rmse = np.sqrt(((y[None, :] - grid[:, None]) ** 2).mean(1))
+        assert abs(np.log(k[ax]) - grid[np.argmin(rmse)]) < 2e-4
+    lo, hi = np.full(6, 300.0), np.full(6, 310.0)
+    np.testing.assert_array_equal(fitted_constant_stiffness(lk, mask, (lo, hi)).clip(300, 310),
+                                  fitted_constant_stiffness(lk, mask, (lo, hi)))
+    mask[:, 4] = False
+    with pytest.raises(ValueError, match=r"\['ry'\]"):
+        fitted_constant_stiffness(lk, mask)
+
+
+def test_statistics_exact_small_examples():
+    assert geometric_mean([1.0, 4.0, 16.0]) == pytest.approx(4.0, rel=1e-12)
+    assert cohens_d([4, 5, 6], [1, 2, 3]) == pytest.approx(3.0, rel=1e-12)
+    # Unequal sizes: pooled SD sqrt((2*1 + 3*(5/3)) / 5) = sqrt(7/5).
+    assert cohens_d([1, 2, 3], [2, 3, 4, 5]) == pytest.approx((2 - 3.5) / np.sqrt(7 / 5), rel=1e-12)
+    u, p = mann_whitney([1, 2, 3], [4, 5, 6])
+    assert u == 0 and p == pytest.approx(2 / 20, rel=1e-12)  # exact: 2 of C(6, 3) orderings
+    u, p = mann_whitney([1, 3, 5], [2, 4, 6])
+    assert u == 3 and p == pytest.approx(2 * 7 / 20, rel=1e-12)
+    c = compare_groups([4, 5, 6], [1, 2, 3])
+    assert c.mean_a == 5 and c.mean_b == 2 and c.u == 9 and c.cohens_d == pytest.approx(3.0)
+    with pytest.raises(ValueError, match="positive"):
+        geometric_mean([1.0, 0.0])
+    with pytest.raises(ValueError, match="at least 2"):
+        cohens_d([1.0], [1.0, 2.0])
