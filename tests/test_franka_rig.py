@@ -1,0 +1,301 @@
+"""FrankaRig against a real libfranka-protocol peer: franky-sim's MuJoCo FR3 server, two arms.
+
+The server runs in its own process (killed at teardown). franky-sim reports tau_J as the applied
+torque and no external-torque estimate, so the rig runs with ``tau_ext_source="residual"``; the
+simulated arms carry no contact, so the residual stays near zero.
+"""
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pylibfranka")
+pytest.importorskip("franky_sim")
+
+from compliance.robot_model import Fr3Model  # noqa: E402
+from hardware.franka.config import FrankaRigConfig  # noqa: E402
+from hardware.franka.errors import ConnectionLostError, FciNotEnabledError, RobotUnreachableError  # noqa: E402
+from hardware.franka.rig import FrankaRig  # noqa: E402
+from hardware.recording import mcap_sink_factory, read_session  # noqa: E402
+from hardware.session import STATE_CHANNELS, Phase, SessionSpec  # noqa: E402
+
+pytestmark = pytest.mark.filterwarnings("ignore:FR3 control host is not real-time capable")
+
+Q_LEADER = (0.2, -0.3, 0.0, -2.0, 0.0, 1.9, 0.785)
+Q_FOLLOWER = (0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.785)
+
+SERVER = r"""
+import signal, sys
+import franky_sim
+from franky_sim.mujoco_simulator import MujocoSimulator
+sim = MujocoSimulator()
+sim.init()
+sim.add_robot(initial_q=%r)
+sim.add_robot(initial_q=%r, position=(0.0, 1.0, 0.0))
+server = franky_sim.SimulationServer(sim, hostname_candidates=sys.argv[1:])
+server.init()
+print("READY", *[r.hostname for r in sim.robots], flush=True)
+signal.signal(signal.SIGTERM, lambda *a: sys.exit(0))
+server.run_forever()
+""" % (Q_LEADER, Q_FOLLOWER)
+
+
+def _candidates(salt: int) -> list[str]:
+    base = (os.getpid() * 7 + salt * 131) % 60000
+    return [f"127.{100 + (base + k) // 250 % 150}.{(base + k) % 250 + 1}.{j}" for k in range(8) for j in (1, 2)]
+
+
+def _start_server(salt: int):
+    proc = subprocess.Popen([sys.executable, "-c", SERVER, *_candidates(salt)], stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
+    line = []
+    reader = threading.Thread(target=lambda: line.append(proc.stdout.readline()), daemon=True)
+    reader.start()
+    reader.join(60.0)
+    if not line or not line[0].startswith("READY"):
+        proc.kill()
+        proc.wait(5)
+        pytest.fail(f"franky-sim server did not start: {line!r}")
+    _, leader, follower = line[0].split()
+    return proc, leader, follower
+
+
+def _kill(proc):
+    if proc.poll() is None:
+        proc.kill()
+    proc.wait(10)
+
+
+def _config(leader, follower, **kw):
+    base = dict(leader_address=leader, follower_address=follower, realtime="ignore", tau_ext_source="residual",
+                tcp_offset=0.1, calibration_hold_s=0.1, calibration_amplitude_rad=0.025,
+                max_joint_velocity_rad_s=1.0, default_demo_duration_s=1.0)
+    base.update(kw)
+    return FrankaRigConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def server():
+    proc, leader, follower = _start_server(0)
+    yield leader, follower
+    _kill(proc)
+
+
+@pytest.fixture(scope="module")
+def rig(server):
+    r = FrankaRig(_config(*server))
+    r.connect()
+    yield r
+    r.disconnect()
+
+
+@pytest.fixture
+def connected(rig):
+    if not rig.is_connected:
+        rig.connect()
+    return rig
+
+
+class MemorySink:
+    def __init__(self):
+        self.rows, self.t, self.events = [], [], []
+        self.closed = None
+
+    def write_state(self, t, sample):
+        self.t.append(t)
+        self.rows.append(np.array(sample))
+
+    def write_frame(self, camera, t, rgb):
+        pass
+
+    def write_event(self, t, name, payload):
+        self.events.append((t, name, payload))
+
+    def close(self, complete=True, reason=""):
+        self.closed = (complete, reason)
+
+
+# -- tests -------------------------------------------------------------------------------------------
+def test_connect_reads_state_and_pose_convention(connected):
+    s = connected.read_state()
+    for arm in (s.leader, s.follower):
+        assert arm.q.shape == arm.dq.shape == arm.tau_J.shape == arm.tau_cmd.shape == (7,)
+        assert arm.pose.shape == (7,) and np.isclose(np.linalg.norm(arm.pose[3:]), 1.0) and arm.pose[6] >= 0
+    np.testing.assert_allclose(s.follower.q, Q_FOLLOWER, atol=0.01)
+    np.testing.assert_allclose(s.leader.q, Q_LEADER, atol=0.01)
+    T = Fr3Model(0.1).tcp_transform(s.follower.q)
+    np.testing.assert_allclose(s.follower.pose[:3], T[:3, 3], atol=1e-5)  # float32 state on the wire
+    # measured torque includes gravity (libfranka convention), the command does not
+    assert abs(s.follower.tau_J[1]) > 5.0
+    info = connected.settings["robots"]
+    assert info["follower"]["model_check_error_m"] < 1e-4 and info["leader"]["address"] != info["follower"]["address"]
+
+
+def test_hold_still_with_gravity_compensation(connected):
+    q0 = connected.read_state().follower.q
+    ql0 = connected.read_state().leader.q
+    for _ in range(500):
+        connected.send_torques(np.zeros(7), np.zeros(7))
+        connected.step()
+    s = connected.read_state()
+    assert np.abs(s.follower.q - q0).max() < 2e-3
+    assert np.abs(s.leader.q - ql0).max() < 2e-3
+    assert np.abs(s.follower.tau_cmd).max() < 1e-6
+
+
+def test_record_static_calibration_through_mcap(connected, tmp_path):
+    spec = SessionSpec("calib-s000", "static_calibration", seed=4, duration_s=3.0)
+    path = tmp_path / "calib.mcap"
+    summary = connected.record_session(spec, mcap_sink_factory(path))
+    rec = read_session(path)
+    assert rec.complete and rec.n_samples == summary["n_samples"] > 1000
+    assert dict(STATE_CHANNELS) == {k: v.shape[1] for k, v in rec.channels.items()}
+    cal = rec["calibration_pose"][:, 0]
+    assert set(np.unique(cal)) == {-1.0, *map(float, range(15))}
+    assert np.all((rec["phase"][:, 0] == Phase.STILL) == (cal >= 0))
+    # while a pose is held, the follower is still and at the pose it was held at
+    for k in range(15):
+        held = rec["follower.q"][cal == k]
+        assert np.abs(held[-1] - held[len(held) // 2]).max() < 0.01
+    # the leader holds still meanwhile
+    assert np.ptp(rec["leader.q"], axis=0).max() < 0.01
+    names = [e[1] for e in rec.events]
+    assert names.count("calibration_pose") == 15 and "loop_timing" in names
+    assert rec.metadata.rig["name"] == "franka_fr3" and rec.metadata.extra["tau_ext_source"] == "residual"
+    timing = summary["timing"]["follower"]
+    assert timing["rate_hz"] > 100 and timing["period_ms"]["p50"] > 0
+
+
+@pytest.mark.parametrize("speed", ["slow", "fast"])
+def test_record_free_space_sweep(connected, speed):
+    sink = MemorySink()
+    spec = SessionSpec(f"sweep-{speed}-s001", "free_space_sweep", seed=5, speed=speed, duration_s=1.5)
+    summary = connected.record_session(spec, lambda m, l: sink)
+    assert sink.closed == (True, "")
+    t = np.array(sink.t)
+    X = np.array(sink.rows)
+    assert np.all(np.diff(t) > 0) and t[-1] == pytest.approx(1.5, abs=0.01)
+    assert summary["n_samples"] == len(t)
+    qf = X[:, 35:42]
+    assert np.ptp(qf, axis=0).max() > 0.01  # it sweeps
+    assert np.abs(qf[-1] - qf[0]).max() < 0.02  # starts and ends at the start posture (ramped)
+    assert np.all(X[:, 70] == Phase.MOVING) and np.all(X[:, 71] == -1)
+
+
+def test_record_demonstration_coupling_slews_follower_to_leader(connected, tmp_path):
+    s0 = connected.read_state()
+    spec = SessionSpec("demo-op0-left-firmly-e00", "demonstration", seed=6, operator="op0", referent="left",
+                       manner="firmly", duration_s=1.5)
+    path = tmp_path / "demo.mcap"
+    connected.record_session(spec, mcap_sink_factory(path))
+    rec = read_session(path)
+    phase = rec["phase"][:, 0]
+    hold = phase == Phase.HOLD
+    assert rec.t[hold][-1] == pytest.approx(1.0, abs=0.01) and np.all(phase[~hold] == Phase.MOVING)
+    # still during the hold (the bias window), then the follower goal slews to the leader at <= 2 rad/s
+    assert np.abs(rec["follower.dq"][hold]).max() < 0.05
+    assert np.abs(s0.leader.q - s0.follower.q).max() > 0.05  # the sim starts the arms 0.2 rad apart
+    qf, ql = rec["follower.q"], rec["leader.q"]
+    assert np.abs(qf[-1] - ql[-1]).max() < 0.02
+    assert np.abs(rec["follower.dq"]).max() < 2.0 * 1.2
+    assert rec.complete
+
+
+def test_policy_rollout_and_watchdog_trip(connected):
+    q_goal = connected.read_state().follower.q + np.array([0.05, 0, 0, 0, 0, 0, 0])
+    k, d = np.array(connected.config.k_q), np.array(connected.config.d_q)
+    calls = []
+
+    def step_fn(state):
+        calls.append(state.t)
+        if len(calls) == 300:
+            time.sleep(0.08)  # a stall of the higher level: the watchdog must take over
+        return k * (q_goal - state.follower.q) - d * state.follower.dq
+
+    sink = MemorySink()
+    summary = connected.run_policy_rollout(step_fn, 2.0, sink)
+    assert summary["stop_reason"] == "completed" and not summary["protective_stop"]
+    assert summary["safety"]["watchdog_trips"]["follower"] >= 1
+    assert any(e[1] == "watchdog_trip" and e[2]["arm"] == "follower" for e in sink.events)
+    assert sink.closed is None  # the caller owns the sink
+    X = np.array(sink.rows)
+    np.testing.assert_allclose(X[-1, 35:42], q_goal, atol=0.01)
+    assert len(calls) > 300
+
+
+def test_ctrl_c_stops_cleanly_and_marks_incomplete(connected, tmp_path):
+    spec = SessionSpec("demo-op1-right-normally-e00", "demonstration", seed=7, operator="op1", referent="right",
+                       manner="normally", duration_s=30.0)
+    path = tmp_path / "sigint.mcap"
+    timer = threading.Timer(1.5, os.kill, (os.getpid(), signal.SIGINT))
+    timer.start()
+    try:
+        with pytest.raises(KeyboardInterrupt, match="interrupted by SIGINT"):
+            connected.record_session(spec, mcap_sink_factory(path))
+    finally:
+        timer.cancel()
+    assert not connected.is_connected
+    assert not any(th.name.startswith("fr3-") and th.is_alive() for th in threading.enumerate())
+    rec = read_session(path)
+    assert not rec.complete and rec.n_samples > 100
+    connected.connect()  # the robots can be taken again
+    assert connected.is_connected
+
+
+def test_unreachable_address_fails_fast(server):
+    leader, _ = server
+    unused = leader.rsplit(".", 1)[0] + ".250"
+    rig = FrankaRig(_config(leader, unused))
+    t0 = time.monotonic()
+    with pytest.raises(RobotUnreachableError, match=unused.replace(".", r"\.")) as err:
+        rig.connect()
+    assert time.monotonic() - t0 < 3.0 and err.value.address == unused
+    assert not rig.is_connected
+
+
+def test_fci_not_enabled_when_desk_answers(server, monkeypatch):
+    import socket
+
+    import hardware.franka.rig as rigmod
+
+    leader, _ = server
+    host = leader.rsplit(".", 1)[0] + ".251"
+    desk = socket.socket()
+    desk.bind((host, 0))
+    desk.listen(4)
+    monkeypatch.setattr(rigmod, "DESK_PORT", desk.getsockname()[1])
+    try:
+        with pytest.raises(FciNotEnabledError, match=f"{host}.*activate FCI"):
+            FrankaRig(_config(host, leader)).connect()
+    finally:
+        desk.close()
+
+
+@pytest.mark.slow
+def test_server_killed_mid_session_leaves_readable_incomplete_file(tmp_path):
+    proc, leader, follower = _start_server(1)
+    try:
+        rig = FrankaRig(_config(leader, follower))
+        rig.connect()
+        spec = SessionSpec("demo-op0-right-firmly-e01", "demonstration", seed=8, operator="op0", referent="right",
+                           manner="firmly", duration_s=30.0)
+        path = tmp_path / "killed.mcap"
+        threading.Timer(2.0, proc.kill).start()
+        t0 = time.monotonic()
+        with pytest.raises(ConnectionLostError, match="connection lost") as err:
+            rig.record_session(spec, mcap_sink_factory(path))
+        assert time.monotonic() - t0 < 10.0
+        assert err.value.address in (leader, follower)
+        assert not rig.is_connected
+        rec = read_session(path)
+        assert not rec.complete and rec.n_samples > 200
+        assert rec.spec.session_id == spec.session_id
+        assert any(e[1] == "session_stop" for e in rec.events)
+    finally:
+        _kill(proc)
