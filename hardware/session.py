@@ -32,7 +32,7 @@ class SessionKind(str, enum.Enum):
 
 
 class Phase(enum.IntEnum):
-    """Demonstration phase, recorded per sample as ground truth (``truth.phase``)."""
+    """Demonstration phase, recorded per control cycle in the ``phase`` channel."""
 
     HOLD = 0  # initial still hold used for the per-session wrench bias
     APPROACH = 1

@@ -26,19 +26,19 @@ def _materialized_partitions(instance, asset_key) -> set[str]:
 
 def materialization_stages(defs, exclude=frozenset()):
     """Assets in dependency order, grouped into runs: consecutive assets sharing a partitions
-    definition (or all unpartitioned) go into one run per partition key. Yields (keys, name|None)."""
+    definition (or all unpartitioned) go into one run per partition key. Yields (keys, partitions_def|None)."""
     from graphlib import TopologicalSorter
 
     graph = defs.resolve_asset_graph()
     keys = [k for k in graph.get_all_asset_keys() if k not in exclude and graph.get(k).is_materializable]
     order = TopologicalSorter({k: [p for p in graph.get(k).parent_keys if p in keys] for k in keys})
     order.prepare()
-    stages: list[tuple[list, str | None]] = []
+    stages: list[tuple[list, object]] = []
     while order.is_active():
         ready = sorted(order.get_ready(), key=lambda k: k.to_user_string())
         by_partitions: dict = {}
         for k in ready:
-            by_partitions.setdefault(getattr(graph.get(k).partitions_def, "name", None), []).append(k)
+            by_partitions.setdefault(graph.get(k).partitions_def, []).append(k)
         for name, group in by_partitions.items():
             if stages and stages[-1][1] == name:
                 stages[-1][0].extend(group)  # one run may hold a dependency chain
@@ -79,7 +79,7 @@ def run_demo(plan_name: str, force: bool) -> int:
                   file=sys.stderr)
             return 1
     for stage_keys, partitions in materialization_stages(defs, exclude={session_key}):
-        keys = instance.get_dynamic_partitions(partitions) if partitions else [None]
+        keys = partitions.get_partition_keys(dynamic_partitions_store=instance) if partitions else [None]
         names = ", ".join(k.to_user_string() for k in stage_keys)
         for key in tqdm(keys, desc=names[:60], unit="partition" if partitions else "run", leave=True):
             result = job.execute_in_process(instance=instance, asset_selection=stage_keys, partition_key=key,

@@ -1,0 +1,107 @@
+"""Learning assets: the LeRobot dataset and the five trained compliance policies (policy x seed partitions)."""
+
+import os
+import tempfile
+from pathlib import Path
+
+import dagster as dg
+import numpy as np
+
+from assets.identification import ALL_LABELS, ALL_SESSIONS, _json, _md_table
+from assets.recording import load_recording
+from compliance import identification as ident
+from hardware.session import SessionRef
+from resources.storage import ProjectStorage
+
+ALL_WRENCH = dg.AssetIn("estimated_wrench", metadata={"allow_missing_partitions": True})
+POLICIES = ("fixed_k", "fitted_k", "force_in", "hybrid", "ours")
+REPO_ID = "free-compliance/wipe-whiteboard"
+
+
+def _seeds() -> list[str]:
+    """Training seeds: ``$FREE_COMPLIANCE_SEEDS`` (comma separated), default the paper's 0, 1, 2."""
+    return [s.strip() for s in os.environ.get("FREE_COMPLIANCE_SEEDS", "0,1,2").split(",") if s.strip()]
+
+
+policy_seed_partitions = dg.MultiPartitionsDefinition({
+    "policy": dg.StaticPartitionsDefinition(list(POLICIES)),
+    "seed": dg.StaticPartitionsDefinition(_seeds()),
+})
+
+
+class TrainingConfig(dg.ConfigurableResource):
+    """Compute settings for training: profile ("demo" | "full") and device ("auto" | "cpu" | "cuda")."""
+
+    profile: str = os.environ.get("FREE_COMPLIANCE_PROFILE", "demo")
+    device: str = "auto"
+
+    def torch_device(self) -> str | None:
+        return None if self.device == "auto" else self.device
+
+
+@dg.asset(group_name="learning",
+          ins={"compliance_labels": ALL_LABELS, "recorded_session": ALL_SESSIONS, "estimated_wrench": ALL_WRENCH},
+          kinds={"lerobot"})
+def lerobot_dataset(context: dg.AssetExecutionContext, compliance_labels: dict[str, ident.ComplianceLabels],
+                    recorded_session: dict[str, SessionRef], estimated_wrench: dict[str, ident.WrenchStages],
+                    storage: ProjectStorage) -> dict:
+    """LeRobot v3 dataset of the labelled demonstrations: two cameras, state, force history, [x_eq, log K], mask."""
+    from compliance.learning.dataset import export_lerobot_dataset, split_episodes
+    from compliance.learning.from_session import episode_from_session
+
+    sids = sorted(s for s in compliance_labels if s in estimated_wrench)
+    if len(sids) < 3:
+        raise dg.Failure(f"lerobot_dataset: expected >= 3 labelled demonstrations, found {len(sids)}")
+
+    def episodes():
+        for sid in sids:
+            rec = load_recording(recorded_session[sid])
+            yield episode_from_session(rec, compliance_labels[sid], estimated_wrench[sid].final)
+
+    root = storage.root / "datasets" / REPO_ID.replace("/", "__")
+    if getattr(root, "protocol", "") not in ("", "file", "local"):
+        raise dg.Failure(f"lerobot_dataset: storage {storage.base_dir} is not local; LeRobot writes local files")
+    summary = export_lerobot_dataset(episodes(), Path(root.path), REPO_ID)
+    from compliance.learning.dataset import load_episode_meta
+
+    meta_df = load_episode_meta(summary.root)
+    split = split_episodes(meta_df, by="session", val_fraction=0.2, test_fraction=0.0, seed=0)
+    context.add_output_metadata({
+        "root": dg.MetadataValue.path(str(summary.root)),
+        "episodes": summary.num_episodes,
+        "frames": summary.num_frames,
+        "minutes": round(summary.minutes, 3),
+        "size_mb": round(summary.size_bytes / 1e6, 3),
+        "mb_per_minute": round(summary.mb_per_minute, 3),
+        "split": _json({k: list(map(int, v)) for k, v in split.items()}),
+    })
+    return {"root": str(summary.root), "repo_id": REPO_ID, "split": {k: list(map(int, v)) for k, v in split.items()},
+            "episodes": sids}
+
+
+@dg.asset(group_name="learning", partitions_def=policy_seed_partitions, kinds={"pytorch"})
+def trained_policies(context: dg.AssetExecutionContext, lerobot_dataset: dict, fitted_stiffness: np.ndarray,
+                     training: TrainingConfig, storage: ProjectStorage) -> dict:
+    """One trained policy checkpoint per (policy, seed), resumable, with its loss curve."""
+    from compliance.learning.training import train_policy
+
+    keys = context.partition_key.keys_by_dimension
+    policy, seed = keys["policy"], int(keys["seed"])
+    out_dir = storage.root / "policies" / f"{policy}-seed{seed}"
+    overrides = {"fitted_stiffness": [float(k) for k in fitted_stiffness]} if policy == "fitted_k" else None
+    result = train_policy(policy, lerobot_dataset["root"], lerobot_dataset["repo_id"], Path(out_dir.path),
+                          profile=training.profile, seed=seed, log_fn=context.log.info,
+                          episodes=lerobot_dataset["split"]["train"], config_overrides=overrides,
+                          device=training.torch_device(), progress=False)
+    context.add_output_metadata({
+        "checkpoint": dg.MetadataValue.path(str(result.checkpoint_dir)),
+        "loss_curve": dg.MetadataValue.path(str(result.loss_curve_png)),
+        "steps": result.steps,
+        "final_loss": round(result.final_loss, 5),
+        "train_seconds": round(result.seconds, 1),
+        "steps_per_s": round(result.steps_per_s, 2),
+        "resumed_from": result.resumed_from if result.resumed_from is not None else -1,
+        "profile": training.profile,
+    })
+    return {"policy": policy, "seed": seed, "checkpoint": str(result.checkpoint_dir), "steps": result.steps,
+            "final_loss": result.final_loss}

@@ -1,0 +1,76 @@
+"""Build a learning episode (30 Hz frames) from a recorded demonstration, its labels and wrench estimate."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from compliance.identification.labels import ComplianceLabels, pose6_from_pose7
+from compliance.learning.episode import CAMERAS, FORCE_HISTORY_LEN, EpisodeFrames
+
+FORCE_HISTORY_S = 0.5
+
+
+def force_history_indices(frame_index: np.ndarray, fs: float, *, history_s: float = FORCE_HISTORY_S,
+                          n: int = FORCE_HISTORY_LEN) -> np.ndarray:
+    """1 kHz sample indices (M, n) of the trailing ``history_s`` window ending at each frame, oldest first.
+
+    The window's n samples are evenly spaced and end exactly at the frame's sample; indices before
+    the recording start repeat sample 0 (the still hold, so the history is the resting wrench).
+    """
+    span = history_s * fs
+    offsets = np.rint(np.linspace(-span + span / n, 0.0, n)).astype(np.int64)
+    return np.clip(np.asarray(frame_index, np.int64)[:, None] + offsets[None, :], 0, None)
+
+
+def nearest_frames(camera_t: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Index (M,) of the camera frame nearest each time in ``t`` (M,)."""
+    camera_t = np.asarray(camera_t, float)
+    if camera_t.size == 0:
+        raise ValueError("camera stream: expected at least one frame, found none")
+    j = np.clip(np.searchsorted(camera_t, t), 1, camera_t.size - 1) if camera_t.size > 1 else np.zeros(len(t), int)
+    if camera_t.size > 1:
+        j = np.where(np.abs(camera_t[j - 1] - t) <= np.abs(camera_t[j] - t), j - 1, j)
+    return j
+
+
+def episode_from_session(recording, labels: ComplianceLabels, wrench: np.ndarray, *,
+                         max_frame_offset_s: float = 0.02) -> EpisodeFrames:
+    """One :class:`EpisodeFrames` per label time of a demonstration.
+
+    ``recording`` a demonstration ``SessionRecording`` with cameras ``scene`` and ``wrist``;
+    ``labels`` its :class:`ComplianceLabels` (30 Hz); ``wrench`` (N, 6) its final estimated wrench
+    (base frame). Raises when a camera is missing or a label has no frame within
+    ``max_frame_offset_s``.
+    """
+    spec = recording.spec
+    missing = [c for c in CAMERAS if c not in recording.cameras or not recording.cameras[c].jpeg]
+    if missing:
+        raise ValueError(f"session {spec.session_id}: cameras {missing} not recorded; record demonstrations "
+                         "with cameras on to build a dataset")
+    wrench = np.asarray(wrench, float)
+    if wrench.shape != (recording.n_samples, 6):
+        raise ValueError(f"wrench: expected shape ({recording.n_samples}, 6), found {wrench.shape}")
+    idx = np.asarray(labels.frame_index, np.int64)
+    t = recording.t[idx]
+    images = {}
+    for cam in CAMERAS:
+        stream = recording.cameras[cam]
+        j = nearest_frames(stream.t, t)
+        worst = float(np.max(np.abs(stream.t[j] - t))) if len(t) else 0.0
+        if worst > max_frame_offset_s:
+            raise ValueError(f"session {spec.session_id}: camera {cam!r} has no frame within "
+                             f"{max_frame_offset_s * 1e3:.0f} ms of a label (worst {worst * 1e3:.1f} ms)")
+        decoded = {k: stream.decode(int(k)) for k in np.unique(j)}
+        images[cam] = np.stack([decoded[int(k)] for k in j]).astype(np.uint8)
+    fs = 1.0 / float(np.median(np.diff(recording.t)))
+    x_f = pose6_from_pose7(recording["follower.pose"][idx])
+    state = np.hstack([recording["follower.q"][idx], recording["follower.dq"][idx], x_f]).astype(np.float32)
+    history = wrench[force_history_indices(idx, fs)].astype(np.float32)
+    fps = 30.0
+    return EpisodeFrames(
+        session_id=spec.session_id, operator=spec.operator, manner=spec.manner, referent=spec.referent,
+        timestamp=np.arange(len(idx), dtype=np.float64) / fps, images=images, state=state,
+        force_history=history, x_eq=pose6_from_pose7(recording["leader.pose"][idx]).astype(np.float32),
+        log_k=labels.log_k.astype(np.float32), log_k_mask=labels.mask.astype(bool), fps=fps,
+        extras={"R_contact_from_base": labels.R_contact_from_base.tolist()},
+    )
