@@ -44,11 +44,39 @@ class FakeRigResource(RigResource):
         return FakeRig(RigConfig(cameras=self.cameras()))
 
 
+class FrankaRigResource(RigResource):
+    """Two real FR3 arms through pylibfranka (see hardware/franka/README.md before first use)."""
+
+    leader_address: str
+    follower_address: str
+    realtime: str = "enforce"  # "ignore" for a libfranka-protocol simulator
+    tcp_offset: float = 0.0  # m, flange to tool centre point
+    tau_ext_source: str = "state"  # "residual" for simulators without external-torque estimation
+    settings: dict = {}  # any other FrankaRigConfig field (hardware/franka/config.py), by name
+
+    def build_rig(self) -> BilateralRig:
+        from hardware.franka import FrankaRig, FrankaRigConfig
+
+        return FrankaRig(FrankaRigConfig.from_dict({
+            **self.settings,
+            "leader_address": self.leader_address, "follower_address": self.follower_address,
+            "realtime": self.realtime, "tcp_offset": self.tcp_offset, "tau_ext_source": self.tau_ext_source,
+        }))
+
+
 def rig_resource_from_env() -> RigResource:
-    """``FREE_COMPLIANCE_RIG`` = ``mujoco`` (default) | ``fake``."""
+    """``FREE_COMPLIANCE_RIG`` = ``mujoco`` (default) | ``fake`` | ``franka`` (addresses from
+    ``FRANKA_LEADER`` and ``FRANKA_FOLLOWER``)."""
     kind = os.environ.get("FREE_COMPLIANCE_RIG", "mujoco")
     if kind == "mujoco":
         return MujocoRigResource()
     if kind == "fake":
         return FakeRigResource()
-    raise ValueError(f"FREE_COMPLIANCE_RIG: expected 'mujoco' or 'fake', found {kind!r}")
+    if kind == "franka":
+        missing = [v for v in ("FRANKA_LEADER", "FRANKA_FOLLOWER") if not os.environ.get(v)]
+        if missing:
+            raise ValueError(f"FREE_COMPLIANCE_RIG=franka: set {' and '.join(missing)} to the arms' FCI addresses")
+        return FrankaRigResource(leader_address=os.environ["FRANKA_LEADER"],
+                                 follower_address=os.environ["FRANKA_FOLLOWER"],
+                                 realtime=os.environ.get("FRANKA_REALTIME", "enforce"))
+    raise ValueError(f"FREE_COMPLIANCE_RIG: expected 'mujoco', 'fake' or 'franka', found {kind!r}")
