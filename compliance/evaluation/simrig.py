@@ -1,0 +1,141 @@
+"""Small helpers for driving the simulated follower from the evaluation code.
+
+They use only the public state of :class:`hardware.mujoco_fr3.MujocoRig` (``model``, ``data``,
+``index``, ``scene``, ``ink``) so that replay and rollouts do not depend on the rig's private
+session loop:
+
+* :class:`LeaderHold`: joint PD that keeps the (unused) leader arm where it started;
+* :class:`InkWiper`: the rig's wiping model (``InkBoard.wipe`` at ``ink_hz``) driven by the
+  normal force averaged over each ink period (the simulated contact force is impulsive at 1 kHz,
+  so a single sample per period would be a random pick among spikes), with the ink geoms recoloured
+  so the scene camera sees the wiped board;
+* pose conversions for single samples, and the board's contact frame.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pinocchio as pin
+
+__all__ = [
+    "LeaderHold",
+    "InkWiper",
+    "pose6_from_pose7_one",
+    "pose7_from_pose6_one",
+    "board_contact_frame",
+    "normal_force",
+    "recolour_mark",
+]
+
+#: Joint PD of the idle leader (N m/rad, N m s/rad): firm enough to hold still, gravity is compensated.
+LEADER_HOLD_KP = np.array([300.0, 300.0, 300.0, 300.0, 60.0, 60.0, 30.0])
+LEADER_HOLD_KD = np.array([45.0, 45.0, 30.0, 30.0, 5.0, 5.0, 3.0])
+
+
+class LeaderHold:
+    """Gravity-free joint torque (7,) N m holding the leader at ``q_hold`` (7,) rad."""
+
+    def __init__(self, q_hold: np.ndarray, kp: np.ndarray = LEADER_HOLD_KP, kd: np.ndarray = LEADER_HOLD_KD) -> None:
+        q = np.asarray(q_hold, dtype=float)
+        if q.shape != (7,) or not np.all(np.isfinite(q)):
+            raise ValueError(f"q_hold: expected 7 finite joint positions (rad), found {q_hold!r}")
+        self.q_hold = q.copy()
+        self.kp = np.asarray(kp, dtype=float)
+        self.kd = np.asarray(kd, dtype=float)
+
+    def torque(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
+        return self.kp * (self.q_hold - q) - self.kd * dq
+
+
+def pose6_from_pose7_one(pose7: np.ndarray) -> np.ndarray:
+    """``[p, rotvec]`` (6,) from ``[p, qx, qy, qz, qw]`` (7,)."""
+    p = np.asarray(pose7, dtype=float)
+    x, y, z, w = p[3:7] / math.sqrt(float(p[3:7] @ p[3:7]))
+    R = np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+    return np.concatenate([p[:3], pin.log3(R)])
+
+
+def pose7_from_pose6_one(pose6: np.ndarray) -> np.ndarray:
+    """``[p, qx, qy, qz, qw]`` (7,) from ``[p, rotvec]`` (6,)."""
+    p = np.asarray(pose6, dtype=float)
+    r = p[3:6]
+    a = math.sqrt(float(r @ r))
+    if a < 1e-12:
+        q = np.array([0.5 * r[0], 0.5 * r[1], 0.5 * r[2], 1.0])
+    else:
+        s = math.sin(0.5 * a) / a
+        q = np.array([s * r[0], s * r[1], s * r[2], math.cos(0.5 * a)])
+    q /= math.sqrt(float(q @ q))
+    return np.concatenate([p[:3], q])
+
+
+def board_contact_frame(scene) -> np.ndarray:
+    """``R_contact_from_base`` (3, 3) of the board: rows ``[u, -v, -n]`` (z into the board).
+
+    The labels' contact frame has z along the mean contact force (the tool pushing into the
+    board); its in-plane axes come from an SVD and are arbitrary, so prefer the frame of the
+    demonstrations when it is available.
+    """
+    R = scene.base_R_board
+    return np.stack([R[:, 0], -R[:, 1], -R[:, 2]])
+
+
+def normal_force(wrench: np.ndarray, R_contact_from_base: np.ndarray) -> np.ndarray:
+    """Contact-frame z force (...,) N of base-frame wrenches (..., 6) (positive: pressing in)."""
+    return np.asarray(wrench, dtype=float)[..., :3] @ np.asarray(R_contact_from_base, dtype=float)[2]
+
+
+class InkWiper:
+    """Ink removal on a connected ``MujocoRig`` driven from an external control loop.
+
+    Call :meth:`add` once per control cycle with the true contact wrench (6,) (base frame); every
+    ``1 / ink_hz`` s the averaged normal force and the pad pose update ``rig.ink`` as the rig's
+    own session loop does, and the changed marks are recoloured.
+    """
+
+    def __init__(self, rig) -> None:
+        self.rig = rig
+        self.every = max(1, int(round(1.0 / (rig.config.ink_hz * rig.dt))))
+        R = rig.scene.base_R_board
+        self._R = R
+        self._n = R[:, 2].copy()  # board normal, towards the robot
+        self._c = np.asarray(rig.scene.board_center, dtype=float)
+        yaw = np.deg2rad(rig.scene.eraser.yaw_deg)
+        self._pad_x = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+        self._acc = 0.0
+        self._count = 0
+
+    def reset(self) -> None:
+        self._acc = 0.0
+        self._count = 0
+
+    def add(self, wrench: np.ndarray) -> None:
+        self._acc += max(-float(wrench[0] * self._n[0] + wrench[1] * self._n[1] + wrench[2] * self._n[2]), 0.0)
+        self._count += 1
+        if self._count >= self.every:
+            self._apply(self._acc / self._count)
+            self._acc = 0.0
+            self._count = 0
+
+    def _apply(self, fn: float) -> None:
+        rig = self.rig
+        d = rig.data
+        b = rig.index.tcp_body["follower"]
+        uvw = (d.xpos[b] - self._c) @ self._R
+        axis_uv = (d.xmat[b].reshape(3, 3) @ self._pad_x) @ self._R[:, :2]
+        if uvw[2] > 0.01:  # pad away from the board: only track where it is
+            fn = 0.0
+        for k in rig.ink.wipe(uvw[:2], axis_uv, fn):
+            recolour_mark(rig, k)
+
+
+def recolour_mark(rig, name: str) -> None:
+    """Set the ink geoms of mark ``name`` to the colours of its current ink state."""
+    ids = rig.index.ink_geoms[name].ravel()
+    rig.model.geom_rgba[ids] = rig.ink.colors(name)
