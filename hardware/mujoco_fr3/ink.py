@@ -1,0 +1,85 @@
+"""Ink on the whiteboard: a grid of cells per mark, removed where the eraser wipes with force.
+
+Wiping model (Preston-like, as for abrasive wear): under the pad, the ink left in a cell decays
+with the normal force times the distance slid, ``ink *= exp(-rate * F_n * ds)``. No force (the
+pad lifted) or no sliding removes nothing. The grid is drawn as small non-colliding geoms whose
+colour blends from the ink colour to the board's white as the ink goes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+BOARD_RGB = np.array([0.97, 0.97, 0.96])
+
+
+class InkBoard:
+    """Ink state of every mark; cells are the board-coordinate centres of the mark grid.
+
+    ``cells_uv`` maps mark name -> (nv, nu, 2) cell centres (m); ``rgba`` mark -> ink colour.
+    """
+
+    def __init__(
+        self,
+        cells_uv: dict[str, np.ndarray],
+        rgba: dict[str, tuple[float, float, float, float]],
+        pad_size: tuple[float, float],
+        rate: float = 0.5,
+        min_force: float = 0.5,
+    ) -> None:
+        if rate <= 0:
+            raise ValueError(f"rate: expected > 0 per (N m), found {rate}")
+        self.names = tuple(cells_uv)
+        self.cells = {k: np.asarray(v, dtype=float).reshape(-1, 2) for k, v in cells_uv.items()}
+        self.shapes = {k: np.asarray(v).shape[:2] for k, v in cells_uv.items()}
+        self.rgba = {k: np.asarray(rgba[k], dtype=float) for k in self.names}
+        self.half = 0.5 * np.asarray(pad_size, dtype=float)
+        self.rate = rate
+        self.min_force = min_force
+        self.ink = {k: np.ones(len(v)) for k, v in self.cells.items()}
+        self._last_uv: np.ndarray | None = None
+        # Bounding boxes to skip marks the pad cannot touch.
+        r = float(np.hypot(*self.half))
+        self._bbox = {k: (c.min(axis=0) - r, c.max(axis=0) + r) for k, c in self.cells.items()}
+
+    def reset(self) -> None:
+        for k in self.names:
+            self.ink[k][:] = 1.0
+        self._last_uv = None
+
+    def remaining(self) -> np.ndarray:
+        """Fraction of ink left per mark, in ``self.names`` order."""
+        return np.array([self.ink[k].mean() for k in self.names])
+
+    def wipe(self, pad_uv: np.ndarray, pad_axis_uv: np.ndarray, normal_force: float) -> list[str]:
+        """Apply one update: pad centre ``pad_uv`` (2,) m, pad short-axis direction (2,) in the
+        board plane, normal force (N). Returns the names of marks whose ink changed."""
+        pad_uv = np.asarray(pad_uv, dtype=float)
+        last = self._last_uv
+        self._last_uv = pad_uv.copy()
+        if last is None or normal_force < self.min_force:
+            return []
+        ds = float(np.hypot(*(pad_uv - last)))
+        if ds <= 0.0:
+            return []
+        a = np.asarray(pad_axis_uv, dtype=float)
+        a = a / np.hypot(*a)
+        b = np.array([-a[1], a[0]])
+        changed = []
+        factor = np.exp(-self.rate * normal_force * ds)
+        for k in self.names:
+            lo, hi = self._bbox[k]
+            if np.any(pad_uv < lo) or np.any(pad_uv > hi):
+                continue
+            d = self.cells[k] - pad_uv
+            under = (np.abs(d @ a) <= self.half[0]) & (np.abs(d @ b) <= self.half[1])
+            if under.any():
+                self.ink[k][under] *= factor
+                changed.append(k)
+        return changed
+
+    def colors(self, name: str) -> np.ndarray:
+        """RGBA (n_cells, 4) of mark ``name`` for its current ink."""
+        ink = self.ink[name][:, None]
+        rgb = BOARD_RGB + ink * (self.rgba[name][:3] - BOARD_RGB)
+        return np.concatenate([rgb, np.ones((len(ink), 1))], axis=1)

@@ -1,0 +1,328 @@
+"""A simulated human operator holding the leader arm during a wiping demonstration.
+
+The hand is an impedance (anisotropic, time-varying stiffness and damping) around an intended
+hand trajectory; it applies its wrench at the leader TCP. The trajectory runs through the phases of
+:class:`hardware.session.Phase`: a still hold, approach above the instructed mark, pre-contact
+descent, contact (pressing up to the intended force), wiping strokes over the mark, retract.
+
+A human closes the loop on felt force: from contact on, the operator adjusts its intended depth
+(along the board normal) until the normal force it feels through the leader matches the force it
+aims for. The manner changes the behaviour in a physically meaningful way: wiping "firmly" means a
+stiffer in-plane hand (resisting being deflected off the stroke) and a higher intended normal
+force, which the depth loop turns into a deeper intended equilibrium.
+
+Each operator identity (``op0`` .. ``op3``, or any name) has its own style drawn from a seed
+derived from the name; each episode perturbs that style with the session seed.
+
+Coordinates: hand stiffness, damping and the intent trajectory are planned in the board frame
+``[u, v, n]`` (see :mod:`hardware.mujoco_fr3.scene`); ``w`` is the height along ``n`` above the
+wiping surface. The leader's virtual workspace coincides with the follower's: a leader pose in the
+leader base frame is compared with the board as if the board were at the same place.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy.signal import butter, sosfilt
+
+from hardware.session import MANNERS, REFERENTS, Phase
+
+OPERATORS = ("op0", "op1", "op2", "op3")
+#: Phase durations (s) except wiping, which takes the rest of the demonstration.
+PHASE_DURATIONS = {
+    Phase.HOLD: 1.0,
+    Phase.APPROACH: 2.5,
+    Phase.PRE_CONTACT: 1.5,
+    Phase.CONTACT: 1.0,
+    Phase.RETRACT: 2.5,
+}
+MIN_WIPING_S = 3.0
+DEFAULT_DEMO_S = 20.0
+
+
+def min_jerk(s: np.ndarray) -> np.ndarray:
+    """Minimum-jerk blend 10 s^3 - 15 s^4 + 6 s^5 of ``s`` clipped to [0, 1]."""
+    s = np.clip(s, 0.0, 1.0)
+    return s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
+
+
+def _name_seed(name: str) -> int:
+    return zlib.crc32(name.encode("utf-8"))
+
+
+@dataclass(frozen=True)
+class OperatorStyle:
+    """How one person demonstrates. Stiffness N/m (translational), N m/rad (rotational)."""
+
+    name: str
+    k_free: float  # translational hand stiffness while moving in free space
+    k_inplane: float  # in-plane stiffness while wiping "normally"
+    firm_inplane_factor: float  # in-plane stiffness multiplier for "firmly"
+    k_normal: float  # stiffness along the board normal while in contact
+    firm_normal_factor: float
+    k_rot: float
+    firm_rot_factor: float
+    v_over_u: float  # in-plane stiffness across the stroke relative to along it
+    zeta: float  # damping ratio of the hand
+    hand_mass: float  # kg, sets damping = 2 zeta sqrt(k m)
+    hand_inertia: float  # kg m^2 for the rotational damping
+    force_normally: float  # N, intended normal force
+    force_firmly: float
+    stroke_speed: float  # m/s, mean speed along the stroke
+    firm_speed_factor: float
+    stroke_overshoot: float  # m past each side of the mark
+    depth_gain: float  # m/(N s): how fast the intended depth follows the force error
+    correction_rate: float  # 1/s: how fast the operator corrects a seen pose error (integral action)
+    perception_hz: float  # bandwidth of the felt force
+    tremor_std: float  # m, physiological tremor (8-12 Hz)
+    modulation: float  # relative amplitude of slow stiffness variation
+    modulation_hz: float
+
+    @classmethod
+    def from_name(cls, name: str) -> OperatorStyle:
+        """The style of operator ``name`` (deterministic in the name)."""
+        if not isinstance(name, str) or not name:
+            raise ValueError(f"operator: expected a non-empty name, found {name!r}")
+        rng = np.random.default_rng(_name_seed(name))
+        ln = lambda mu, s: float(mu * np.exp(rng.normal(0.0, s)))  # noqa: E731
+        return cls(
+            name=name,
+            k_free=ln(220.0, 0.15),
+            k_inplane=ln(300.0, 0.15),
+            firm_inplane_factor=ln(2.2, 0.08),
+            k_normal=ln(450.0, 0.15),
+            firm_normal_factor=ln(1.15, 0.05),
+            k_rot=ln(15.0, 0.15),
+            firm_rot_factor=ln(1.4, 0.08),
+            v_over_u=ln(0.8, 0.1),
+            zeta=float(np.clip(rng.normal(0.75, 0.06), 0.55, 0.95)),
+            hand_mass=ln(1.5, 0.1),
+            hand_inertia=ln(0.01, 0.1),
+            force_normally=float(np.clip(rng.normal(6.0, 0.5), 4.5, 7.5)),
+            force_firmly=float(np.clip(rng.normal(10.0, 0.6), 8.5, 12.0)),
+            stroke_speed=ln(0.12, 0.12),
+            firm_speed_factor=ln(0.95, 0.05),
+            stroke_overshoot=float(rng.uniform(0.015, 0.03)),
+            depth_gain=ln(0.012, 0.15),
+            correction_rate=ln(1.5, 0.15),
+            perception_hz=ln(6.0, 0.15),
+            tremor_std=ln(3e-4, 0.2),
+            modulation=float(rng.uniform(0.08, 0.18)),
+            modulation_hz=float(rng.uniform(0.15, 0.4)),
+        )
+
+    def to_settings(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class HandPlan:
+    """The operator's plan for one demonstration, one row per 1 kHz sample.
+
+    ``intent_uvw`` (N, 3) board coordinates (m) of the intended TCP position before the depth
+    loop; ``intent_vel`` (N, 3) its velocity (m/s, board axes); ``R_intent`` (3, 3) intended TCP
+    orientation (base frame); ``K`` and ``D`` (N, 6) hand stiffness and damping on board axes
+    ``[u, v, n, rot_u, rot_v, rot_n]``; ``force`` (N,) intended normal force (N);
+    ``force_loop`` (N,) whether the depth loop is active; ``phase`` (N,) :class:`Phase` values.
+    """
+
+    intent_uvw: np.ndarray
+    intent_vel: np.ndarray
+    R_intent: np.ndarray
+    K: np.ndarray
+    D: np.ndarray
+    force: np.ndarray
+    force_loop: np.ndarray
+    phase: np.ndarray
+    referent: str
+    manner: str
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.phase.shape[0])
+
+
+def plan_demonstration(
+    style: OperatorStyle,
+    referent: str,
+    manner: str,
+    mark_center_uv: tuple[float, float],
+    mark_size_uv: tuple[float, float],
+    start_uvw: np.ndarray,
+    R_intent: np.ndarray,
+    duration_s: float,
+    dt: float,
+    rng: np.random.Generator,
+) -> HandPlan:
+    """Plan the hand trajectory and impedance of one demonstration (all arrays precomputed)."""
+    if referent not in REFERENTS:
+        raise ValueError(f"referent: expected one of {REFERENTS}, found {referent!r}")
+    if manner not in MANNERS:
+        raise ValueError(f"manner: expected one of {MANNERS}, found {manner!r}")
+    fixed = sum(PHASE_DURATIONS.values())
+    if duration_s < fixed + MIN_WIPING_S:
+        raise ValueError(f"duration_s: a demonstration needs >= {fixed + MIN_WIPING_S} s, found {duration_s}")
+    firm = manner == "firmly"
+    # Per-episode variation of the operator's style.
+    jitter = lambda s: float(np.exp(rng.normal(0.0, s)))  # noqa: E731
+    k_in = style.k_inplane * (style.firm_inplane_factor if firm else 1.0) * jitter(0.08)
+    k_n = style.k_normal * (style.firm_normal_factor if firm else 1.0) * jitter(0.08)
+    k_rot = style.k_rot * (style.firm_rot_factor if firm else 1.0) * jitter(0.08)
+    k_free = style.k_free * jitter(0.08)
+    force = (style.force_firmly if firm else style.force_normally) + rng.normal(0.0, 0.3)
+    speed = style.stroke_speed * (style.firm_speed_factor if firm else 1.0) * jitter(0.08)
+    side = -1.0 if rng.random() < 0.5 else 1.0  # which end of the mark the strokes start from
+
+    n = int(round(duration_s / dt))
+    t = np.arange(n) * dt
+    d = dict(PHASE_DURATIONS)
+    d[Phase.WIPING] = duration_s - fixed
+    order = [Phase.HOLD, Phase.APPROACH, Phase.PRE_CONTACT, Phase.CONTACT, Phase.WIPING, Phase.RETRACT]
+    starts = {}
+    acc = 0.0
+    for ph in order:
+        starts[ph] = acc
+        acc += d[ph]
+    phase = np.full(n, int(Phase.RETRACT), dtype=np.int64)
+    for ph in reversed(order):
+        phase[t < starts[ph] + d[ph]] = int(ph)
+
+    cu, cv = mark_center_uv
+    amp = mark_size_uv[0] / 2 + style.stroke_overshoot
+    v_off = rng.normal(0.0, 0.004)
+    start = np.asarray(start_uvw, dtype=float)
+    above = np.array([cu + side * amp, cv + v_off, 0.04])
+    touch = np.array([above[0], above[1], 0.0])
+    pos = np.empty((n, 3))
+    for ph, a, b in ((Phase.HOLD, start, start), (Phase.APPROACH, start, above), (Phase.PRE_CONTACT, above, touch), (Phase.CONTACT, touch, touch)):
+        m = phase == int(ph)
+        s = min_jerk((t[m] - starts[ph]) / d[ph])
+        pos[m] = a + s[:, None] * (b - a)
+    # Wiping: whole half strokes so the last one ends at rest at a turning point.
+    m = phase == int(Phase.WIPING)
+    half = 2.0 * amp / speed
+    n_half = max(1, int(round(d[Phase.WIPING] / half)))
+    period = 2.0 * d[Phase.WIPING] / n_half
+    tw = t[m] - starts[Phase.WIPING]
+    pos[m, 0] = cu + side * amp * np.cos(2.0 * np.pi * tw / period)
+    sweep_v = min(0.3 * mark_size_uv[1], 0.012)
+    pos[m, 1] = cv + v_off + sweep_v * np.sin(np.pi * tw / (1.7 * period)) ** 2 * rng.choice([-1.0, 1.0])
+    pos[m, 2] = 0.0
+    end_wipe = np.array([cu + side * amp * np.cos(2.0 * np.pi * n_half / 2.0), pos[m, 1][-1], 0.0])
+    m = phase == int(Phase.RETRACT)
+    s = min_jerk((t[m] - starts[Phase.RETRACT]) / d[Phase.RETRACT])
+    pos[m] = end_wipe + s[:, None] * (start - end_wipe)
+    # Physiological tremor (8-12 Hz band), small.
+    sos = butter(2, [8.0, 12.0], btype="bandpass", fs=1.0 / dt, output="sos")
+    tremor = sosfilt(sos, rng.standard_normal((n + 2000, 3)), axis=0)[2000:]
+    tremor *= style.tremor_std / max(float(tremor.std()), 1e-12)
+    tremor[:, 2] *= 0.5
+    pos += tremor
+    vel = np.gradient(pos - tremor, dt, axis=0)
+
+    # Impedance schedule: free-space stiffness, blending into the contact stiffness.
+    contact_w = np.zeros(n)
+    blend = 0.4
+    c0 = starts[Phase.CONTACT] - 0.3
+    c1 = starts[Phase.RETRACT]
+    contact_w = min_jerk((t - c0) / blend) * (1.0 - min_jerk((t - c1) / blend))
+    K = np.empty((n, 6))
+    K[:, 0] = k_free + contact_w * (k_in - k_free)
+    K[:, 1] = k_free + contact_w * (style.v_over_u * k_in - k_free)
+    K[:, 2] = k_free + contact_w * (k_n - k_free)
+    K[:, 3:6] = k_rot * (1.0 + 0.3 * contact_w)[:, None]
+    phases = rng.uniform(0.0, 2.0 * np.pi, 6)
+    mod = 1.0 + style.modulation * np.sin(2.0 * np.pi * style.modulation_hz * t[:, None] + phases[None, :])
+    K *= mod
+    D = np.empty((n, 6))
+    D[:, :3] = 2.0 * style.zeta * np.sqrt(K[:, :3] * style.hand_mass)
+    D[:, 3:] = 2.0 * style.zeta * np.sqrt(K[:, 3:] * style.hand_inertia)
+
+    f_target = np.zeros(n)
+    m = phase == int(Phase.CONTACT)
+    f_target[m] = force * min_jerk((t[m] - starts[Phase.CONTACT]) / (0.8 * d[Phase.CONTACT]))
+    m = phase == int(Phase.WIPING)
+    f_target[m] = force * (1.0 + 0.04 * np.sin(2.0 * np.pi * 0.3 * t[m] + phases[0]))
+    force_loop = (phase == int(Phase.CONTACT)) | (phase == int(Phase.WIPING))
+    return HandPlan(pos, vel, np.asarray(R_intent, float), K, D, f_target, force_loop, phase, referent, manner)
+
+
+class OperatorHand:
+    """Per-cycle hand wrench from a :class:`HandPlan`, with the felt-force depth loop.
+
+    ``wrench`` returns the wrench the hand applies to the leader at its TCP, on board axes
+    ``[F_u, F_v, F_n, T_u, T_v, T_n]`` (N, N m).
+    """
+
+    MAX_DEPTH = 0.08  # m, the deepest the operator will aim below the surface
+    MAX_CORRECTION = np.array([0.05, 0.05, 0.05, 0.3, 0.3, 0.3])  # m, rad
+    RETRACT_TAU = 0.15  # s, how fast the hand lets the depth go when retracting
+
+    def __init__(self, plan: HandPlan, style: OperatorStyle, R_board: np.ndarray, dt: float) -> None:
+        self.plan = plan
+        self.style = style
+        self.dt = dt
+        self.R_bT = np.ascontiguousarray(R_board.T)
+        self.R_intent = plan.R_intent
+        self.depth = 0.0  # m, intended depth adjustment along -n (>= 0)
+        self.felt = 0.0  # N, perceived push into the board
+        self._a_felt = 1.0 - np.exp(-2.0 * np.pi * style.perception_hz * dt)
+        self._decay = np.exp(-dt / self.RETRACT_TAU)
+        self.correction = np.zeros(6)  # board axes: m, rad
+        self._ki_dt = style.correction_rate * dt
+        self._e = np.zeros(6)
+        self._v = np.zeros(6)
+        self._F = np.zeros(6)
+
+    def wrench(self, k: int, p_b: np.ndarray, R_l: np.ndarray, v_b: np.ndarray) -> np.ndarray:
+        """Hand wrench (6,) at sample ``k`` given the leader TCP position ``p_b`` (3,) in board
+        coordinates, orientation ``R_l`` (3, 3) base frame, twist ``v_b`` (6,) on board axes."""
+        plan = self.plan
+        e = self._e
+        np.subtract(plan.intent_uvw[k], p_b, out=e[:3])
+        e[2] -= self.depth
+        E = self.R_intent @ R_l.T
+        r0 = 0.5 * (E[2, 1] - E[1, 2])
+        r1 = 0.5 * (E[0, 2] - E[2, 0])
+        r2 = 0.5 * (E[1, 0] - E[0, 1])
+        Rb = self.R_bT
+        e[3] = Rb[0, 0] * r0 + Rb[0, 1] * r1 + Rb[0, 2] * r2
+        e[4] = Rb[1, 0] * r0 + Rb[1, 1] * r1 + Rb[1, 2] * r2
+        e[5] = Rb[2, 0] * r0 + Rb[2, 1] * r1 + Rb[2, 2] * r2
+        # The operator slowly corrects what it sees is off (not the depth while pressing).
+        in_loop = plan.force_loop[k]
+        c = self.correction
+        c += self._ki_dt * e
+        if in_loop:
+            c[2] -= self._ki_dt * e[2]
+        np.clip(c, -self.MAX_CORRECTION, self.MAX_CORRECTION, out=c)
+        e += c
+        F = self._F
+        np.multiply(plan.K[k], e, out=F)
+        v = self._v
+        v[:3] = plan.intent_vel[k]
+        v[3:] = 0.0
+        v -= v_b
+        v *= plan.D[k]
+        F += v
+        # Felt push into the board; the depth loop from contact on, let go on retract.
+        self.felt += self._a_felt * (-F[2] - self.felt)
+        if in_loop:
+            self.depth += self.dt * self.style.depth_gain * (plan.force[k] - self.felt)
+            if self.depth < 0.0:
+                self.depth = 0.0
+            elif self.depth > self.MAX_DEPTH:
+                self.depth = self.MAX_DEPTH
+        else:
+            self.depth *= self._decay
+        return F
+
+    def equilibrium_offset(self) -> tuple[np.ndarray, np.ndarray]:
+        """Current offset of the hand's equilibrium from the plan: translation (3,) m and
+        rotation vector (3,) rad, both on board axes (depth loop and corrections)."""
+        dp = self.correction[:3].copy()
+        dp[2] -= self.depth
+        return dp, self.correction[3:].copy()
