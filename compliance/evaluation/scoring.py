@@ -9,7 +9,9 @@ Ink colour test (per pixel, scale invariant so shading does not matter): with ``
 channel of the mark's ink colour, ``chroma = (x_c - max(other channels)) / x_c``. The board draws a
 cell with ink fraction ``a`` as ``white + a (ink - white)``; a pixel counts as inked when its
 chroma exceeds that of ``a = 0.5``, so the pixel score tracks the fraction of cells wiped below half
-their ink (the simulator's ink grid gives the truth, :func:`grid_removal`).
+their ink (the simulator's ink grid gives the truth, :func:`grid_removal`). Rendering (lighting,
+gamma) makes the rendered chroma non-linear in the ink, so :class:`SceneScorer` calibrates that
+threshold once per mark by rendering the mark at exactly half its ink.
 
 :class:`SceneScorer` renders the rig's ``scene`` camera with the arms hidden (MuJoCo geom groups
 2 and 3): on the real rig the frame is taken after the arm has retracted; hiding it is the
@@ -26,11 +28,22 @@ import numpy as np
 from hardware.mujoco_fr3.ink import BOARD_RGB
 
 __all__ = ["InkScore", "SceneScorer", "ink_pixel_mask", "chroma_threshold", "pixel_removal", "grid_removal",
-           "SUCCESS_THRESHOLD"]
+           "SUCCESS_THRESHOLD", "fast_render"]
 
 SUCCESS_THRESHOLD = 0.5
 #: MuJoCo geom groups drawn when scoring: 0 (board, floor) and 1 (ink cells); arms are 2 and 3.
 SCORING_GEOM_GROUPS = (1, 1, 0, 0, 0, 0)
+
+
+def fast_render(renderer, data, camera_id: int, option=None) -> np.ndarray:
+    """Render (H, W, 3) uint8 without shadows and reflections (4x cheaper on a software GL)."""
+    import mujoco
+
+    renderer.update_scene(data, camera=camera_id, scene_option=option)
+    flags = renderer.scene.flags
+    flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+    flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+    return renderer.render().copy()
 
 
 def _chroma(rgb: np.ndarray, channel: int) -> np.ndarray:
@@ -52,12 +65,18 @@ def chroma_threshold(ink_rgb, board_rgb=BOARD_RGB, fraction: float = 0.5) -> tup
     return c, float(_chroma(blend, c))
 
 
-def ink_pixel_mask(image: np.ndarray, ink_rgb, *, fraction: float = 0.5, region: np.ndarray | None = None) -> np.ndarray:
-    """Bool (H, W): pixels of ``image`` (H, W, 3) uint8 showing more than ``fraction`` of ``ink_rgb``."""
+def ink_pixel_mask(image: np.ndarray, ink_rgb, *, fraction: float = 0.5, region: np.ndarray | None = None,
+                   threshold: float | None = None) -> np.ndarray:
+    """Bool (H, W): pixels of ``image`` (H, W, 3) uint8 showing more than ``fraction`` of ``ink_rgb``.
+
+    ``threshold`` overrides the analytic chroma threshold (e.g. one calibrated on the renderer).
+    """
     img = np.asarray(image)
     if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
         raise ValueError(f"image: expected (H, W, 3) uint8, found {img.shape} {img.dtype}")
     c, thr = chroma_threshold(ink_rgb, fraction=fraction)
+    if threshold is not None:
+        thr = float(threshold)
     m = _chroma(img.astype(float) / 255.0, c) > thr
     if region is not None:
         if region.shape != m.shape:
@@ -67,10 +86,10 @@ def ink_pixel_mask(image: np.ndarray, ink_rgb, *, fraction: float = 0.5, region:
 
 
 def pixel_removal(start: np.ndarray, end: np.ndarray, ink_rgb, *, region: np.ndarray | None = None,
-                  fraction: float = 0.5) -> tuple[float, int]:
+                  fraction: float = 0.5, threshold: float | None = None) -> tuple[float, int]:
     """(fraction of initially inked pixels no longer inked, number initially inked) between two frames."""
-    m0 = ink_pixel_mask(start, ink_rgb, fraction=fraction, region=region)
-    m1 = ink_pixel_mask(end, ink_rgb, fraction=fraction, region=region)
+    m0 = ink_pixel_mask(start, ink_rgb, fraction=fraction, region=region, threshold=threshold)
+    m1 = ink_pixel_mask(end, ink_rgb, fraction=fraction, region=region, threshold=threshold)
     n0 = int(m0.sum())
     if n0 == 0:
         raise ValueError("start: no ink-coloured pixels in the mark region; is the mark in view?")
@@ -119,17 +138,35 @@ class SceneScorer:
         self._renderer = mujoco.Renderer(rig.model, height=self.height, width=self.width)
         self._opt = mujoco.MjvOption()
         self._opt.geomgroup[:] = SCORING_GEOM_GROUPS
+        self._opt_all = mujoco.MjvOption()
         self._regions: dict[str, np.ndarray] = {}
         self.colours = {m.name: np.asarray(m.rgba[:3], float) for m in rig.scene.marks}
+        self.thresholds = {m.name: self._calibrate(m.name) for m in rig.scene.marks}
+
+    def _calibrate(self, mark: str, fraction: float = 0.5) -> float:
+        """Chroma of the mark's cells rendered at ``fraction`` ink (lighting and gamma make the
+        rendered chroma non-linear in the ink); the ink state is restored afterwards."""
+        from compliance.evaluation.simrig import recolour_mark
+
+        saved = self.rig.ink.ink[mark].copy()
+        try:
+            self.rig.ink.ink[mark][:] = fraction
+            recolour_mark(self.rig, mark)
+            img = self.render()
+        finally:
+            self.rig.ink.ink[mark][:] = saved
+            recolour_mark(self.rig, mark)
+        c, _ = chroma_threshold(self.colours[mark], fraction=fraction)
+        ch = _chroma(img.astype(float) / 255.0, c)[self.region(mark, margin=-1)]
+        # the interior of the mark: pixels of the cells, not the board around them
+        return float(np.median(ch))
 
     def close(self) -> None:
         self._renderer.close()
 
-    def render(self) -> np.ndarray:
-        """Scoring frame (H, W, 3) uint8 of the current board (arms hidden)."""
-        r = self._renderer
-        r.update_scene(self.rig.data, camera=self.cam_id, scene_option=self._opt)
-        return r.render().copy()
+    def render(self, show_arm: bool = False) -> np.ndarray:
+        """Scoring frame (H, W, 3) uint8 of the current board (arms hidden unless ``show_arm``)."""
+        return fast_render(self._renderer, self.rig.data, self.cam_id, self._opt_all if show_arm else self._opt)
 
     def project(self, points: np.ndarray) -> np.ndarray:
         """Pixel coordinates (N, 2) [column, row] of base-frame points (N, 3) in the scoring camera."""
@@ -142,9 +179,12 @@ class SceneScorer:
             raise ValueError("points: behind the scoring camera")
         return np.column_stack([0.5 * self.width + f * pc[:, 0] / depth, 0.5 * self.height - f * pc[:, 1] / depth])
 
-    def region(self, mark: str) -> np.ndarray:
-        """Bool (H, W): the projected rectangle of ``mark`` dilated by ``margin_px``."""
-        if mark not in self._regions:
+    def region(self, mark: str, margin: int | None = None) -> np.ndarray:
+        """Bool (H, W): the projected rectangle of ``mark`` dilated by ``margin`` px (default
+        ``margin_px``; negative erodes)."""
+        margin = self.margin if margin is None else int(margin)
+        key = (mark, margin)
+        if key not in self._regions:
             import cv2
 
             u0, v0, u1, v1 = self.rig.scene.mark(mark).rect_uv()
@@ -152,15 +192,15 @@ class SceneScorer:
             px = self.project(self.rig.scene.board_to_base(corners))
             img = np.zeros((self.height, self.width), np.uint8)
             cv2.fillConvexPoly(img, np.rint(px).astype(np.int32), 1)
-            if self.margin > 0:
-                k = 2 * self.margin + 1
-                img = cv2.dilate(img, np.ones((k, k), np.uint8))
-            self._regions[mark] = img.astype(bool)
-        return self._regions[mark]
+            if margin != 0:
+                k = 2 * abs(margin) + 1
+                img = (cv2.dilate if margin > 0 else cv2.erode)(img, np.ones((k, k), np.uint8))
+            self._regions[key] = img.astype(bool)
+        return self._regions[key]
 
     def removal(self, start: np.ndarray, end: np.ndarray, mark: str) -> tuple[float, int]:
         """(removal fraction, initially inked pixels) of ``mark`` between scoring frames."""
-        return pixel_removal(start, end, self.colours[mark], region=self.region(mark))
+        return pixel_removal(start, end, self.colours[mark], region=self.region(mark), threshold=self.thresholds[mark])
 
     def score(self, start: np.ndarray, end: np.ndarray, referent: str) -> InkScore:
         """:class:`InkScore` of ``referent`` (and the other mark) between scoring frames, plus grid truth now."""

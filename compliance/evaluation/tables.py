@@ -1,0 +1,162 @@
+"""The paper's evaluation tables from rollout results, as pandas DataFrames plus markdown.
+
+Input: rollout results (:class:`~compliance.evaluation.rollout.RolloutResult` or mappings) with
+``policy``, ``seed``, ``referent``, ``manner``, ``frozen`` and the metrics ``success``,
+``removal``, ``peak_est``, ``rms_est``, ``stopped`` and (chain table) ``cmd_k_x``.
+
+* :func:`table_e1`: per policy (live rollouts): success rate, ink removal mean and SD (%), peak and
+  RMS estimated force mean and SD (N), protective stops, n;
+* :func:`table_chain`: the manner contrast (firmly vs normally) along the in-plane contact axis:
+  demonstrated K_x (per episode exp of the mean masked log K_x; geometric mean over episodes; d on
+  the per-episode mean log K_x), commanded K_x per policy (per rollout geometric mean of the
+  executed chunk steps' K_x; same statistics), realized force per policy (per-rollout RMS
+  estimated contact force; arithmetic means, d in newtons, as the paper's "linear units");
+  Cohen's d with pooled SD (ddof 1) and two-sided Mann-Whitney U p;
+* :func:`table_manner_force`: per policy, firmly vs normally RMS estimated force;
+* :func:`table_frozen`: success live vs frozen force history for the force-taking policies.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from compliance.identification.stats import cohens_d, mann_whitney
+
+__all__ = ["results_frame", "table_e1", "table_chain", "table_manner_force", "table_frozen", "to_markdown",
+           "contrast", "demonstrated_kx"]
+
+REQUIRED = ("policy", "seed", "referent", "manner", "frozen", "success", "removal", "peak_est", "rms_est", "stopped")
+
+
+def results_frame(results: Iterable[Any]) -> pd.DataFrame:
+    """One row per rollout (RolloutResult.row() or a mapping); raises naming a missing field."""
+    rows = []
+    for i, r in enumerate(results):
+        row = dict(r.row()) if hasattr(r, "row") else dict(r)
+        missing = [k for k in REQUIRED if k not in row]
+        if missing:
+            raise ValueError(f"results[{i}]: missing fields {missing}")
+        rows.append(row)
+    if not rows:
+        raise ValueError("results: expected at least one rollout, found none")
+    df = pd.DataFrame(rows)
+    df["frozen"] = df["frozen"].astype(bool)
+    df["success"] = df["success"].astype(bool)
+    df["stopped"] = df["stopped"].astype(bool)
+    return df
+
+
+def _order(policies: Sequence[str] | None, df: pd.DataFrame) -> list[str]:
+    present = list(dict.fromkeys(df["policy"]))
+    return [p for p in policies if p in present] if policies is not None else present
+
+
+def table_e1(results, policies: Sequence[str] | None = None) -> pd.DataFrame:
+    """Per-policy task performance of the live (not frozen) rollouts."""
+    df = results_frame(results)
+    df = df[~df["frozen"]]
+    out = []
+    for p in _order(policies, df):
+        g = df[df["policy"] == p]
+        n = len(g)
+        sd = (lambda x: float(np.std(x, ddof=1)) if len(x) > 1 else 0.0)
+        out.append({
+            "policy": p, "success_rate": float(g["success"].mean()),
+            "removal_mean_pct": 100 * float(g["removal"].mean()), "removal_sd_pct": 100 * sd(g["removal"]),
+            "peak_mean_N": float(g["peak_est"].mean()), "peak_sd_N": sd(g["peak_est"]),
+            "rms_mean_N": float(g["rms_est"].mean()), "rms_sd_N": sd(g["rms_est"]),
+            "stops": int(g["stopped"].sum()), "n": n,
+        })
+    return pd.DataFrame(out)
+
+
+def contrast(firm: Sequence[float], normal: Sequence[float], *, log: bool) -> dict[str, float]:
+    """firmly vs normally: means (geometric if ``log``), Cohen's d (on log values if ``log``), MWU p, n."""
+    a = np.asarray(firm, float)
+    b = np.asarray(normal, float)
+    la, lb = (np.log(a), np.log(b)) if log else (a, b)
+    res = {"firmly": float(np.exp(la.mean()) if log else la.mean()) if a.size else float("nan"),
+           "normally": float(np.exp(lb.mean()) if log else lb.mean()) if b.size else float("nan"),
+           "n_firmly": int(a.size), "n_normally": int(b.size), "d": float("nan"), "p": float("nan")}
+    if a.size >= 2 and b.size >= 2:
+        try:
+            res["d"] = cohens_d(la, lb)
+        except ValueError:  # zero pooled SD
+            pass
+    if a.size >= 1 and b.size >= 1:
+        res["p"] = mann_whitney(la, lb)[1]
+    return res
+
+
+def demonstrated_kx(episodes: Iterable[Mapping[str, Any]], axis: int = 0) -> dict[str, list[float]]:
+    """Per-episode demonstrated K (exp of the mean masked log K of ``axis``) by manner.
+
+    ``episodes``: mappings with ``manner``, ``log_k`` (M, 6) and ``mask`` (M, 6) (e.g. from
+    :class:`~compliance.identification.ComplianceLabels`); episodes without a valid label are skipped.
+    """
+    out: dict[str, list[float]] = {"firmly": [], "normally": []}
+    for e in episodes:
+        lk = np.asarray(e["log_k"], float)[:, axis]
+        m = np.asarray(e["mask"], bool)[:, axis]
+        if e["manner"] not in out:
+            raise ValueError(f"episode manner: expected 'firmly' or 'normally', found {e['manner']!r}")
+        if m.any():
+            out[e["manner"]].append(float(np.exp(lk[m].mean())))
+    return out
+
+
+def table_chain(results, demonstrated: Mapping[str, Sequence[float]] | None = None,
+                policies: Sequence[str] | None = None, k_column: str = "cmd_k_x",
+                force_column: str = "rms_est") -> pd.DataFrame:
+    """The instruction-conditioning chain (module docstring); ``demonstrated`` from :func:`demonstrated_kx`."""
+    df = results_frame(results)
+    df = df[~df["frozen"]]
+    rows = []
+    if demonstrated is not None:
+        rows.append({"link": "demonstrated K_x", "policy": "demonstrations",
+                     **contrast(demonstrated.get("firmly", []), demonstrated.get("normally", []), log=True)})
+    for p in _order(policies, df):
+        g = df[df["policy"] == p]
+        f, n = g[g["manner"] == "firmly"], g[g["manner"] == "normally"]
+        if k_column in g and g[k_column].notna().all():
+            rows.append({"link": "commanded K_x", "policy": p, **contrast(f[k_column], n[k_column], log=True)})
+        rows.append({"link": "realized force", "policy": p, **contrast(f[force_column], n[force_column], log=False)})
+    return pd.DataFrame(rows)
+
+
+def table_manner_force(results, policies: Sequence[str] | None = None, force_column: str = "rms_est") -> pd.DataFrame:
+    """Per policy: firmly vs normally RMS estimated contact force (N), d and p."""
+    df = results_frame(results)
+    df = df[~df["frozen"]]
+    rows = []
+    for p in _order(policies, df):
+        g = df[df["policy"] == p]
+        rows.append({"policy": p, **contrast(g[g["manner"] == "firmly"][force_column],
+                                             g[g["manner"] == "normally"][force_column], log=False)})
+    return pd.DataFrame(rows)
+
+
+def table_frozen(results, policies: Sequence[str] | None = None) -> pd.DataFrame:
+    """Success live vs frozen force history, per policy that has frozen rollouts; delta in points."""
+    df = results_frame(results)
+    rows = []
+    for p in _order(policies, df):
+        g = df[df["policy"] == p]
+        live, froz = g[~g["frozen"]], g[g["frozen"]]
+        if froz.empty:
+            continue
+        lr = float(live["success"].mean()) if len(live) else float("nan")
+        fr = float(froz["success"].mean())
+        rows.append({"policy": p, "live_success": lr, "live_k": int(live["success"].sum()), "live_n": len(live),
+                     "frozen_success": fr, "frozen_k": int(froz["success"].sum()), "frozen_n": len(froz),
+                     "delta_pts": 100 * (fr - lr)})
+    return pd.DataFrame(rows)
+
+
+def to_markdown(df: pd.DataFrame, floatfmt: str = ".3g") -> str:
+    """GitHub markdown of ``df`` (pandas + tabulate)."""
+    return df.to_markdown(index=False, floatfmt=floatfmt)
