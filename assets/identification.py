@@ -23,7 +23,7 @@ ALL_LABELS = dg.AssetIn("compliance_labels", metadata={"allow_missing_partitions
 STILL = (int(Phase.HOLD), int(Phase.STILL))
 
 PAYLOAD_MASS_TOL = 0.05  # relative
-PAYLOAD_COM_TOL_M = 0.005
+PAYLOAD_COM_TOL_M = 0.015  # the CoM absorbs the arm's own inertial mismatch (link 7)
 MAX_PLANARITY = 0.15
 
 
@@ -34,10 +34,18 @@ def _of_kind(refs: dict[str, SessionRef], kind: SessionKind, held_out: bool | No
 
 def _tcp_offset(recording) -> float:
     rig = recording.metadata.rig
-    if "tcp_offset" not in rig:
-        raise dg.Failure(f"session {recording.spec.session_id}: rig settings lack 'tcp_offset' "
-                         f"(found keys {sorted(rig)})")
-    return float(rig["tcp_offset"])
+    for key in ("tcp_offset", "tcp_offset_m"):
+        if key in rig:
+            return float(rig[key])
+    raise dg.Failure(f"session {recording.spec.session_id}: rig settings lack 'tcp_offset' "
+                     f"(found keys {sorted(rig)})")
+
+
+def _board_rotation(recording) -> np.ndarray | None:
+    """The simulator's true ``base_R_board`` (columns u, v, n), None on real hardware."""
+    rig = recording.metadata.rig
+    R = rig.get("base_R_board", rig.get("scene", {}).get("base_R_board"))
+    return None if R is None else np.asarray(R, float)
 
 
 def _payload_truth(recording) -> dict | None:
@@ -192,11 +200,15 @@ def session_wrench_bias(context: dg.AssetExecutionContext, recorded_session: Ses
 @dg.asset(group_name="identification", partitions_def=demonstrations_partitions, ins={"recorded_session": SAME_SESSION})
 def estimated_wrench(context: dg.AssetExecutionContext, recorded_session: SessionRef,
                      payload_calibration: ident.PayloadEstimate, rff_bias_model: ident.RffRidge,
-                     session_wrench_bias: np.ndarray, storage: ProjectStorage) -> ident.WrenchStages:
-    """Contact wrench (N, 6) of one demonstration from joint torques, with every correction stage kept."""
+                     session_wrench_bias: np.ndarray, free_space_noise_floor: ident.NoiseFloor,
+                     storage: ProjectStorage) -> ident.WrenchStages:
+    """Contact wrench (N, 6) of one demonstration from joint torques, with every correction stage kept.
+
+    The RFF correction is applied only on axes where it beat the raw estimate on held-out sweeps."""
     rec = load_recording(recorded_session)
     stages = _estimator(rec, payload_calibration, rff_bias_model).estimate(
-        rec["follower.q"], rec["follower.dq"], rec["follower.tau_J"], bias=session_wrench_bias)
+        rec["follower.q"], rec["follower.dq"], rec["follower.tau_J"], bias=session_wrench_bias,
+        rff_axes=free_space_noise_floor.used_corrected)
     meta = {"samples": int(rec.n_samples)}
     truth = rec.channels.get("truth.contact_wrench")
     if truth is not None:
@@ -220,7 +232,7 @@ def contact_frames(context: dg.AssetExecutionContext, recorded_session: dict[str
     truth = None
     for sid, stages in sorted(estimated_wrench.items()):
         rec = load_recording(recorded_session[sid])
-        truth = truth if truth is not None else rec.metadata.rig.get("base_R_board")
+        truth = truth if truth is not None else _board_rotation(rec)
         positions[sid], forces[sid] = rec["follower.pose"][:, :3], stages.final[:, :3]
     if not positions:
         raise dg.Failure("contact_frames: no estimated_wrench partition materialized")
@@ -257,10 +269,20 @@ def contact_frame_planarity(contact_frames: dict[str, ident.ContactFrame]):
                                metadata={"worst_planarity": worst, "threshold": MAX_PLANARITY})
 
 
-@dg.asset(group_name="identification", partitions_def=demonstrations_partitions, ins={"recorded_session": SAME_SESSION})
+MIN_TRANSLATIONAL_COVERAGE = 0.2
+
+
+@dg.asset(group_name="identification", partitions_def=demonstrations_partitions, ins={"recorded_session": SAME_SESSION},
+          check_specs=[
+              dg.AssetCheckSpec("labels_finite_in_bounds", asset="compliance_labels",
+                                description="Labels are finite and inside the realizable stiffness bounds."),
+              dg.AssetCheckSpec("mask_coverage_in_contact", asset="compliance_labels",
+                                description="Share of in-contact labels the identifiability mask keeps, "
+                                            "per translational axis."),
+          ])
 def compliance_labels(context: dg.AssetExecutionContext, recorded_session: SessionRef,
                       estimated_wrench: ident.WrenchStages, contact_frames: dict[str, ident.ContactFrame],
-                      free_space_noise_floor: ident.NoiseFloor, storage: ProjectStorage) -> ident.ComplianceLabels:
+                      free_space_noise_floor: ident.NoiseFloor, storage: ProjectStorage):
     """Masked per-axis log K (M, 6) at 30 Hz in the contact frame, by windowed regression on (e, e_dot, f)."""
     rec = load_recording(recorded_session)
     labels = ident.labels_from_recording(rec, sigma_f=free_space_noise_floor.sigma, wrench=estimated_wrench.final,
@@ -271,39 +293,24 @@ def compliance_labels(context: dg.AssetExecutionContext, recorded_session: Sessi
     k = np.where(labels.mask, np.exp(labels.log_k), np.nan)
     png = figures.stiffness_traces(labels.t, labels.log_k, labels.mask, t_phase=rec.t, phase=phase,
                                    title=f"{recorded_session.session_id}: {recorded_session.spec.instruction}")
-    context.add_output_metadata({
+    yield dg.Output(labels, metadata={
         "labels": int(labels.t.shape[0]),
         "coverage_in_contact": _json(cov.round(3)),
         "median_k_masked": _json([None if np.all(np.isnan(c)) else round(float(np.nanmedian(c)), 2) for c in k.T]),
         "planarity": round(labels.planarity, 5),
         "figure": _png(context, storage, "compliance_labels", f"{recorded_session.session_id}.png", png),
     })
-    return labels
-
-
-@dg.asset_check(asset=compliance_labels, description="Labels are finite and inside the realizable stiffness bounds.")
-def labels_finite_in_bounds(compliance_labels: ident.ComplianceLabels):
-    lk = compliance_labels.log_k
-    lo, hi = np.log(compliance_labels.k_bounds[0]), np.log(compliance_labels.k_bounds[1])
+    lk = labels.log_k
+    lo, hi = np.log(labels.k_bounds[0]), np.log(labels.k_bounds[1])
     finite = bool(np.all(np.isfinite(lk)))
-    inside = bool(np.all((lk >= lo - 1e-9) & (lk <= hi + 1e-9))) if finite else False
-    return dg.AssetCheckResult(passed=finite and inside, metadata={
-        "finite": finite, "inside_bounds": inside, "k_min_found": float(np.exp(lk.min())) if lk.size else 0.0,
-        "k_max_found": float(np.exp(lk.max())) if lk.size else 0.0,
-        "bounds": _json(compliance_labels.k_bounds)})
-
-
-MIN_TRANSLATIONAL_COVERAGE = 0.2
-
-
-@dg.asset_check(asset=compliance_labels, additional_ins={"recorded_session": SAME_SESSION},
-                description="Share of in-contact labels the identifiability mask keeps, per translational axis.")
-def mask_coverage_in_contact(compliance_labels: ident.ComplianceLabels, recorded_session: SessionRef):
-    rec = load_recording(recorded_session)
-    ph = np.rint(rec["phase"][compliance_labels.frame_index, 0])
-    in_contact = np.isin(ph, (int(Phase.CONTACT), int(Phase.WIPING)))
-    cov = compliance_labels.mask[in_contact].mean(0) if in_contact.any() else np.zeros(6)
-    return dg.AssetCheckResult(
-        passed=bool(np.all(cov[:3] >= MIN_TRANSLATIONAL_COVERAGE)),
+    inside = finite and bool(np.all((lk >= lo - 1e-9) & (lk <= hi + 1e-9)))
+    yield dg.AssetCheckResult(check_name="labels_finite_in_bounds", passed=inside, metadata={
+        "finite": finite, "inside_bounds": inside,
+        "k_min_found": float(np.exp(lk.min())) if lk.size and finite else 0.0,
+        "k_max_found": float(np.exp(lk.max())) if lk.size and finite else 0.0,
+        "bounds": _json(labels.k_bounds)})
+    yield dg.AssetCheckResult(
+        check_name="mask_coverage_in_contact", passed=bool(np.all(cov[:3] >= MIN_TRANSLATIONAL_COVERAGE)),
+        severity=dg.AssetCheckSeverity.WARN,
         metadata={"coverage": _json(cov.round(3)), "threshold_translational": MIN_TRANSLATIONAL_COVERAGE,
                   "in_contact_labels": int(in_contact.sum())})

@@ -48,7 +48,7 @@ def materialization_stages(defs, exclude=frozenset()):
     yield from stages
 
 
-def run_demo(plan_name: str, force: bool) -> int:
+def run_demo(plan_name: str, force: bool, seeds: list[str]) -> int:
     home = ensure_dagster_home()
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -80,6 +80,8 @@ def run_demo(plan_name: str, force: bool) -> int:
             return 1
     for stage_keys, partitions in materialization_stages(defs, exclude={session_key}):
         keys = partitions.get_partition_keys(dynamic_partitions_store=instance) if partitions else [None]
+        if isinstance(partitions, dg.MultiPartitionsDefinition) and "seed" in partitions.partition_dimension_names:
+            keys = [k for k in keys if k.keys_by_dimension["seed"] in seeds]
         names = ", ".join(k.to_user_string() for k in stage_keys)
         for key in tqdm(keys, desc=names[:60], unit="partition" if partitions else "run", leave=True):
             result = job.execute_in_process(instance=instance, asset_selection=stage_keys, partition_key=key,
@@ -105,9 +107,12 @@ def main(argv: list[str] | None = None) -> int:
     demo = sub.add_parser("demo", help="record a campaign and materialize every asset")
     demo.add_argument("--plan", default="demo", choices=["demo", "full"])
     demo.add_argument("--force", action="store_true", help="re-record sessions already recorded")
+    demo.add_argument("--seeds", default=None, help="training/evaluation seeds, comma separated "
+                      "(default: 0 for the demo plan, 0,1,2 for the full plan)")
     args = parser.parse_args(argv)
     if args.command == "demo":
-        return run_demo(args.plan, args.force)
+        seeds = (args.seeds or ("0" if args.plan == "demo" else "0,1,2")).split(",")
+        return run_demo(args.plan, args.force, [s.strip() for s in seeds])
     return 2
 
 

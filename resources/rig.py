@@ -25,13 +25,13 @@ class RigResource(ConfigurableResource):
 class MujocoRigResource(RigResource):
     """The embedded simulated rig: two MuJoCo FR3 arms, a whiteboard and a simulated operator."""
 
-    model_seed: int = 0  # seeds the simulator's deviation from the nominal model (inertials, friction)
+    mismatch_seed: int = 7  # seeds the simulator's deviation from the nominal model (inertials, friction)
 
     def build_rig(self) -> BilateralRig:
         os.environ.setdefault("MUJOCO_GL", "egl")
         from hardware.mujoco_fr3.rig import MujocoRig, MujocoRigConfig
 
-        return MujocoRig(MujocoRigConfig(cameras=self.cameras(), model_seed=self.model_seed))
+        return MujocoRig(MujocoRigConfig(cameras=self.cameras(), mismatch_seed=self.mismatch_seed))
 
 
 class FakeRigResource(RigResource):

@@ -273,11 +273,13 @@ class WrenchEstimator:
         return np.linalg.solve(JJt, (J @ tau_ext[:, :, None]))[:, :, 0]
 
     def estimate(self, q: np.ndarray, dq: np.ndarray, tau_J: np.ndarray, *, hold: np.ndarray | None = None,
-                 bias: np.ndarray | None = None) -> WrenchStages:
+                 bias: np.ndarray | None = None, rff_axes: np.ndarray | None = None) -> WrenchStages:
         """All stages for a recording: ``q``, ``dq``, ``tau_J`` (N, 7).
 
         The session bias is ``bias`` (6,) when given, else the mean ``payload`` stage over the
-        samples selected by ``hold`` (bool (N,) or indices), else zero.
+        samples selected by ``hold`` (bool (N,) or indices), else zero. ``rff_axes`` (6,) bool
+        limits the RFF correction to the axes where it measurably helped on held-out sweeps
+        (``NoiseFloor.used_corrected``, the paper's Eq. 7 rule); None corrects every axis.
         """
         q = _check_joint("q", q)
         n = q.shape[0]
@@ -300,7 +302,12 @@ class WrenchEstimator:
             b = np.zeros(6)
             applied["session_bias"] = False
         sb = pay - b
-        rff = sb - self.rff.predict(np.hstack([q, dq])) if self.rff is not None else sb
+        if self.rff is not None:
+            axes = np.ones(6, bool) if rff_axes is None else np.asarray(rff_axes, bool).reshape(6)
+            rff = sb - self.rff.predict(np.hstack([q, dq])) * axes
+            applied["rff_axes"] = axes.tolist()
+        else:
+            rff = sb
         return WrenchStages(raw=raw, payload=pay, session_bias=sb, rff=rff, bias=b, applied=applied)
 
 
