@@ -76,3 +76,17 @@ def test_missing_field_is_named():
     with pytest.raises(ValueError, match="rms_est"):
         results_frame([{"policy": "x", "seed": 0, "referent": "left", "manner": "firmly", "frozen": False,
                         "success": True, "removal": 1.0, "peak_est": 1.0, "stopped": False}])
+
+
+def test_profiles_and_figures():
+    from compliance.evaluation import PROFILES, evaluation_cells
+    from compliance.evaluation.figures import force_traces_by_manner, video_strip
+
+    cells = list(evaluation_cells(PROFILES["demo"], ["fixed_k", "ours"], [0]))
+    assert len(cells) == 4 * (1 + 2)  # ours also frozen
+    assert len({c["seed"] for c in cells}) == 4
+    full = list(evaluation_cells(PROFILES["full"], ["ours"], [0, 1, 2], frozen_policies=()))
+    assert len(full) == 8 * 4 * 3  # n = 8 per cell per seed
+    t = np.linspace(0, 1, 10)
+    assert force_traces_by_manner({"firmly": [(t, t)], "normally": [(t, 0.5 * t)]})[:4] == b"\x89PNG"
+    assert video_strip(np.zeros((2, 3, 8, 8, 3), np.uint8), [0, 1, 2], rows=["a", "b"])[:4] == b"\x89PNG"

@@ -144,3 +144,45 @@ def replay_force(t: np.ndarray, demonstrated: np.ndarray, replayed: np.ndarray, 
     ax.legend()
     ax.set_title(title or "label replay")
     return _png(fig)
+
+
+def force_traces_by_manner(traces: Mapping[str, Sequence[tuple[np.ndarray, np.ndarray]]], *, title: str = "",
+                           ylabel: str = "estimated normal force (N)") -> bytes:
+    """Force over time per manner: ``traces[manner]`` is a list of (t (N,), f (N,)) per rollout."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(9, 3.2))
+    colours = {"normally": "#3a6fb0", "firmly": "#c0392b"}
+    for manner, runs in traces.items():
+        for j, (t, f) in enumerate(runs):
+            ax.plot(t, f, lw=0.8, alpha=0.7, color=colours.get(manner), label=manner if j == 0 else None)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel(ylabel)
+    ax.legend()
+    ax.set_title(title or "contact force by manner")
+    return _png(fig)
+
+
+def video_strip(frames: np.ndarray, times: Sequence[float] | None = None, *, rows: Sequence[str] | None = None,
+                title: str = "") -> bytes:
+    """PNG grid of frames (R, C, H, W, 3) or (C, H, W, 3) uint8: one row per rollout, one column per phase."""
+    plt = _plt()
+    f = np.asarray(frames)
+    if f.ndim == 4:
+        f = f[None]
+    if f.ndim != 5 or f.shape[-1] != 3:
+        raise ValueError(f"frames: expected (R, C, H, W, 3) or (C, H, W, 3), found {f.shape}")
+    r, c = f.shape[:2]
+    fig, axs = plt.subplots(r, c, figsize=(2.2 * c, 1.8 * r), squeeze=False)
+    for i in range(r):
+        for j in range(c):
+            ax = axs[i, j]
+            ax.imshow(f[i, j])
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if i == 0 and times is not None:
+                ax.set_title(f"t = {times[j]:.1f} s", fontsize=8)
+            if j == 0 and rows is not None:
+                ax.set_ylabel(rows[i], fontsize=8)
+    if title:
+        fig.suptitle(title)
+    return _png(fig)

@@ -586,6 +586,10 @@ def run_rollout(
         traces[key + "_policy"] = traces[key][pol]
     metrics = rollout_metrics({k.replace("_policy", ""): v for k, v in traces.items() if k.endswith("_policy")}
                               | {"cmd_log_k": traces["cmd_log_k"]}, cfg.contact_force)
+    # the peak of the estimate at 1 kHz (the protective stop watches every cycle)
+    f1 = f_est[n_hold:k_end, :3]
+    if f1.shape[0]:
+        metrics["peak_est"] = max(metrics["peak_est"], float(np.sqrt((f1 * f1).sum(1)).max()))
     metrics.update({
         "success": bool(ink.success), "removal": ink.removal, "removal_other": ink.removal_other,
         "grid_removal": ink.grid_removal, "grid_removal_other": ink.grid_removal_other,

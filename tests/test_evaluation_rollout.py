@@ -1,0 +1,65 @@
+"""Closed-loop rollouts on the simulated follower (real MuJoCo): wiping, frozen force, protective stop."""
+
+import numpy as np
+import pytest
+
+from compliance.evaluation.rollout import RolloutConfig, run_rollout, scripted_press_policy
+
+
+@pytest.fixture(scope="module")
+def rig():
+    from hardware.mujoco_fr3 import MujocoRig, MujocoRigConfig
+    from hardware.rig import CameraConfig
+
+    r = MujocoRig(MujocoRigConfig(cameras=[CameraConfig("scene", 32, 32), CameraConfig("wrist", 32, 32)]))
+    r.connect()
+    yield r
+    r.disconnect()
+
+
+CFG = RolloutConfig(bias_hold_s=0.3, strip_fractions=(0.0, 1.0), score_size=(120, 160))
+
+
+@pytest.mark.slow
+def test_pressing_on_instructed_mark_removes_its_ink_only(rig):
+    pol = scripted_press_policy(rig, "left", depth=0.01, k=[300, 300, 600, 20, 20, 20])
+    r = run_rollout(rig, pol, referent="left", manner="firmly", duration_s=8.0, seed=1, config=CFG)
+    m = r.metrics
+    assert not m["stopped"]
+    assert m["grid_removal"] > 0.2 and m["grid_removal_other"] == 0.0
+    assert m["removal"] > 0.2 and m["removal_other"] < 0.02
+    assert abs(m["removal"] - m["grid_removal"]) < 0.15  # pixel score vs ink-grid truth
+    assert 2.0 < m["rms_true"] < 20.0 and 2.0 < m["rms_est"] < 20.0
+    assert m["cmd_k_z"] == pytest.approx(600.0)
+    # Wiping the left mark scores nothing for an instruction about the right one.
+    assert r.ink.removal_other < 0.02
+    assert r.frames["strip"].shape[0] == 2
+
+
+def test_frozen_force_history_holds_first_value(rig):
+    seen = []
+
+    def pol(obs):
+        seen.append(obs["force_history"].copy())
+        x = np.asarray(obs["state"][14:20], float)
+        return {"x_eq": np.tile(x, (8, 1))}
+
+    run_rollout(rig, pol, referent="right", manner="normally", duration_s=0.5, seed=0, config=CFG, frozen_force=True)
+    assert len(seen) >= 4
+    for h in seen[1:]:
+        np.testing.assert_array_equal(h, seen[0])
+    seen.clear()
+    run_rollout(rig, pol, referent="right", manner="normally", duration_s=0.5, seed=0, config=CFG, frozen_force=False)
+    assert any(not np.array_equal(h, seen[0]) for h in seen[1:])
+    assert seen[0].shape == (20, 6)
+
+
+def test_protective_stop_on_deep_target(rig):
+    pol = scripted_press_policy(rig, "right", depth=0.08, k=[1500, 1500, 1500, 20, 20, 20], approach_s=1.0)
+    r = run_rollout(rig, pol, referent="right", manner="firmly", duration_s=4.0, seed=2, config=CFG)
+    m = r.metrics
+    assert m["stopped"] and r.stop_reason and "40" in r.stop_reason
+    assert m["t_stop"] < 4.0 and m["duration_s"] == pytest.approx(m["t_stop"] + CFG.stop_hold_s, abs=2e-3)
+    # ended safely: the estimated force at the end is far below the limit
+    assert r.traces["f_est_norm"][-1] < 40.0
+    assert m["peak_est"] > 40.0
