@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
+from numpy._core.umath import clip as _clip  # the ufunc: no Python wrapper per call
 
 from compliance.robot_model import Fr3Model
 
@@ -118,6 +119,11 @@ class BilateralCoupling:
         self.q_null = np.zeros(7)
         self.null_enabled = False
         self._tmp = np.zeros(7)
+        self._tmp2 = np.zeros(7)
+        self._eye6_reg = 1e-6 * np.eye(6)
+        self._eye7 = np.eye(7)
+        self._null_K, self._null_D, self._null_cap = config.null_K, config.null_D, config.null_cap
+        self._G_ff, self._G_fr = float(config.G_ff), float(config.G_fr)
 
     def reset(self, q_leader: np.ndarray, q_follower: np.ndarray, tau_J_leader: np.ndarray, tau_J_follower: np.ndarray) -> None:
         """Start from rest: goal at the follower, filters at the current estimates."""
@@ -136,8 +142,9 @@ class BilateralCoupling:
     def update_null_projector(self, J_leader: np.ndarray) -> None:
         """Recompute the leader nullspace projector N^T = I - J^T (J J^T)^-1 J from its TCP
         Jacobian (6, 7); called at a fraction of the control rate (the posture varies slowly)."""
-        JJt = J_leader @ J_leader.T + 1e-6 * np.eye(6)
-        self.null_projector[:] = np.eye(7) - J_leader.T @ np.linalg.solve(JJt, J_leader)
+        JJt = J_leader @ J_leader.T
+        JJt += self._eye6_reg
+        self.null_projector[:] = self._eye7 - J_leader.T @ np.linalg.solve(JJt, J_leader)
 
     def update_tau_ext(self, q_l: np.ndarray, tau_J_l: np.ndarray, q_f: np.ndarray, tau_J_f: np.ndarray) -> None:
         """Filter the firmware external-torque estimates from the latest measured torques."""
@@ -156,23 +163,23 @@ class BilateralCoupling:
         """Commands into ``tau_l`` and ``tau_f`` (gravity-free, N m)."""
         t = self._tmp
         np.subtract(q_l, self.q_goal, out=t)
-        np.clip(t, -self.max_step, self.max_step, out=t)
+        _clip(t, -self.max_step, self.max_step, out=t)
         self.q_goal += t
         tf = self.tau_f
         np.subtract(self.q_goal, q_f, out=tf)
         tf *= self.K
         np.multiply(self.D, dq_f, out=t)
         tf -= t
-        if self.config.G_ff == 1.0:
+        if self._G_ff == 1.0:
             tf += self.tau_ext_l
         else:
-            tf += self.config.G_ff * self.tau_ext_l
+            tf += self._G_ff * self.tau_ext_l
         tl = self.tau_l
-        np.multiply(self.tau_ext_f, -self.config.G_fr, out=tl)
-        c = self.config
+        np.multiply(self.tau_ext_f, -self._G_fr, out=tl)
         if self.null_enabled:
             np.subtract(self.q_null, q_l, out=t)
-            t *= c.null_K
-            t -= c.null_D * dq_l
-            np.clip(t, -c.null_cap, c.null_cap, out=t)
+            t *= self._null_K
+            np.multiply(dq_l, self._null_D, out=self._tmp2)
+            t -= self._tmp2
+            _clip(t, -self._null_cap, self._null_cap, out=t)
             tl += self.null_projector @ t

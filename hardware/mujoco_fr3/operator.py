@@ -26,6 +26,7 @@ import zlib
 from dataclasses import asdict, dataclass
 
 import numpy as np
+from numpy._core.umath import clip as _clip
 from scipy.signal import butter, sosfilt
 
 from hardware.session import MANNERS, REFERENTS, Phase
@@ -35,11 +36,13 @@ OPERATORS = ("op0", "op1", "op2", "op3")
 PHASE_DURATIONS = {
     Phase.HOLD: 1.0,
     Phase.APPROACH: 2.5,
-    Phase.PRE_CONTACT: 1.5,
+    Phase.PRE_CONTACT: 2.0,
     Phase.CONTACT: 1.0,
-    Phase.RETRACT: 2.5,
+    Phase.RETRACT: 2.0,
 }
 MIN_WIPING_S = 3.0
+PRE_CONTACT_HOVER = 0.015  # m above the board where the slow final approach starts
+PRE_CONTACT_FAST = 0.4  # fraction of the pre-contact phase spent getting there
 DEFAULT_DEMO_S = 20.0
 
 
@@ -90,12 +93,12 @@ class OperatorStyle:
         ln = lambda mu, s: float(mu * np.exp(rng.normal(0.0, s)))  # noqa: E731
         return cls(
             name=name,
-            k_free=ln(220.0, 0.15),
-            k_inplane=ln(300.0, 0.15),
+            k_free=ln(350.0, 0.15),
+            k_inplane=ln(450.0, 0.15),
             firm_inplane_factor=ln(2.2, 0.08),
             k_normal=ln(450.0, 0.15),
             firm_normal_factor=ln(1.15, 0.05),
-            k_rot=ln(15.0, 0.15),
+            k_rot=ln(25.0, 0.15),
             firm_rot_factor=ln(1.4, 0.08),
             v_over_u=ln(0.8, 0.1),
             zeta=float(np.clip(rng.normal(0.75, 0.06), 0.55, 0.95)),
@@ -195,12 +198,20 @@ def plan_demonstration(
     v_off = rng.normal(0.0, 0.004)
     start = np.asarray(start_uvw, dtype=float)
     above = np.array([cu + side * amp, cv + v_off, 0.04])
-    touch = np.array([above[0], above[1], 0.0])
+    touch = np.array([above[0], above[1], -0.002])
     pos = np.empty((n, 3))
-    for ph, a, b in ((Phase.HOLD, start, start), (Phase.APPROACH, start, above), (Phase.PRE_CONTACT, above, touch), (Phase.CONTACT, touch, touch)):
+    for ph, a, b in ((Phase.HOLD, start, start), (Phase.APPROACH, start, above), (Phase.CONTACT, touch, touch)):
         m = phase == int(ph)
         s = min_jerk((t[m] - starts[ph]) / d[ph])
         pos[m] = a + s[:, None] * (b - a)
+    # Pre-contact: down to just above the board, then a slow guarded final approach.
+    m = phase == int(Phase.PRE_CONTACT)
+    tp = (t[m] - starts[Phase.PRE_CONTACT]) / d[Phase.PRE_CONTACT]
+    hover = np.array([above[0], above[1], PRE_CONTACT_HOVER])
+    fast = PRE_CONTACT_FAST
+    pos[m] = above + min_jerk(tp / fast)[:, None] * (hover - above)
+    slow = tp > fast
+    pos[np.nonzero(m)[0][slow]] = hover + np.clip((tp[slow] - fast) / (1.0 - fast), 0.0, 1.0)[:, None] * (touch - hover)
     # Wiping: whole half strokes so the last one ends at rest at a turning point.
     m = phase == int(Phase.WIPING)
     half = 2.0 * amp / speed
@@ -210,8 +221,8 @@ def plan_demonstration(
     pos[m, 0] = cu + side * amp * np.cos(2.0 * np.pi * tw / period)
     sweep_v = min(0.3 * mark_size_uv[1], 0.012)
     pos[m, 1] = cv + v_off + sweep_v * np.sin(np.pi * tw / (1.7 * period)) ** 2 * rng.choice([-1.0, 1.0])
-    pos[m, 2] = 0.0
-    end_wipe = np.array([cu + side * amp * np.cos(2.0 * np.pi * n_half / 2.0), pos[m, 1][-1], 0.0])
+    pos[m, 2] = touch[2]
+    end_wipe = np.array([cu + side * amp * np.cos(2.0 * np.pi * n_half / 2.0), pos[m, 1][-1], touch[2]])
     m = phase == int(Phase.RETRACT)
     s = min_jerk((t[m] - starts[Phase.RETRACT]) / d[Phase.RETRACT])
     pos[m] = end_wipe + s[:, None] * (start - end_wipe)
@@ -258,7 +269,7 @@ class OperatorHand:
     """
 
     MAX_DEPTH = 0.08  # m, the deepest the operator will aim below the surface
-    MAX_CORRECTION = np.array([0.05, 0.05, 0.05, 0.3, 0.3, 0.3])  # m, rad
+    MAX_CORRECTION = np.array([0.03, 0.03, 0.005, 0.3, 0.3, 0.3])  # m, rad (no wind-up)
     RETRACT_TAU = 0.15  # s, how fast the hand lets the depth go when retracting
 
     def __init__(self, plan: HandPlan, style: OperatorStyle, R_board: np.ndarray, dt: float) -> None:
@@ -273,13 +284,16 @@ class OperatorHand:
         self._decay = np.exp(-dt / self.RETRACT_TAU)
         self.correction = np.zeros(6)  # board axes: m, rad
         self._ki_dt = style.correction_rate * dt
+        self._neg_max_corr = -self.MAX_CORRECTION
         self._e = np.zeros(6)
         self._v = np.zeros(6)
         self._F = np.zeros(6)
 
-    def wrench(self, k: int, p_b: np.ndarray, R_l: np.ndarray, v_b: np.ndarray) -> np.ndarray:
+    def wrench(self, k: int, p_b: np.ndarray, R_l: np.ndarray, v_b: np.ndarray, p_seen: np.ndarray) -> np.ndarray:
         """Hand wrench (6,) at sample ``k`` given the leader TCP position ``p_b`` (3,) in board
-        coordinates, orientation ``R_l`` (3, 3) base frame, twist ``v_b`` (6,) on board axes."""
+        coordinates, orientation ``R_l`` (3, 3) base frame, twist ``v_b`` (6,) on board axes,
+        and the eraser (follower TCP) position the operator sees, ``p_seen`` (3,) board
+        coordinates."""
         plan = self.plan
         e = self._e
         np.subtract(plan.intent_uvw[k], p_b, out=e[:3])
@@ -292,13 +306,20 @@ class OperatorHand:
         e[3] = Rb[0, 0] * r0 + Rb[0, 1] * r1 + Rb[0, 2] * r2
         e[4] = Rb[1, 0] * r0 + Rb[1, 1] * r1 + Rb[1, 2] * r2
         e[5] = Rb[2, 0] * r0 + Rb[2, 1] * r1 + Rb[2, 2] * r2
-        # The operator slowly corrects what it sees is off (not the depth while pressing).
+        # The operator slowly corrects where it sees the eraser is off the plan (integral
+        # action; not the depth while pressing, the felt force governs that).
         in_loop = plan.force_loop[k]
         c = self.correction
-        c += self._ki_dt * e
-        if in_loop:
-            c[2] -= self._ki_dt * e[2]
-        np.clip(c, -self.MAX_CORRECTION, self.MAX_CORRECTION, out=c)
+        ki = self._ki_dt
+        iu = plan.intent_uvw[k]
+        c[0] += ki * (iu[0] - p_seen[0])
+        c[1] += ki * (iu[1] - p_seen[1])
+        if not in_loop:
+            c[2] += ki * (iu[2] - p_seen[2])
+        c[3] += ki * e[3]
+        c[4] += ki * e[4]
+        c[5] += ki * e[5]
+        _clip(c, self._neg_max_corr, self.MAX_CORRECTION, out=c)
         e += c
         F = self._F
         np.multiply(plan.K[k], e, out=F)

@@ -14,6 +14,7 @@ the joint torques and contact wrench that act at state k under that command.
 from __future__ import annotations
 
 import datetime as _dt
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -153,6 +154,10 @@ class MujocoRig(BilateralRig):
             index.ink_cells_uv, {m.name: m.rgba for m in self.scene.marks}, self.scene.eraser.pad_size, rate=self.config.ink_rate
         )
         self._leader_base = np.asarray(self.scene.leader_base, dtype=float)
+        self._R_board = self.scene.base_R_board
+        self._c_board = np.asarray(self.scene.board_center, dtype=float)
+        yaw = np.deg2rad(self.scene.eraser.yaw_deg)
+        self._pad_x = np.array([np.cos(yaw), np.sin(yaw), 0.0])
         self.reset_posture(self._postures.start, self._postures.start)
 
     def disconnect(self) -> None:
@@ -185,10 +190,15 @@ class MujocoRig(BilateralRig):
         )
         self._tau_J = self._tau_J_true + self._stream_err.next()
         self._tau_cmd = np.zeros(14)
-        self._drag = np.zeros(6)
+        self._drag = np.zeros(6)  # board on pad, about the TCP
+        self._xfrc = np.zeros(6)
         self._drag_on = False
+        self._wrench_last = np.zeros(6)
         self._vel6 = np.zeros(6)
         self._n_board = self.scene.base_R_board[:, 2].copy()
+        self._n_tuple = tuple(float(x) for x in self._n_board)
+        sc = self.scene
+        self._friction_consts = (sc.board_friction, sc.friction_v0, sc.friction_torsion_radius, sc.friction_w0)
         self._normal_force = 0.0
         self.t = 0.0
         self.ink.reset()
@@ -230,6 +240,7 @@ class MujocoRig(BilateralRig):
         mujoco.mj_step2(m, d)
         a = self.index.contact_sensor_adr
         self._normal_force = -float(d.sensordata[a : a + 3] @ self._n_board)
+        self._contact_wrench(self._wrench_last)
         true_joint_torque(m, d, out=self._tau_J_true)
         self._tau_J = self._tau_J_true + self._stream_err.next()
         self._check_warnings()
@@ -248,27 +259,42 @@ class MujocoRig(BilateralRig):
                 d.xfrc_applied[b] = 0.0
                 self._drag_on = False
             return
-        sc = self.scene
-        n = self._n_board
+        mu, v0f, rt, w0f = self._friction_consts
+        n0, n1, n2 = self._n_tuple
         vel = self._vel6
         mujoco.mj_objectVelocity(self.model, d, mujoco.mjtObj.mjOBJ_BODY, b, vel, 0)
-        w, v = vel[:3], vel[3:]
-        vn = float(v @ n)
-        vt = v - vn * n
-        speed = float(np.sqrt(vt @ vt))
-        mu_n = sc.board_friction * normal_force
+        w0, w1, w2, v0, v1, v2 = vel
+        vn = v0 * n0 + v1 * n1 + v2 * n2
+        t0, t1, t2 = v0 - vn * n0, v1 - vn * n1, v2 - vn * n2
+        speed = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
+        mu_n = mu * normal_force
         if speed > 1e-12:
-            drag[:3] = vt * (-mu_n * np.tanh(speed / sc.friction_v0) / speed)
+            g = -mu_n * math.tanh(speed / v0f) / speed
+            drag[0], drag[1], drag[2] = g * t0, g * t1, g * t2
         else:
-            drag[:3] = 0.0
-        drag[3:] = n * (-mu_n * sc.friction_torsion_radius * np.tanh(float(w @ n) / sc.friction_w0))
-        d.xfrc_applied[b] = drag
+            drag[0] = drag[1] = drag[2] = 0.0
+        tq = -mu_n * rt * math.tanh((w0 * n0 + w1 * n1 + w2 * n2) / w0f)
+        drag[3], drag[4], drag[5] = tq * n0, tq * n1, tq * n2
+        # xfrc_applied acts at the body's CoM point (xipos), not at the TCP: move the moment.
+        x = self._xfrc
+        x[:] = drag
+        r0, r1, r2 = d.xpos[b] - d.xipos[b]
+        x[3] += r1 * drag[2] - r2 * drag[1]
+        x[4] += r2 * drag[0] - r0 * drag[2]
+        x[5] += r0 * drag[1] - r1 * drag[0]
+        d.xfrc_applied[b] = x
         self._drag_on = True
 
     def true_contact_wrench(self) -> np.ndarray:
-        """Wrench (6,) of the eraser on the board at the current state, base frame, about the TCP."""
+        """Wrench (6,) of the eraser on the board during the last cycle (the state ``read_state``
+        returned before the last ``step``), base frame, about the TCP (N, N m)."""
         self._check_connected()
-        return self._contact_wrench(np.empty(6))
+        return self._wrench_last.copy()
+
+    def true_joint_torque(self) -> np.ndarray:
+        """Noise-free link-side joint torques (14,) N m of the last cycle, follower then leader."""
+        self._check_connected()
+        return self._tau_J_true.copy()
 
     def _contact_wrench(self, out: np.ndarray) -> np.ndarray:
         s = self.data.sensordata
@@ -297,6 +323,9 @@ class MujocoRig(BilateralRig):
         r = self._renderers.get(cam.name)
         if r is None:
             r = mujoco.Renderer(self.model, height=cam.height, width=cam.width)
+            # Shadows and reflections quadruple the CPU (Mesa) render time; the task needs neither.
+            r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+            r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
             self._renderers[cam.name] = r
         return r
 
@@ -318,10 +347,9 @@ class MujocoRig(BilateralRig):
     def _wipe(self, normal_force: float) -> None:
         d = self.data
         b = self.index.tcp_body["follower"]
-        R = self.scene.base_R_board
-        uvw = (d.xpos[b] - np.asarray(self.scene.board_center)) @ R
-        yaw = np.deg2rad(self.scene.eraser.yaw_deg)
-        x_pad = d.xmat[b].reshape(3, 3) @ np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        R = self._R_board
+        uvw = (d.xpos[b] - self._c_board) @ R
+        x_pad = d.xmat[b].reshape(3, 3) @ self._pad_x
         axis_uv = x_pad @ R[:, :2]
         if uvw[2] > 0.01:  # not at the board: only remember where the pad is
             normal_force = 0.0
@@ -347,12 +375,20 @@ class MujocoRig(BilateralRig):
         program = build_program(spec, self.scene, self.fr3, self.postures, self.dt)
         layout = self.channel_layout
         sink = open_sink(self.metadata_for(spec, program), layout)
+        close = getattr(sink, "close", None)
         wall0 = time.perf_counter()
-        stats = self._run(spec, program, sink, layout)
+        try:
+            stats = self._run(spec, program, sink, layout)
+        except BaseException as exc:
+            if callable(close):  # mark the recording aborted (the MCAP writer keeps the prefix)
+                try:
+                    close(complete=False, reason=f"{type(exc).__name__}: {exc}")
+                except TypeError:
+                    close()
+            raise
         wall = time.perf_counter() - wall0
         n = program.n_steps
-        close = getattr(sink, "close", None)
-        if callable(close):
+        if callable(close):  # the rig opens, writes and closes the sink
             close()
         return {
             "session_id": spec.session_id,
@@ -390,7 +426,6 @@ class MujocoRig(BilateralRig):
         qpos, qvel, xpos, xquat, xmat = d.qpos, d.qvel, d.xpos, d.xquat, d.xmat
         ctrl, qfrc_applied = d.ctrl, d.qfrc_applied
         armature = m.dof_armature[:14].copy()
-        tau_lim = np.tile(TAU_MAX, 2)
 
         s_lq, s_ldq, s_ltj, s_ltc, s_lp = (sl[f"leader.{k}"] for k in ("q", "dq", "tau_J", "tau_cmd", "pose"))
         s_fq, s_fdq, s_ftj, s_ftc, s_fp = (sl[f"follower.{k}"] for k in ("q", "dq", "tau_J", "tau_cmd", "pose"))
@@ -472,7 +507,8 @@ class MujocoRig(BilateralRig):
                 np.subtract(xpos[b_l], base_l, out=p_b)
                 p_b -= c_board
                 pb = R.T @ p_b
-                F = hand.wrench(k, pb, xmat[b_l].reshape(3, 3), Jb @ dql)
+                np.subtract(xpos[b_f], c_board, out=p_b)
+                F = hand.wrench(k, pb, xmat[b_l].reshape(3, 3), Jb @ dql, R.T @ p_b)
                 qfrc_applied[7:14] = Jb.T @ F
                 if k % null_every == 0:
                     coupling.update_null_projector(jac[:, 7:14])
@@ -501,9 +537,8 @@ class MujocoRig(BilateralRig):
             coupling.compute(ql, dql, qf, dqf)
             sample[s_ftc] = coupling.tau_f
             sample[s_ltc] = coupling.tau_l
-            ctrl[0:7] = coupling.tau_f
+            ctrl[0:7] = coupling.tau_f  # MuJoCo clamps to the torque limits (ctrlrange)
             ctrl[7:14] = coupling.tau_l
-            np.clip(ctrl, -tau_lim, tau_lim, out=ctrl)
             if fn > 0.0 or self._drag_on:
                 self._pad_friction(fn)
 
@@ -541,12 +576,14 @@ class MujocoRig(BilateralRig):
                     sink.write_frame(c.name, t, r.render())
                     n_frames[c.name] += 1
                 next_frame += frame_dt
-            if d.warning.number.any():
+            if k % 100 == 0:
                 self._check_warnings()
             mujoco.mj_step1(m, d)
+        self._check_warnings()
         self._tau_J = tau_J.copy()
         self._tau_cmd[:] = ctrl[:14]
         self._normal_force = fn
+        self._wrench_last[:] = wrench
         self.t = n * dt
         qfrc_applied[:] = 0.0
         return {"frames": n_frames, "max_force": max_force}

@@ -113,9 +113,11 @@ class CameraPose:
 
 
 DEFAULT_CAMERA_POSES: dict[str, CameraPose] = {
-    "scene": CameraPose("world", (0.05, 0.50, 1.20), (0.55, 0.0, 0.60), fovy=45.0),
+    # Above and behind the follower, looking down the board: both marks in view, "left" on the
+    # image's left, the arm entering from the bottom.
+    "scene": CameraPose("world", (0.40, 0.0, 1.40), (0.58, 0.0, 0.58), up=(1.0, 0.0, 0.0), fovy=55.0),
     # On the flange beside the eraser, looking along the tool at the board.
-    "wrist": CameraPose("flange", (0.0, 0.085, 0.0), (0.0, 0.0, 0.22), up=(1.0, 0.0, 0.0), fovy=70.0),
+    "wrist": CameraPose("flange", (0.0, 0.11, 0.0), (0.0, 0.0, 0.35), up=(1.0, 0.0, 0.0), fovy=75.0),
 }
 
 
@@ -142,7 +144,7 @@ class SceneConfig:
         InkMark("left", (-0.12, 0.0), (0.10, 0.06), (0.85, 0.08, 0.06, 1.0)),
         InkMark("right", (0.12, 0.0), (0.10, 0.06), (0.06, 0.18, 0.85, 1.0)),
     )
-    ink_cell: float = 0.005  # ink grid resolution (m)
+    ink_cell: float = 0.0075  # ink grid resolution (m); each cell is a geom, which costs step time
     eraser: EraserConfig = field(default_factory=EraserConfig)
     leader_base: tuple[float, float, float] = (-1.6, 0.0, 0.0)
     camera_poses: dict[str, CameraPose] = field(default_factory=lambda: dict(DEFAULT_CAMERA_POSES))
@@ -235,10 +237,10 @@ class ModelMismatch:
     def sample(
         cls,
         seed: int,
-        mass_rel_sigma: float = 0.03,
-        com_sigma: float = 0.004,
+        mass_rel_sigma: float = 0.02,
+        com_sigma: float = 0.002,
         friction_rel_sigma: float = 0.2,
-        coulomb_scale: float = 0.5,
+        coulomb_scale: float = 0.15,
     ) -> ModelMismatch:
         """Seeded draw: masses by a few percent, CoMs by a few mm, friction around Menagerie's."""
         rng = np.random.default_rng([int(seed), 0x5EED])

@@ -52,7 +52,7 @@ class TorqueSensorConfig:
     """
 
     noise_std: tuple[float, ...] = (0.08, 0.08, 0.08, 0.08, 0.04, 0.04, 0.03)
-    drift_std: tuple[float, ...] = (0.15, 0.15, 0.12, 0.12, 0.05, 0.05, 0.04)
+    drift_std: tuple[float, ...] = (0.10, 0.10, 0.08, 0.08, 0.04, 0.04, 0.03)
     drift_tau_s: float = 40.0
 
     def __post_init__(self) -> None:
