@@ -66,21 +66,24 @@ def main() -> None:
     rig.connect()
     step_us = bare_step_us(rig)
     print(f"bare mj_step of the two-arm model: {step_us:.1f} us/step = {1000.0 / step_us:.1f}x real time")
-    runs = [False] if args.no_cameras_only else [False, True]
+    runs = [(False, False), (False, True)] if args.no_cameras_only else [(False, False), (False, True), (True, False)]
     with tempfile.TemporaryDirectory() as tmp:
-        for cams in runs:
+        for cams, null in runs:
             spec = SessionSpec(
                 f"bench-{'cam' if cams else 'nocam'}", "demonstration", seed=0, duration_s=args.duration,
                 operator="op0", referent="left", manner="normally", cameras=cams, camera_hz=args.camera_hz,
             )
-            open_sink, kind = sink_factory(Path(tmp), spec.session_id)
+            if null:  # reference: the rig alone, without the writer's cost
+                open_sink, kind = (lambda metadata, layout: NullSink()), "null sink (reference)"
+            else:
+                open_sink, kind = sink_factory(Path(tmp), spec.session_id)
             t0 = time.perf_counter()
             summary = rig.record_session(spec, open_sink)
             wall = time.perf_counter() - t0
             per_step = wall / summary["n_samples"] * 1e6
             label = f"cameras on ({args.camera_hz:g} Hz, {len(rig.config.cameras)} x 224x224)" if cams else "cameras off"
             print(
-                f"{label:38s} sink: {kind}: {summary['duration_s']:.0f} s recorded in {wall:.2f} s wall "
+                f"{label:34s} [{kind}] {summary['duration_s']:.0f} s recorded in {wall:.2f} s wall "
                 f"= {summary['duration_s'] / wall:.1f}x real time; {per_step:.1f} us/step "
                 f"= {per_step / step_us:.1f}x bare mj_step; frames {summary['frames']}"
             )

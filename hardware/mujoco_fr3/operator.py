@@ -235,7 +235,6 @@ def plan_demonstration(
     vel = np.gradient(pos - tremor, dt, axis=0)
 
     # Impedance schedule: free-space stiffness, blending into the contact stiffness.
-    contact_w = np.zeros(n)
     blend = 0.4
     c0 = starts[Phase.CONTACT] - 0.3
     c1 = starts[Phase.RETRACT]

@@ -25,7 +25,7 @@ from compliance.robot_model import Fr3Model
 from hardware.mujoco_fr3.coupling import BilateralCoupling, CouplingConfig, EndEffectorLoad, FirmwareModel
 from hardware.mujoco_fr3.ink import InkBoard
 from hardware.mujoco_fr3.operator import OPERATORS
-from hardware.mujoco_fr3.scene import ARMS, TAU_MAX, TIMESTEP, ModelMismatch, SceneConfig, build_model
+from hardware.mujoco_fr3.scene import TAU_MAX, TIMESTEP, ModelMismatch, SceneConfig, build_model
 from hardware.mujoco_fr3.sessions import LEADER_KD, LEADER_KP, WORKSPACE_BOX, Postures, SessionProgram, build_program
 from hardware.mujoco_fr3.torque_sensor import StreamingSensorError, TorqueSensorConfig, sensor_error, true_joint_torque
 from hardware.rig import ArmState, BilateralRig, BilateralState, CameraConfig, RigConfig, SinkFactory
@@ -429,6 +429,11 @@ class MujocoRig(BilateralRig):
 
         s_lq, s_ldq, s_ltj, s_ltc, s_lp = (sl[f"leader.{k}"] for k in ("q", "dq", "tau_J", "tau_cmd", "pose"))
         s_fq, s_fdq, s_ftj, s_ftc, s_fp = (sl[f"follower.{k}"] for k in ("q", "dq", "tau_J", "tau_cmd", "pose"))
+        tJf, tJl = sample[s_ftj], sample[s_ltj]  # views: the coupling reads last cycle's values
+        tJf[:] = tau_J[0:7]
+        tJl[:] = tau_J[7:14]
+        ctrl_f, ctrl_l = d.ctrl[0:7], d.ctrl[7:14]
+        coupling.tau_f, coupling.tau_l = ctrl_f, ctrl_l
         i_phase, i_cal = sl["phase"].start, sl["calibration_pose"].start
         s_w, s_ip, s_hk, s_hd = sl["truth.contact_wrench"], sl["truth.intent_pose"], sl["truth.hand_stiffness"], sl["truth.hand_damping"]
         i_if, s_ink = sl["truth.intended_force"].start, sl["truth.ink_remaining"]
@@ -447,7 +452,13 @@ class MujocoRig(BilateralRig):
         ip_off = np.zeros(3)
         q_off, q_int = np.zeros(4), np.zeros(4)
         q_int_xyzw = intent[0, 3:].copy()
-        hand_K, hand_D, f_int = program.hand_K, program.hand_D, program.intended_force
+        # Precomputed per-sample rows of the channels that are adjacent in the layout.
+        if not (i_cal == i_phase + 1 and s_hd.start == s_hk.stop and i_if == s_hd.stop):
+            raise RuntimeError(f"{self.name}: unexpected channel layout {layout.channels}")
+        s_pc = slice(i_phase, i_cal + 1)
+        s_kdf = slice(s_hk.start, i_if + 1)
+        phase_cal = np.column_stack([program.phase, program.calibration_pose]).astype(float)
+        hand_kdf = np.column_stack([program.hand_K, program.hand_D, program.intended_force])
         hand = program.hand
         joint_ref, joint_vel, kp, kd = program.joint_ref, program.joint_vel_ref, program.kp, program.kd
         tmp7 = np.zeros(7)
@@ -462,6 +473,7 @@ class MujocoRig(BilateralRig):
         Jb = np.zeros((6, 7))
         p_b = np.zeros(3)
         n_depth = R[:, 2].copy()
+        n0, n1, n2 = (float(x) for x in n_depth)
 
         ink_every = max(1, int(round(1.0 / (self.config.ink_hz * dt))))
         sensor_adr = ix.contact_sensor_adr
@@ -533,12 +545,10 @@ class MujocoRig(BilateralRig):
                 sample[s_ip] = intent[k]
 
             # coupling, from the torques measured last cycle
-            coupling.update_tau_ext(ql, tau_J[7:14], qf, tau_J[0:7])
-            coupling.compute(ql, dql, qf, dqf)
-            sample[s_ftc] = coupling.tau_f
-            sample[s_ltc] = coupling.tau_l
-            ctrl[0:7] = coupling.tau_f  # MuJoCo clamps to the torque limits (ctrlrange)
-            ctrl[7:14] = coupling.tau_l
+            coupling.update_tau_ext(ql, tJl, qf, tJf)
+            coupling.compute(ql, dql, qf, dqf)  # writes straight into ctrl (clamped by MuJoCo)
+            sample[s_ftc] = ctrl_f
+            sample[s_ltc] = ctrl_l
             if fn > 0.0 or self._drag_on:
                 self._pad_friction(fn)
 
@@ -547,12 +557,13 @@ class MujocoRig(BilateralRig):
             # measured torques at state k
             np.multiply(armature, d.qacc[:14], out=tau_true)
             np.subtract(d.qfrc_actuator[:14], tau_true, out=tau_true)
-            np.add(tau_true, err[k], out=tau_J)
-            sample[s_ftj] = tau_J[0:7]
-            sample[s_ltj] = tau_J[7:14]
-            if sensordata[sensor_adr] != 0.0 or sensordata[sensor_adr + 1] != 0.0 or sensordata[sensor_adr + 2] != 0.0:
+            e_k = err[k]
+            np.add(tau_true[0:7], e_k[0:7], out=tJf)  # measured torques, straight into the sample
+            np.add(tau_true[7:14], e_k[7:14], out=tJl)
+            s0, s1, s2 = sensordata[sensor_adr], sensordata[sensor_adr + 1], sensordata[sensor_adr + 2]
+            if s0 != 0.0 or s1 != 0.0 or s2 != 0.0:
                 self._contact_wrench(wrench)
-                fn = -float(sensordata[sensor_adr : sensor_adr + 3] @ n_depth)
+                fn = -(s0 * n0 + s1 * n1 + s2 * n2)
                 if fn > max_force:
                     max_force = fn
             else:
@@ -563,11 +574,8 @@ class MujocoRig(BilateralRig):
                 self._wipe(fn)
                 ink_left = self.ink.remaining()
             sample[s_ink] = ink_left
-            sample[i_phase] = ph
-            sample[i_cal] = cal[k]
-            sample[s_hk] = hand_K[k]
-            sample[s_hd] = hand_D[k]
-            sample[i_if] = f_int[k]
+            sample[s_pc] = phase_cal[k]
+            sample[s_kdf] = hand_kdf[k]
             write_state(t, sample)
             if t + 1e-9 >= next_frame:
                 for c in cams:
@@ -580,7 +588,7 @@ class MujocoRig(BilateralRig):
                 self._check_warnings()
             mujoco.mj_step1(m, d)
         self._check_warnings()
-        self._tau_J = tau_J.copy()
+        self._tau_J = np.concatenate([tJf, tJl])
         self._tau_cmd[:] = ctrl[:14]
         self._normal_force = fn
         self._wrench_last[:] = wrench
