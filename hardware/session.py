@@ -73,7 +73,7 @@ STATE_CHANNELS: dict[str, int] = {
 TRUTH_CHANNELS: dict[str, int] = {
     "truth.contact_wrench": 6,  # true wrench of the eraser on the board, base frame, about the TCP
     "truth.intent_pose": 7,  # operator's intended hand pose
-    "truth.hand_stiffness": 6,  # operator hand stiffness, [N/m x3, N m/rad x3], base frame axes
+    "truth.hand_stiffness": 6,  # operator hand stiffness [N/m x3, N m/rad x3], board axes [u, v, n, ru, rv, rn]
     "truth.hand_damping": 6,
     "truth.intended_force": 1,  # normal force the operator aims for (N)
     "truth.ink_remaining": 2,  # fraction of ink left on [left, right] marks

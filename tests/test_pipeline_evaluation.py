@@ -32,11 +32,11 @@ def test_new_checkpoint_sensor_evaluates_exactly_that_checkpoint_once():
 
 def test_tables_refresh_after_a_successful_evaluation_run():
     with dg.instance_for_test() as instance:
-        run = instance.create_run_for_job(defs.resolve_job_def("evaluate_policies"), run_id="r1")
+        run = instance.create_run_for_job(defs.resolve_job_def("evaluate_policies"))
         event = dg.DagsterEvent(event_type_value="PIPELINE_SUCCESS", job_name=run.job_name)
         ctx = dg.build_run_status_sensor_context(sensor_name=tables_after_rollouts.name, dagster_instance=instance,
                                                  dagster_run=run, dagster_event=event)
-        assert tables_after_rollouts(ctx).run_key == "tables-r1"
+        assert tables_after_rollouts(ctx).run_key == f"tables-{run.run_id}"
 
 
 def test_evaluation_assets_and_schedule_are_defined():
