@@ -13,6 +13,10 @@ from pathlib import Path
 from resources.storage import PROJECT_ROOT, default_data_dir
 
 
+# Progress bars speak on the console; Dagster's event log (in the UI) keeps every event.
+QUIET = {"loggers": {"console": {"config": {"log_level": "WARNING"}}}}
+
+
 def ensure_dagster_home() -> Path:
     home = Path(os.environ.setdefault("DAGSTER_HOME", str(Path(default_data_dir()) / "dagster_home")))
     home.mkdir(parents=True, exist_ok=True)
@@ -52,6 +56,9 @@ def run_demo(plan_name: str, force: bool, seeds: list[str]) -> int:
     home = ensure_dagster_home()
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    # The demo records small camera frames: rendering dominates recording time on a CPU.
+    os.environ.setdefault("FREE_COMPLIANCE_CAMERA_PX", "96" if plan_name == "demo" else "224")
+    os.environ.setdefault("FREE_COMPLIANCE_PROFILE", plan_name)
     import dagster as dg
     from tqdm import tqdm
 
@@ -72,7 +79,7 @@ def run_demo(plan_name: str, force: bool, seeds: list[str]) -> int:
           f"(rig: {os.environ.get('FREE_COMPLIANCE_RIG', 'mujoco')})", flush=True)
     started = time.perf_counter()
     for sid in tqdm(todo, desc="recording sessions", unit="session"):
-        result = job.execute_in_process(instance=instance, partition_key=sid,
+        result = job.execute_in_process(instance=instance, partition_key=sid, run_config=QUIET,
                                         asset_selection=[session_key], raise_on_error=False)
         if not result.success:
             print(f"recording {sid} failed; see `dagster dev -w workspace.yaml` (run {result.run_id})",
@@ -85,7 +92,7 @@ def run_demo(plan_name: str, force: bool, seeds: list[str]) -> int:
         names = ", ".join(k.to_user_string() for k in stage_keys)
         for key in tqdm(keys, desc=names[:60], unit="partition" if partitions else "run", leave=True):
             result = job.execute_in_process(instance=instance, asset_selection=stage_keys, partition_key=key,
-                                            raise_on_error=False)
+                                            run_config=QUIET, raise_on_error=False)
             if not result.success:
                 print(f"materializing {names} ({key or 'unpartitioned'}) failed; run {result.run_id}",
                       file=sys.stderr)

@@ -66,12 +66,13 @@ class FrankaRigResource(RigResource):
 
 def rig_resource_from_env() -> RigResource:
     """``FREE_COMPLIANCE_RIG`` = ``mujoco`` (default) | ``fake`` | ``franka`` (addresses from
-    ``FRANKA_LEADER`` and ``FRANKA_FOLLOWER``)."""
+    ``FRANKA_LEADER`` and ``FRANKA_FOLLOWER``); camera size ``FREE_COMPLIANCE_CAMERA_PX`` (224)."""
     kind = os.environ.get("FREE_COMPLIANCE_RIG", "mujoco")
+    px = int(os.environ.get("FREE_COMPLIANCE_CAMERA_PX", "224"))
     if kind == "mujoco":
-        return MujocoRigResource()
+        return MujocoRigResource(camera_width=px, camera_height=px)
     if kind == "fake":
-        return FakeRigResource()
+        return FakeRigResource(camera_width=px, camera_height=px)
     if kind == "franka":
         missing = [v for v in ("FRANKA_LEADER", "FRANKA_FOLLOWER") if not os.environ.get(v)]
         if missing:
