@@ -186,3 +186,45 @@ def video_strip(frames: np.ndarray, times: Sequence[float] | None = None, *, row
     if title:
         fig.suptitle(title)
     return _png(fig)
+
+
+def probe_stiffness_traces(t: np.ndarray, k_commanded: np.ndarray, k_applied: np.ndarray, k_realized: np.ndarray,
+                           *, title: str = "") -> bytes:
+    """Stiffness probe, one panel per axis (log scale): commanded, applied after shaping, realized estimate.
+
+    ``t`` (M,) s; the stiffness arrays (M, 6) [N/m x3, N m/rad x3]; NaN in ``k_realized`` leaves a gap.
+    """
+    plt = _plt()
+    fig, axs = plt.subplots(3, 2, figsize=(10, 7), sharex=True)
+    for i in range(6):
+        ax = axs[i % 3, i // 3]
+        ax.plot(t, k_commanded[:, i], lw=1.0, color="#9aa9c2", label="commanded")
+        ax.plot(t, k_applied[:, i], lw=1.4, color="#3a6fb0", label="applied (shaped)")
+        ax.plot(t, k_realized[:, i], lw=1.2, color="#c0392b", label="realized (w / d)")
+        ax.set_yscale("log")
+        ax.set_ylabel(f"K_{AXES[i]} ({'N/m' if i < 3 else 'N m/rad'})")
+    axs[0, 0].legend(loc="upper right", fontsize=7)
+    for ax in axs[-1]:
+        ax.set_xlabel("time (s)")
+    fig.suptitle(title or "stiffness probe")
+    return _png(fig)
+
+
+def tank_energy_trace(t: np.ndarray, energy: np.ndarray, vetoed: np.ndarray | None = None, *,
+                      e_max: float | None = None, title: str = "") -> bytes:
+    """Energy-tank level (J) over time ``t`` (M,); ticks where ``vetoed`` (M, 6) refused an increase."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(9, 2.8))
+    ax.plot(t, energy, lw=1.2, color="#3a6fb0", label="tank energy")
+    if e_max is not None:
+        ax.axhline(e_max, color="k", ls="--", lw=0.8, label="E_max")
+    if vetoed is not None:
+        v = np.asarray(vetoed, dtype=bool).any(axis=1)
+        if v.any():
+            ax.plot(t[v], np.asarray(energy)[v], "|", color="#c0392b", ms=8, label="veto")
+    ax.set_ylim(bottom=0.0)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("energy (J)")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title(title or "energy tank")
+    return _png(fig)
