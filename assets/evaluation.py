@@ -31,20 +31,44 @@ class EvaluationConfig(dg.ConfigurableResource):
     profile: str = os.environ.get("FREE_COMPLIANCE_PROFILE", "demo")
 
 
-def _simulated_rig(rig_resource, camera_px: int):
+def _simulated_rig(rig_resource, camera_px: int | None):
+    """A fresh simulated rig like the resource's, with cameras of ``camera_px`` (None: no cameras)."""
     from hardware.mujoco_fr3.rig import MujocoRig, MujocoRigConfig
 
     device = rig_resource.build_rig()
     if not isinstance(device, MujocoRig):
         raise dg.Failure(f"policy rollouts run on the simulated follower; the rig resource is {type(device).__name__}"
                          " (real-arm rollouts: hardware.franka.FrankaRig.run_policy_rollout)")
-    cams = [type(c)(c.name, camera_px, camera_px) for c in device.config.cameras]
+    cams = [] if camera_px is None else [type(c)(c.name, camera_px, camera_px) for c in device.config.cameras]
     return MujocoRig(MujocoRigConfig(cameras=cams, mismatch_seed=device.config.mismatch_seed))
 
 
 def _contact_frame(contact_frames: dict[str, ident.ContactFrame]) -> np.ndarray:
     best = max(contact_frames.values(), key=lambda f: f.n_points)
     return np.asarray(best.R_contact_from_base, float)
+
+
+@dg.asset(group_name="evaluation", kinds={"mujoco"})
+def controller_validation(context: dg.AssetExecutionContext, rig: RigResource,
+                          storage: ProjectStorage) -> pd.DataFrame:
+    """20 s sinusoidal stiffness probe on all six axes: commanded vs applied vs realized K, and the energy tank."""
+    from compliance.evaluation.probe import probe_table, run_stiffness_probe
+
+    sim = _simulated_rig(rig, None)
+    with sim:
+        result = run_stiffness_probe(sim)
+    table = probe_table(result)
+    storage.write_artifact("controller_validation", "probe.parquet", table.to_parquet(index=False))
+    context.add_output_metadata({
+        "table": dg.MetadataValue.md(table.round(3).to_markdown(index=False)),
+        "stiffness_figure": _png(context, storage, "controller_validation", "stiffness.png",
+                                 result.figures["stiffness"]),
+        "tank_figure": _png(context, storage, "controller_validation", "tank.png", result.figures["tank"]),
+        "tank_min_J": round(float(np.min(result.tank_energy)), 4),
+        "tank_max_J": round(float(np.max(result.tank_energy)), 4),
+        "vetoes": int(np.sum(result.vetoed)),
+    })
+    return table
 
 
 @dg.asset(group_name="evaluation", partitions_def=policy_seed_partitions, kinds={"mujoco"})

@@ -41,6 +41,6 @@ def test_tables_refresh_after_a_successful_evaluation_run():
 
 def test_evaluation_assets_and_schedule_are_defined():
     graph = defs.resolve_asset_graph()
-    for name in ("policy_rollouts", "evaluation_tables", "trained_policies"):
+    for name in ("controller_validation", "policy_rollouts", "evaluation_tables", "trained_policies"):
         assert graph.has(dg.AssetKey(name)), name
     assert {s.name for s in defs.schedules} == {"nightly_policy_evaluation"}

@@ -50,8 +50,19 @@ def episode_from_session(recording, labels: ComplianceLabels, wrench: np.ndarray
     wrench = np.asarray(wrench, float)
     if wrench.shape != (recording.n_samples, 6):
         raise ValueError(f"wrench: expected shape ({recording.n_samples}, 6), found {wrench.shape}")
-    idx = np.asarray(labels.frame_index, np.int64)
-    t = recording.t[idx]
+    idx_all = np.asarray(labels.frame_index, np.int64)
+    t_all = recording.t[idx_all]
+    # Labels past the first or last camera frame (the window tail) are dropped; a gap inside is an error.
+    covered = np.ones(len(t_all), bool)
+    for cam in CAMERAS:
+        ct = recording.cameras[cam].t
+        covered &= (t_all >= ct[0] - max_frame_offset_s) & (t_all <= ct[-1] + max_frame_offset_s)
+    keep = np.flatnonzero(covered)
+    if keep.size == 0:
+        raise ValueError(f"session {spec.session_id}: no label time lies within the camera streams")
+    sel = slice(int(keep[0]), int(keep[-1]) + 1)
+    idx = idx_all[sel]
+    t = t_all[sel]
     images = {}
     for cam in CAMERAS:
         stream = recording.cameras[cam]
@@ -71,6 +82,6 @@ def episode_from_session(recording, labels: ComplianceLabels, wrench: np.ndarray
         session_id=spec.session_id, operator=spec.operator, manner=spec.manner, referent=spec.referent,
         timestamp=np.arange(len(idx), dtype=np.float64) / fps, images=images, state=state,
         force_history=history, x_eq=pose6_from_pose7(recording["leader.pose"][idx]).astype(np.float32),
-        log_k=labels.log_k.astype(np.float32), log_k_mask=labels.mask.astype(bool), fps=fps,
+        log_k=labels.log_k[sel].astype(np.float32), log_k_mask=labels.mask[sel].astype(bool), fps=fps,
         extras={"R_contact_from_base": labels.R_contact_from_base.tolist()},
     )
