@@ -115,7 +115,7 @@ def label_validation(context: dg.AssetExecutionContext, compliance_labels: dict[
     if any(err.values()) and err["raw"]:
         tables["wrench_rmse_in_contact"] = pd.DataFrame(
             {s: np.sqrt(np.mean(np.concatenate(err[s]) ** 2, axis=0)) for s in ident.STAGES},
-            index=list(figures.FORCE_AXES)).T
+            index=list(figures.FORCE_AXES)).T.rename_axis("stage").reset_index()
     cov_df = pd.DataFrame(coverage_rows)
     tables["mask_coverage"] = cov_df
     episodes = pd.DataFrame(episode_rows)
@@ -147,7 +147,8 @@ def label_validation(context: dg.AssetExecutionContext, compliance_labels: dict[
         "sigma_f": _json(free_space_noise_floor.sigma.round(4)),
     }
     if "wrench_rmse_in_contact" in tables:
-        meta["wrench_rmse_in_contact"] = dg.MetadataValue.md(tables["wrench_rmse_in_contact"].round(4).to_markdown())
+        meta["wrench_rmse_in_contact"] = dg.MetadataValue.md(
+            tables["wrench_rmse_in_contact"].round(4).to_markdown(index=False))
     for name, df in tables.items():
         storage.write_artifact("label_validation", f"{name}.parquet", df.to_parquet(index=False))
     context.add_output_metadata(meta)

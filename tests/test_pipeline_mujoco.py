@@ -1,0 +1,78 @@
+"""The identification graph end to end on the MuJoCo rig, checked against what the simulator knows."""
+
+import dagster as dg
+import numpy as np
+import pandas as pd
+import pytest
+
+from hardware.campaign import CampaignPlan
+from pipelines.campaign import register_plan
+from pipelines.cli import QUIET
+from pipelines.definitions import build_definitions
+from resources.rig import MujocoRigResource
+from resources.storage import ProjectStorage
+
+pytestmark = pytest.mark.slow
+
+UP_TO_LABELS = ["payload_calibration", "rff_bias_model", "free_space_noise_floor", "session_wrench_bias",
+                "estimated_wrench", "contact_frames", "compliance_labels"]
+
+
+@pytest.fixture(scope="module")
+def materialized(tmp_path_factory):
+    data = str(tmp_path_factory.mktemp("data"))
+    defs = build_definitions(data, rig=MujocoRigResource())
+    plan = CampaignPlan(sweeps_per_speed=2, held_out_sweeps_per_speed=1, sweep_duration_s=6.0, operators=("op1",),
+                        demonstration_duration_s=12.0, cameras=False)
+    job = defs.resolve_implicit_global_asset_job_def()
+    with dg.instance_for_test() as instance:
+        ids = register_plan(plan, ProjectStorage(base_dir=data), instance)
+        for sid in ids:
+            assert job.execute_in_process(instance=instance, partition_key=sid, run_config=QUIET,
+                                          asset_selection=[dg.AssetKey("recorded_session")]).success, sid
+        demos = [i for i in ids if i.startswith("demo-")]
+        stages = [(["payload_calibration", "rff_bias_model", "free_space_noise_floor"], [None]),
+                  (["session_wrench_bias", "estimated_wrench"], demos), (["contact_frames"], [None]),
+                  (["compliance_labels"], demos), (["label_validation"], [None])]
+        checks = {}
+        for names, keys in stages:
+            for key in keys:
+                res = job.execute_in_process(instance=instance, partition_key=key, run_config=QUIET,
+                                             asset_selection=[dg.AssetKey(n) for n in names])
+                assert res.success, (names, key)
+                for ev in res.get_asset_check_evaluations():
+                    checks.setdefault(ev.check_name, []).append(ev.passed)
+        meta = {}
+        for name in UP_TO_LABELS + ["label_validation"]:
+            ev = instance.get_latest_materialization_event(dg.AssetKey(name))
+            meta[name] = {k: v.value for k, v in ev.asset_materialization.metadata.items()}
+        yield meta, checks, data
+
+
+def test_payload_recovers_the_true_eraser(materialized):
+    meta, checks, _ = materialized
+    assert meta["payload_calibration"]["mass_error_pct"] < 5.0
+    assert meta["payload_calibration"]["com_error_mm"] < 15.0
+    assert all(checks["payload_error"])
+
+
+def test_contact_frame_recovers_the_board_normal(materialized):
+    meta, checks, _ = materialized
+    # The pad tilts a little while it drags, so the TCP path is not exactly in the board plane.
+    assert meta["contact_frames"]["pooled_normal_error_deg"] < 5.0
+    assert all(checks["contact_frame_planarity"])
+
+
+def test_labels_are_in_bounds_and_the_estimate_beats_the_raw_wrench(materialized):
+    meta, checks, data = materialized
+    assert all(checks["labels_finite_in_bounds"])
+    cov = np.asarray(meta["compliance_labels"]["coverage_in_contact"])
+    assert cov[0] > 0.2 and cov[2] > 0.5  # stroke axis and board normal are identifiable
+    rmse = pd.read_parquet(f"{data}/artifacts/label_validation/wrench_rmse_in_contact.parquet").set_index("stage")
+    assert rmse.loc["payload", "fz"] < 0.5 * rmse.loc["raw", "fz"]  # removing the eraser's weight fixes fz
+
+
+def test_firmly_is_stiffer_in_plane(materialized):
+    _, _, data = materialized
+    manner = pd.read_parquet(f"{data}/artifacts/label_validation/manner_signal.parquet").set_index("axis")
+    assert manner.loc["x", "gmean_firmly"] > manner.loc["x", "gmean_normally"]
