@@ -300,3 +300,25 @@ def test_server_killed_mid_session_leaves_readable_incomplete_file(tmp_path):
         assert any(e[1] == "session_stop" for e in rec.events)
     finally:
         _kill(proc)
+
+
+def test_compliance_controller_rollout_holds_the_target_pose(connected):
+    from compliance.evaluation.simrig import pose6_from_pose7_one
+    from hardware.franka.compliance_rollout import compliance_step_fn
+
+    s0 = connected.read_state()
+    model = Fr3Model(connected.config.tcp_offset)
+    x0 = model.tcp_pose(s0.follower.q)
+    x_eq = x0 + np.array([0.02, 0.0, 0.0, 0.0, 0.0, 0.0])  # 2 cm along base x
+    k = np.array([600.0, 600.0, 600.0, 30.0, 30.0, 30.0])
+    step_fn, loop = compliance_step_fn(model, lambda t: (x_eq, k), state=s0, k0=k)
+    sink = MemorySink()
+    summary = connected.run_policy_rollout(step_fn, 2.0, sink)
+    assert summary["stop_reason"] == "completed" and not summary["protective_stop"]
+    from hardware.session import ChannelLayout
+
+    x_end = pose6_from_pose7_one(np.array(sink.rows)[-1, ChannelLayout.of(STATE_CHANNELS).slices()["follower.pose"]])
+    # The simulated joints carry friction, so a 600 N/m spring stops short of the target: it must
+    # move most of the way along x and stay put on the other axes.
+    assert x_end[0] - x0[0] > 0.01 and np.abs(x_end[1:3] - x0[1:3]).max() < 0.005
+    assert loop.last is not None and np.allclose(loop.last.k_applied, k) and not loop.last.stopped

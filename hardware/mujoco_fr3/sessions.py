@@ -268,7 +268,9 @@ def static_calibration_program(spec: SessionSpec, scene: SceneConfig, fr3: Fr3Mo
 SWEEP_SPEEDS = {
     # frequency band (Hz) and per-joint amplitude (rad)
     "slow": ((0.05, 0.25), np.array([0.30, 0.22, 0.30, 0.25, 0.45, 0.35, 0.6])),
-    "fast": ((0.25, 0.8), np.array([0.18, 0.14, 0.18, 0.16, 0.30, 0.25, 0.4])),
+    # "fast" stays near wiping speeds: faster sweeps are dominated by the inertial torque the
+    # gravity-only estimator leaves in, and would set a noise floor no demonstration sees.
+    "fast": ((0.15, 0.45), np.array([0.18, 0.14, 0.18, 0.16, 0.30, 0.25, 0.4])),
 }
 
 
