@@ -123,7 +123,9 @@ def policy_rollouts(context: dg.AssetExecutionContext, trained_policies: dict, f
             "success_rate": round(float(np.mean([r["success"] for r in rows if not r["frozen"]])), 3),
             "mean_removal": round(float(np.mean([r["removal"] for r in rows if not r["frozen"]])), 3)}
     if strips:
-        png = figures.video_strip(np.stack([s for _, s in strips]), rows=[n for n, _ in strips],
+        n_cols = max(s.shape[0] for _, s in strips)  # a protective stop ends a strip early: pad with black
+        padded = [np.concatenate([s, np.zeros((n_cols - s.shape[0], *s.shape[1:]), s.dtype)]) for _, s in strips]
+        png = figures.video_strip(np.stack(padded), rows=[n for n, _ in strips],
                                   title=f"{policy} seed {seed}")
         meta["video_strip"] = _png(context, storage, "policy_rollouts", f"{policy}-seed{seed}-strip.png", png)
     context.add_output_metadata(meta)

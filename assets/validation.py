@@ -1,5 +1,7 @@
 """Label-quality assets: the offline benchmark, Fitted-K constants, and validation against simulator truth."""
 
+import os
+
 import dagster as dg
 import numpy as np
 import pandas as pd
@@ -9,6 +11,7 @@ from assets.recording import load_recording
 from compliance import identification as ident
 from compliance.evaluation import figures
 from hardware.session import MANNERS, Phase, SessionRef
+from resources.rig import RigResource
 from resources.storage import ProjectStorage
 
 ALL_WRENCH = dg.AssetIn("estimated_wrench", metadata={"allow_missing_partitions": True})
@@ -75,6 +78,42 @@ def fitted_stiffness(context: dg.AssetExecutionContext, compliance_labels: dict[
     return k
 
 
+REPLAY_SESSIONS = int(os.environ.get("FREE_COMPLIANCE_REPLAY_SESSIONS", "2"))
+
+
+def _label_replay(context, labels: dict[str, ident.ComplianceLabels], refs: dict[str, SessionRef], rig: RigResource,
+                  storage: ProjectStorage, tables: dict) -> dict:
+    """Replay x_eq = leader pose and K = labels through the impedance controller on the simulated follower
+    (one demonstration per manner, up to ``REPLAY_SESSIONS``) and compare the contact force it produces with
+    the demonstrated one. Skipped (and said so) on real hardware, which has no ground-truth force."""
+    from compliance.evaluation.replay import replay_labels
+    from hardware.mujoco_fr3.rig import MujocoRig, MujocoRigConfig
+
+    device = rig.build_rig()
+    if not isinstance(device, MujocoRig):
+        return {"label_replay": f"skipped: needs the simulated rig, not {type(device).__name__}"}
+    first_of_manner: dict[str, str] = {}
+    for sid in sorted(labels):
+        first_of_manner.setdefault(refs[sid].spec.manner, sid)
+    picked = list(first_of_manner.values())[:REPLAY_SESSIONS]
+    sim = MujocoRig(MujocoRigConfig(cameras=[], mismatch_seed=device.config.mismatch_seed))
+    rows, meta = [], {}
+    with sim:
+        for sid in picked:
+            result = replay_labels(sim, load_recording(refs[sid]), labels[sid])
+            rows.append(result.summary())
+            if "replay_figure" not in meta:
+                sel = result.contact
+                meta["replay_figure"] = _png(context, storage, "label_validation", f"replay_{sid}.png",
+                                             figures.replay_force(result.t[sel], result.f_demo[sel],
+                                                                  result.f_replay[sel], title=f"label replay: {sid}"))
+    df = pd.DataFrame(rows)
+    tables["label_replay"] = df
+    meta["label_replay"] = dg.MetadataValue.md(df[["session_id", "rms_error_N", "correlation", "mean_demo_N",
+                                                   "mean_replay_N"]].round(3).to_markdown(index=False))
+    return meta
+
+
 def _episode_k(labels: ident.ComplianceLabels, phase: np.ndarray) -> np.ndarray:
     """Geometric-mean K (6,) of one episode over its masked in-contact labels (NaN where none)."""
     in_contact = np.isin(np.rint(phase[labels.frame_index]), CONTACT)
@@ -91,9 +130,10 @@ def _episode_k(labels: ident.ComplianceLabels, phase: np.ndarray) -> np.ndarray:
 def label_validation(context: dg.AssetExecutionContext, compliance_labels: dict[str, ident.ComplianceLabels],
                      recorded_session: dict[str, SessionRef], estimated_wrench: dict[str, ident.WrenchStages],
                      payload_calibration: ident.PayloadEstimate, free_space_noise_floor: ident.NoiseFloor,
-                     storage: ProjectStorage) -> dict[str, pd.DataFrame]:
-    """What the labels mean, checked against what the simulator knows: wrench error per stage, manner signal."""
+                     rig: RigResource, storage: ProjectStorage) -> dict[str, pd.DataFrame]:
+    """What the labels mean, checked against what the simulator knows: wrench error per stage, label replay, manner signal."""
     tables: dict[str, pd.DataFrame] = {}
+    replay_meta = _label_replay(context, compliance_labels, recorded_session, rig, storage, tables)
     # Wrench: estimate vs truth per stage, in contact, pooled over demonstrations.
     err = {s: [] for s in ident.STAGES}
     coverage_rows, episode_rows = [], []
@@ -146,6 +186,7 @@ def label_validation(context: dg.AssetExecutionContext, compliance_labels: dict[
         "payload_mass_kg": round(payload_calibration.mass, 4),
         "sigma_f": _json(free_space_noise_floor.sigma.round(4)),
     }
+    meta.update(replay_meta)
     if "wrench_rmse_in_contact" in tables:
         meta["wrench_rmse_in_contact"] = dg.MetadataValue.md(
             tables["wrench_rmse_in_contact"].round(4).to_markdown(index=False))

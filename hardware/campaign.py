@@ -90,7 +90,7 @@ class CampaignPlan:
 
 
 #: Small enough for ``make demo`` on two CPU cores.
-DEMO_PLAN = CampaignPlan(sweep_duration_s=12.0, demonstration_duration_s=16.0)
+DEMO_PLAN = CampaignPlan(sweep_duration_s=12.0, demonstration_duration_s=14.0)
 #: Closer to the paper's collection (4 operators, 3 episodes per cell, 4 sweeps per speed).
 FULL_PLAN = CampaignPlan(sweeps_per_speed=4, held_out_sweeps_per_speed=1, sweep_duration_s=30.0,
                          operators=("op0", "op1", "op2", "op3"), episodes_per_cell=3,

@@ -76,3 +76,10 @@ def test_firmly_is_stiffer_in_plane(materialized):
     _, _, data = materialized
     manner = pd.read_parquet(f"{data}/artifacts/label_validation/manner_signal.parquet").set_index("axis")
     assert manner.loc["x", "gmean_firmly"] > manner.loc["x", "gmean_normally"]
+
+
+def test_label_replay_reproduces_the_demonstrated_force(materialized):
+    _, _, data = materialized
+    replay = pd.read_parquet(f"{data}/artifacts/label_validation/label_replay.parquet")
+    assert len(replay) == 2
+    assert (replay["correlation"] > 0.5).all()

@@ -1,7 +1,7 @@
 """Evaluation profiles: how many rollouts, how long, at what camera size.
 
-``"full"``: n = 8 rollouts per instruction cell per training seed (the paper states n = 8 per cell and 24 per
-policy over 3 seeds, which cannot both hold; set n_per_cell=2 for 24), 43.5 s each; ``"demo"``: n = 1 per cell, 12 s, 64 x 64 policy cameras, so 5
+``"full"``: 2 rollouts per instruction cell per training seed, i.e. 8 per seed and 24 per policy over 3
+seeds, as DESIGN.md reads the paper (its "n = 8 per cell" and "24 per policy" cannot both hold), 43.5 s each; ``"demo"``: n = 1 per cell, 10 s, 64 x 64 policy cameras, so 5
 policies x 4 cells plus the frozen-force variants run in minutes on 2 CPU cores.
 """
 
@@ -28,8 +28,8 @@ class EvalProfile:
 
 
 PROFILES = {
-    "full": EvalProfile("full", n_per_cell=8, duration_s=43.5, camera_size=224),
-    "demo": EvalProfile("demo", n_per_cell=1, duration_s=12.0, camera_size=64, bias_hold_s=0.5),
+    "full": EvalProfile("full", n_per_cell=2, duration_s=43.5, camera_size=224),
+    "demo": EvalProfile("demo", n_per_cell=1, duration_s=10.0, camera_size=64, bias_hold_s=0.5),
 }
 
 
