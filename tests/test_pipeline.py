@@ -115,3 +115,28 @@ def test_unregistered_partition_fails_with_how_to(tmp_path, instance):
     assert not res.success
     failure = [e for e in res.all_events if e.is_step_failure][0]
     assert "register_campaign" in str(failure.step_failure_data.error.message)
+
+
+def test_object_store_url_as_storage(instance):
+    """An fsspec URL (here the in-memory filesystem) works as the storage base directory."""
+    from upath import UPath
+
+    from hardware.recording import read_session
+
+    base = "memory://free-compliance-test"
+    d = build_definitions(base, rig=FakeRigResource(camera_width=16, camera_height=16))
+    storage = ProjectStorage(base_dir=base)
+    plan = CampaignPlan(sweeps_per_speed=1, held_out_sweeps_per_speed=0, sweep_duration_s=1.0, operators=("op0",),
+                        demonstration_duration_s=2.0)
+    register_plan(plan, storage, instance)
+    job = d.resolve_implicit_global_asset_job_def()
+    res = job.execute_in_process(instance=instance, partition_key="calib-s000",
+                                 asset_selection=[dg.AssetKey("recorded_session")])
+    assert res.success
+    path = storage.session_path("calib-s000")
+    assert path.protocol == "memory" and path.exists()
+    with storage.local_file(path) as local:
+        assert read_session(local).complete
+    assert UPath(base, "assets", "recorded_session", "calib-s000.pkl").exists()
+    res = job.execute_in_process(instance=instance, asset_selection=[dg.AssetKey("payload_calibration")])
+    assert res.success and UPath(base, "assets", "payload_calibration.pkl").exists()
