@@ -6,9 +6,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hardware.session import MANNERS, REFERENTS
+from hardware.session import instruction_for as task_string
+
 CAMERAS = ("scene", "wrist")
-MANNERS = ("normally", "firmly")
-REFERENTS = ("left", "right")
 STATE_DIM = 20  # q (7), dq (7), x_f (6: position m, rotation vector rad; base frame)
 FORCE_HISTORY_LEN = 20  # trailing 500 ms of estimated wrench, resampled to 20 samples
 WRENCH_DIM = 6
@@ -16,13 +17,8 @@ POSE_DIM = 6
 FPS = 30.0
 
 
-def task_string(referent: str, manner: str) -> str:
-    """The instruction of a (referent, manner) cell: "wipe the {referent} mark {manner}"."""
-    if referent not in REFERENTS:
-        raise ValueError(f"referent: expected one of {REFERENTS}, found {referent!r}")
-    if manner not in MANNERS:
-        raise ValueError(f"manner: expected one of {MANNERS}, found {manner!r}")
-    return f"wipe the {referent} mark {manner}"
+__all__ = ["CAMERAS", "MANNERS", "REFERENTS", "STATE_DIM", "FORCE_HISTORY_LEN", "WRENCH_DIM", "POSE_DIM", "FPS",
+           "task_string", "EpisodeFrames", "synthetic_episode"]
 
 
 @dataclass
