@@ -86,7 +86,7 @@ def test_profiles_and_figures():
     assert len(cells) == 4 * (1 + 2)  # ours also frozen
     assert len({c["seed"] for c in cells}) == 4
     full = list(evaluation_cells(PROFILES["full"], ["ours"], [0, 1, 2], frozen_policies=()))
-    assert len(full) == 8 * 4 * 3  # n = 8 per cell per seed
+    assert len(full) == 2 * 4 * 3  # 8 per seed over the 2x2 grid, 24 per policy
     t = np.linspace(0, 1, 10)
     assert force_traces_by_manner({"firmly": [(t, t)], "normally": [(t, 0.5 * t)]})[:4] == b"\x89PNG"
     assert video_strip(np.zeros((2, 3, 8, 8, 3), np.uint8), [0, 1, 2], rows=["a", "b"])[:4] == b"\x89PNG"

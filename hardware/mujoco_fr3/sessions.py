@@ -270,7 +270,7 @@ SWEEP_SPEEDS = {
     "slow": ((0.05, 0.25), np.array([0.30, 0.22, 0.30, 0.25, 0.45, 0.35, 0.6])),
     # "fast" stays near wiping speeds: faster sweeps are dominated by the inertial torque the
     # gravity-only estimator leaves in, and would set a noise floor no demonstration sees.
-    "fast": ((0.15, 0.45), np.array([0.18, 0.14, 0.18, 0.16, 0.30, 0.25, 0.4])),
+    "fast": ((0.15, 0.45), np.array([0.30, 0.22, 0.30, 0.25, 0.45, 0.35, 0.6])),
 }
 
 
