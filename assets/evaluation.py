@@ -57,7 +57,7 @@ def controller_validation(context: dg.AssetExecutionContext, rig: RigResource,
     sim = _simulated_rig(rig, None)
     with sim:
         result = run_stiffness_probe(sim)
-    table = probe_table(result)
+    table = probe_table(result).reset_index()
     storage.write_artifact("controller_validation", "probe.parquet", table.to_parquet(index=False))
     context.add_output_metadata({
         "table": dg.MetadataValue.md(table.round(3).to_markdown(index=False)),
