@@ -86,3 +86,13 @@ def test_pose_only_and_fitted_k_train(dataset, tmp_path):
                        config_overrides={"fitted_stiffness": fitted})
     pred = ChunkPredictor(res.checkpoint_dir, device="cpu")
     assert pred.config.stiffness_source == "fitted" and pred.config.fitted_stiffness == fitted
+
+
+def test_accelerate_path_matches_the_plain_loop(dataset, tmp_path):
+    """One process through accelerate.Accelerator trains exactly as the plain loop (the multi-GPU path)."""
+    _, root = dataset
+    prof = TrainProfile(steps=3, batch_size=4, save_every=3, log_every=1, config_overrides={"num_steps": 2})
+    plain = train_policy("hybrid", root, REPO, tmp_path / "plain", prof, seed=1, progress=False, accelerate=False)
+    accel = train_policy("hybrid", root, REPO, tmp_path / "accel", prof, seed=1, progress=False, accelerate=True)
+    np.testing.assert_allclose([v for _, v in accel.losses], [v for _, v in plain.losses], rtol=1e-5)
+    assert (accel.checkpoint_dir / "model.safetensors").is_file()

@@ -230,6 +230,7 @@ def train_policy(
     batch_size: int | None = None,
     device: str | None = None,
     progress: bool = True,
+    accelerate: bool | None = None,
 ) -> TrainResult:
     """Train ``policy_name`` on the dataset at ``dataset_root`` and checkpoint into ``out_dir``.
 
@@ -239,6 +240,9 @@ def train_policy(
     episodes: training episode indices (e.g. ``split_episodes(...)["train"]``), default all.
     log_fn receives one line per ``log_every`` steps: step, loss, steps/s and ETA.
     resume: continue from ``out_dir``'s last complete checkpoint (weights, optimizer, step, RNG).
+    accelerate: run through ``accelerate.Accelerator`` (data parallel over the processes that
+    ``accelerate launch`` starts: each takes its share of every batch, the main process logs and
+    saves). None: on when launched with several processes or when several GPUs are visible.
     """
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -271,8 +275,18 @@ def train_policy(
     }
     if policy_name == "fitted_k" and not overrides.get("fitted_stiffness"):
         raise ValueError("config_overrides['fitted_stiffness']: Fitted-K needs the 6 fitted constants (N/m x3, N m/rad x3)")
-    log = log_fn or (lambda _line: None)
     dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    if accelerate is None:
+        accelerate = int(os.environ.get("WORLD_SIZE", "1")) > 1 or torch.cuda.device_count() > 1
+    acc = None
+    if accelerate:
+        from accelerate import Accelerator
+
+        acc = Accelerator(cpu=dev == "cpu")
+        dev = str(acc.device)
+    rank, world = (acc.process_index, acc.num_processes) if acc is not None else (0, 1)
+    main = rank == 0
+    log = (log_fn or (lambda _line: None)) if main else (lambda _line: None)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     dataset_root = Path(dataset_root)
@@ -306,8 +320,14 @@ def train_policy(
         resumed_from = start_step
         log(f"resumed {policy_name} from step {start_step} ({last})")
 
+    model = policy
+    if acc is not None:
+        model, optimizer = acc.prepare(policy, optimizer)
+        policy = acc.unwrap_model(model)
     n = len(dataset)
     bs = min(prof.batch_size, n)
+    if bs < world:
+        raise ValueError(f"batch_size: expected >= the {world} processes, found {bs}")
     per_epoch = n // bs
 
     def epoch_loader(epoch: int, skip: int):
@@ -316,7 +336,7 @@ def train_policy(
         perm = torch.randperm(n, generator=gen)[: per_epoch * bs].view(per_epoch, bs)
         return torch.utils.data.DataLoader(
             dataset,
-            batch_sampler=perm[skip:].tolist(),
+            batch_sampler=[b[rank::world] for b in perm[skip:].tolist()],  # this process's share
             # Own generator: the loader's worker base seed must not consume the global torch RNG.
             generator=torch.Generator().manual_seed(seed * 1_000_003 + epoch),
             num_workers=prof.num_workers,
@@ -327,7 +347,8 @@ def train_policy(
     ckpt = last
     t0 = time.perf_counter()
     done_here = 0
-    bar = tqdm(total=prof.steps, initial=start_step, desc=f"train {policy_name}", disable=not progress, leave=False)
+    bar = tqdm(total=prof.steps, initial=start_step, desc=f"train {policy_name}", disable=not (progress and main),
+               leave=False)
     step = start_step
     try:
         while step < prof.steps:
@@ -335,10 +356,14 @@ def train_policy(
                 if step >= prof.steps:
                     break
                 batch = prepare_batch(raw, pre, dev)
-                loss, info = policy.forward(batch)
+                loss, info = model(batch) if acc is not None else policy.forward(batch)
                 optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(policy.get_optim_params(), prof.grad_clip_norm)
+                if acc is not None:
+                    acc.backward(loss)
+                    grad_norm = acc.clip_grad_norm_(policy.get_optim_params(), prof.grad_clip_norm)
+                else:
+                    loss.backward()
+                    grad_norm = torch.nn.utils.clip_grad_norm_(policy.get_optim_params(), prof.grad_clip_norm)
                 optimizer.step()
                 step += 1
                 done_here += 1
@@ -353,7 +378,10 @@ def train_policy(
                         f"grad {float(grad_norm):.3f} {rate:.2f} steps/s ETA {_format_eta((prof.steps - step) / rate)}"
                     )
                 if step % prof.save_every == 0 or step == prof.steps:
-                    ckpt = _save_checkpoint(out_dir, step, policy, pre, post, optimizer, losses)
+                    if main:
+                        ckpt = _save_checkpoint(out_dir, step, policy, pre, post, optimizer, losses)
+                    if acc is not None:
+                        acc.wait_for_everyone()
     finally:
         bar.close()
     seconds = time.perf_counter() - t0

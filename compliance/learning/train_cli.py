@@ -1,0 +1,41 @@
+"""Train one policy from the command line; multi-GPU through ``accelerate launch``.
+
+    python -m compliance.learning.train_cli --policy ours --dataset DATASET_ROOT --out OUT_DIR
+    accelerate launch --multi_gpu --num_processes 4 -m compliance.learning.train_cli \\
+        --policy ours --dataset DATASET_ROOT --out OUT_DIR --profile full --seed 0
+
+The dataset is the ``lerobot_dataset`` asset's root (``data/datasets/...``). Each process takes
+its share of every batch; the main process logs and writes the checkpoints.
+"""
+
+import argparse
+import json
+import sys
+
+from compliance.learning.training import PROFILES, train_policy
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m compliance.learning.train_cli", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--policy", required=True, help="ours | hybrid | force_in | fixed_k | fitted_k")
+    p.add_argument("--dataset", required=True, help="LeRobot dataset root")
+    p.add_argument("--repo-id", default="free-compliance/wipe-whiteboard")
+    p.add_argument("--out", required=True, help="output directory (checkpoints, loss curve)")
+    p.add_argument("--profile", default="demo", choices=sorted(PROFILES))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--fitted-stiffness", default=None, help="6 comma-separated constants for fitted_k")
+    p.add_argument("--no-resume", action="store_true")
+    args = p.parse_args(argv)
+    overrides = None
+    if args.fitted_stiffness:
+        overrides = {"fitted_stiffness": [float(v) for v in args.fitted_stiffness.split(",")]}
+    result = train_policy(args.policy, args.dataset, args.repo_id, args.out, args.profile, seed=args.seed,
+                          log_fn=print, resume=not args.no_resume, config_overrides=overrides)
+    print(json.dumps({"checkpoint": str(result.checkpoint_dir), "steps": result.steps,
+                      "final_loss": result.final_loss, "steps_per_s": result.steps_per_s}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
