@@ -14,7 +14,7 @@ from resources.storage import PROJECT_ROOT, default_data_dir
 
 
 # Progress bars speak on the console; Dagster's event log (in the UI) keeps every event.
-QUIET = {"loggers": {"console": {"config": {"log_level": "WARNING"}}}}
+QUIET = {"loggers": {"console": {"config": {"log_level": "ERROR"}}}}
 
 
 def ensure_dagster_home() -> Path:
@@ -100,6 +100,9 @@ def run_demo(plan_name: str, force: bool, seeds: list[str]) -> int:
                     if event.is_step_failure:
                         print(event.event_specific_data.error.message, file=sys.stderr)
                 return 1
+    tables = storage.artifact_path("evaluation_tables", "tables.md")
+    if tables.exists():
+        print("\n" + tables.read_text())
     print(f"\ndone in {time.perf_counter() - started:.0f} s")
     print(f"  recordings (MCAP, open in Foxglove): {storage.root / 'sessions'}")
     print(f"  figures and tables:                  {storage.root / 'artifacts'}")
