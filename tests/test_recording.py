@@ -429,11 +429,11 @@ def test_foxglove_readers_decode_the_file(demo):
         assert topics["/tf"] == "foxglove.FrameTransforms"
         assert topics["/follower/joint_states"] == "compliance.JointState"
         poses = list(reader.iter_decoded_messages(topics=["/follower/tcp_pose"]))
-        assert len(poses) == 450  # 100 Hz over 4.5 s
-        for k in (0, 123, 449):
+        assert len(poses) == 225  # 50 Hz over 4.5 s
+        for k in (0, 123, 224):
             _, _, msg, dec = poses[k]
             assert type(dec).DESCRIPTOR.full_name == "foxglove.PoseInFrame"
-            i = 10 * k
+            i = 20 * k
             p = ref["follower.pose"][i]
             assert dec.frame_id == "follower_base"
             assert msg.log_time - 1_740_830_400_000_000_000 == round(ref.t[i] * 1e9)
@@ -457,7 +457,7 @@ def test_list_topics(demo):
     assert topics["/state/block"].message_count == 4500 // 20
     assert topics["/state/block"].schema == "compliance.StateBlock"
     assert topics["/camera/scene"].message_count == demo[2]["frames"]["scene"] == 135
-    assert topics["/follower/tcp_pose"].start_s == 0.0 and topics["/follower/tcp_pose"].end_s == pytest.approx(4.49)
+    assert topics["/follower/tcp_pose"].start_s == 0.0 and topics["/follower/tcp_pose"].end_s == pytest.approx(4.48)
 
 
 # -- overhead and size --------------------------------------------------------------------------------

@@ -67,7 +67,8 @@ class McapSessionWriter:
 
     Parameters (keyword arguments of :meth:`open`):
         block_cycles: control cycles per ``/state/block`` message (default 20, i.e. 20 ms at 1 kHz).
-        viz_hz: rate (Hz) of the Foxglove visualisation messages (default 100).
+        viz_hz: rate (Hz) of the Foxglove visualisation messages (default 50: smooth plots at half
+            the cost of 100 Hz per cycle; the 1 kHz data are in the state blocks).
         flush_interval_s: session time between flushes of a finished chunk to the OS (s).
         chunk_size: MCAP chunk size bound (bytes) between flushes.
         compression: ``"zstd"``, ``"lz4"`` or ``"none"`` (chunk compression).
@@ -85,7 +86,7 @@ class McapSessionWriter:
         layout: ChannelLayout,
         *,
         block_cycles: int = 20,
-        viz_hz: float = 100.0,
+        viz_hz: float = 50.0,
         flush_interval_s: float = 0.25,
         chunk_size: int = 256 * 1024,
         compression: str = "zstd",
