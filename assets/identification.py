@@ -9,7 +9,7 @@ import json
 import dagster as dg
 import numpy as np
 
-from assets.recording import load_recording, recorded_session
+from assets.recording import load_recording
 from compliance import identification as ident
 from compliance.evaluation import figures
 from compliance.robot_model import Fr3Model

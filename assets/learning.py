@@ -1,13 +1,12 @@
 """Learning assets: the LeRobot dataset and the five trained compliance policies (policy x seed partitions)."""
 
 import os
-import tempfile
 from pathlib import Path
 
 import dagster as dg
 import numpy as np
 
-from assets.identification import ALL_LABELS, ALL_SESSIONS, _json, _md_table
+from assets.identification import ALL_LABELS, ALL_SESSIONS, _json
 from assets.recording import load_recording
 from compliance import identification as ident
 from hardware.session import SessionRef
