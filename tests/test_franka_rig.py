@@ -200,7 +200,8 @@ def test_record_demonstration_coupling_slews_follower_to_leader(connected, tmp_p
     assert rec.t[hold][-1] == pytest.approx(1.0, abs=0.01) and np.all(phase[~hold] == Phase.MOVING)
     # still during the hold (the bias window), then the follower goal slews to the leader at <= 2 rad/s
     settled = hold & (rec.t > 0.2)  # the previous session may leave a little motion to damp out
-    assert np.abs(rec["follower.dq"][settled]).max() < 0.01
+    # still to within what the simulator's timing jitter leaves on a loaded machine (seen up to 0.013 rad/s)
+    assert np.abs(rec["follower.dq"][settled]).max() < 0.03
     assert np.abs(s0.leader.q - s0.follower.q).max() > 0.05  # the sim starts the arms 0.2 rad apart
     qf, ql = rec["follower.q"], rec["leader.q"]
     assert np.abs(qf[-1] - ql[-1]).max() < 0.02
