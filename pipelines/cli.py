@@ -59,6 +59,7 @@ def run_demo(plan_name: str, force: bool, seeds: list[str]) -> int:
     # The demo records small camera frames: rendering dominates recording time on a CPU.
     os.environ.setdefault("FREE_COMPLIANCE_CAMERA_PX", "96" if plan_name == "demo" else "224")
     os.environ.setdefault("FREE_COMPLIANCE_PROFILE", plan_name)
+    os.environ.setdefault("SVT_LOG", "1")  # the AV1 video encoder's banner on every episode: errors only
     import dagster as dg
     from tqdm import tqdm
 
