@@ -140,3 +140,20 @@ def test_object_store_url_as_storage(instance):
     assert UPath(base, "assets", "recorded_session", "calib-s000.pkl").exists()
     res = job.execute_in_process(instance=instance, asset_selection=[dg.AssetKey("payload_calibration")])
     assert res.success and UPath(base, "assets", "payload_calibration.pkl").exists()
+
+
+def test_demo_stages_follow_dependencies_and_group_by_partitions():
+    from pipelines.cli import materialization_stages
+
+    graph = defs.resolve_asset_graph()
+    stages = list(materialization_stages(defs, exclude={dg.AssetKey("recorded_session")}))
+    seen: set = {dg.AssetKey("recorded_session")}
+    for keys, partitions in stages:
+        for k in keys:
+            node = graph.get(k)
+            assert node.partitions_def == partitions, k
+            # every parent ran in an earlier stage or earlier in this one (a run orders its own steps)
+            assert set(node.parent_keys) <= seen | set(keys), k
+        seen |= set(keys)
+    assert seen == set(graph.get_all_asset_keys())
+    assert [k.to_user_string() for k in stages[0][0]][0] == "payload_calibration"
