@@ -156,4 +156,4 @@ def test_demo_stages_follow_dependencies_and_group_by_partitions():
             assert set(node.parent_keys) <= seen | set(keys), k
         seen |= set(keys)
     assert seen == set(graph.get_all_asset_keys())
-    assert [k.to_user_string() for k in stages[0][0]][0] == "payload_calibration"
+    assert dg.AssetKey("payload_calibration") in stages[0][0] and stages[0][1] is None
