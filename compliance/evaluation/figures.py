@@ -57,6 +57,12 @@ def stiffness_traces(t: np.ndarray, log_k: np.ndarray, mask: np.ndarray, *, t_ph
         ax.legend(loc="upper right", fontsize=8, ncol=3)
     axes[-1].set_xlabel("time (s)")
     axes[0].set_title(title or "extracted stiffness (solid: identifiable, faint: masked out)")
+    if phase is not None:
+        from matplotlib.patches import Patch
+
+        present = sorted({int(p) for p in np.unique(np.rint(phase))} & set(PHASE_NAMES))
+        fig.legend(handles=[Patch(color=PHASE_COLOURS[p], label=PHASE_NAMES[p]) for p in present],
+                   loc="lower center", ncol=len(present), fontsize=8, frameon=False, bbox_to_anchor=(0.5, -0.02))
     return _png(fig)
 
 
