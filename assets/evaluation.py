@@ -17,7 +17,7 @@ from assets.learning import policy_seed_partitions
 from assets.recording import load_recording
 from compliance import identification as ident
 from compliance.evaluation import figures
-from hardware.session import SessionRef
+from compliance.session import SessionRef
 from resources.rig import RigResource
 from resources.storage import ProjectStorage, publish_file
 

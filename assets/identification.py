@@ -13,7 +13,7 @@ from assets.recording import load_recording
 from compliance import identification as ident
 from compliance.evaluation import figures
 from compliance.robot_model import Fr3Model
-from hardware.session import Phase, SessionKind, SessionRef
+from compliance.session import Phase, SessionKind, SessionRef
 from resources.storage import ProjectStorage
 
 demonstrations_partitions = dg.DynamicPartitionsDefinition(name="demonstrations")

@@ -9,7 +9,7 @@ import numpy as np
 from assets.identification import ALL_LABELS, ALL_SESSIONS, _json
 from assets.recording import load_recording
 from compliance import identification as ident
-from hardware.session import SessionRef
+from compliance.session import SessionRef
 from resources.storage import ProjectStorage
 
 ALL_WRENCH = dg.AssetIn("estimated_wrench", metadata={"allow_missing_partitions": True})

@@ -11,8 +11,8 @@ from upath import UPath
 
 import dagster as dg
 
+from compliance.session import SessionRef, SessionSpec
 from hardware.campaign import check_session_id
-from hardware.session import SessionRef, SessionSpec
 from resources.rig import RigResource
 from resources.storage import ProjectStorage, atomic_write_bytes, publish_file
 

@@ -10,7 +10,7 @@ from assets.identification import ALL_LABELS, ALL_SESSIONS, _json, _md_table, _p
 from assets.recording import load_recording
 from compliance import identification as ident
 from compliance.evaluation import figures
-from hardware.session import MANNERS, Phase, SessionRef
+from compliance.session import MANNERS, Phase, SessionRef
 from resources.rig import RigResource
 from resources.storage import ProjectStorage
 

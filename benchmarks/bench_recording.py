@@ -20,8 +20,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from compliance.session import SessionSpec  # noqa: E402
 from hardware.mujoco_fr3 import MujocoRig, MujocoRigConfig  # noqa: E402
-from hardware.session import SessionSpec  # noqa: E402
 
 
 class NullSink:

@@ -12,7 +12,7 @@ import hashlib
 import re
 from dataclasses import dataclass, field
 
-from hardware.session import MANNERS, REFERENTS, SessionKind, SessionSpec
+from compliance.session import MANNERS, REFERENTS, SessionKind, SessionSpec
 
 _SESSION_ID = re.compile(r"^[a-z0-9][a-z0-9-]{0,62}$")
 

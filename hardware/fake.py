@@ -23,8 +23,7 @@ import numpy as np
 import pinocchio as pin
 
 from compliance.robot_model import Q_HOME, Fr3Model
-from hardware.rig import N_JOINTS, ArmState, BilateralRig, BilateralState, RigConfig, SinkFactory
-from hardware.session import (
+from compliance.session import (
     CameraStream,
     ChannelLayout,
     Phase,
@@ -33,6 +32,7 @@ from hardware.session import (
     SessionRecording,
     SessionSpec,
 )
+from hardware.rig import N_JOINTS, ArmState, BilateralRig, BilateralState, RigConfig, SinkFactory
 
 #: Bilateral coupling gains (joint space, from the authors' release).
 K_Q = np.array([600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0])

@@ -17,7 +17,7 @@ from typing import Protocol
 
 import numpy as np
 
-from hardware.session import ChannelLayout, SessionMetadata, SessionSpec
+from compliance.session import ChannelLayout, SessionMetadata, SessionSpec
 
 N_JOINTS = 7
 CONTROL_HZ = 1000.0
@@ -89,8 +89,8 @@ class BilateralRig(abc.ABC):
     # -- descriptions (valid while disconnected) --------------------------------------------
     @property
     def state_features(self) -> dict[str, int]:
-        """Recorded channel name -> width, see :data:`hardware.session.STATE_CHANNELS`."""
-        from hardware.session import STATE_CHANNELS
+        """Recorded channel name -> width, see :data:`compliance.session.STATE_CHANNELS`."""
+        from compliance.session import STATE_CHANNELS
 
         return dict(STATE_CHANNELS)
 

@@ -5,10 +5,10 @@ import dataclasses
 
 import dagster as dg
 
-from assets.recording import read_spec, recorded_session, sessions_partitions, spec_fingerprint, write_spec
 from assets.identification import demonstrations_partitions
+from assets.recording import read_spec, recorded_session, sessions_partitions, spec_fingerprint, write_spec
+from compliance.session import SessionKind
 from hardware.campaign import PLANS, CampaignPlan
-from hardware.session import SessionKind
 from resources.storage import ProjectStorage
 
 

@@ -49,7 +49,7 @@ def test_replay_reproduces_demonstrated_normal_force(tmp_path):
     from compliance.identification import labels_from_recording
     from hardware.mujoco_fr3 import MujocoRig, MujocoRigConfig
     from hardware.recording import mcap_sink_factory, read_session
-    from hardware.session import SessionSpec
+    from compliance.session import SessionSpec
 
     rig = MujocoRig(MujocoRigConfig(cameras=[]))
     rig.connect()

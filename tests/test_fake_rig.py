@@ -7,10 +7,10 @@ import pinocchio as pin
 import pytest
 
 from compliance.robot_model import Q_HOME, Fr3Model
+from compliance.session import STATE_CHANNELS, Phase, SessionKind, SessionSpec
 from hardware.fake import D_Q, K_Q, FakeRig, FakeRigConfig, MemorySink
 from hardware.recording import mcap_sink_factory, read_session
 from hardware.rig import BilateralRig, CameraConfig, RigConfig
-from hardware.session import STATE_CHANNELS, Phase, SessionKind, SessionSpec
 
 DEMO = dict(operator="op1", referent="left", manner="firmly")
 

@@ -6,9 +6,9 @@ import pytest
 pytest.importorskip("pylibfranka")
 pytest.importorskip("franky_sim")
 
+from compliance.session import STATE_CHANNELS, SessionKind  # noqa: E402
 from hardware.campaign import CampaignPlan  # noqa: E402
 from hardware.recording import read_session  # noqa: E402
-from hardware.session import STATE_CHANNELS, SessionKind  # noqa: E402
 from pipelines.campaign import register_plan  # noqa: E402
 from pipelines.definitions import build_definitions  # noqa: E402
 from resources.rig import FrankaRigResource  # noqa: E402

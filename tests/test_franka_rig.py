@@ -19,11 +19,11 @@ pytest.importorskip("pylibfranka")
 pytest.importorskip("franky_sim")
 
 from compliance.robot_model import Fr3Model  # noqa: E402
+from compliance.session import STATE_CHANNELS, Phase, SessionSpec  # noqa: E402
 from hardware.franka.config import FrankaRigConfig  # noqa: E402
 from hardware.franka.errors import ConnectionLostError, FciNotEnabledError, RobotUnreachableError  # noqa: E402
 from hardware.franka.rig import FrankaRig  # noqa: E402
 from hardware.recording import mcap_sink_factory, read_session  # noqa: E402
-from hardware.session import STATE_CHANNELS, Phase, SessionSpec  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore:FR3 control host is not real-time capable")
 
@@ -316,7 +316,7 @@ def test_compliance_controller_rollout_holds_the_target_pose(connected):
     sink = MemorySink()
     summary = connected.run_policy_rollout(step_fn, 2.0, sink)
     assert summary["stop_reason"] == "completed" and not summary["protective_stop"]
-    from hardware.session import ChannelLayout
+    from compliance.session import ChannelLayout
 
     x_end = pose6_from_pose7_one(np.array(sink.rows)[-1, ChannelLayout.of(STATE_CHANNELS).slices()["follower.pose"]])
     # The simulated joints carry friction, so a 600 N/m spring stops short of the target: it must

@@ -9,6 +9,7 @@ import pinocchio as pin
 import pytest
 
 from compliance.robot_model import Q_HOME, Fr3Model, fr3_urdf_path
+from compliance.session import Phase
 from hardware.franka.config import FrankaRigConfig
 from hardware.franka.errors import FrankaConfigError, SameAddressError
 from hardware.franka.loop import CommandMode, DualArmLoop, StateReader, TimingStats, quat_xyzw
@@ -20,7 +21,6 @@ from hardware.franka.safety import (
     error_names,
     realtime_report,
 )
-from hardware.session import Phase
 
 
 def cfg(**kw):

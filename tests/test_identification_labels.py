@@ -14,7 +14,7 @@ from compliance.identification.labels import (
     pose_error,
 )
 from compliance.identification.stiffness import fit_stiffness
-from hardware.session import Phase, SessionKind, SessionMetadata, SessionRecording, SessionSpec
+from compliance.session import Phase, SessionKind, SessionMetadata, SessionRecording, SessionSpec
 
 FS = 1000.0
 SIGMA_F = np.array([0.726, 0.418, 0.461, 0.275, 0.434, 0.155])

@@ -150,7 +150,7 @@ def test_static_pose_means_skip_settling(model):
 
 
 def test_static_pose_means_from_recording(model):
-    from hardware.session import SessionKind, SessionMetadata, SessionRecording, SessionSpec
+    from compliance.session import SessionKind, SessionMetadata, SessionRecording, SessionSpec
 
     t, q, tau, idx, qs, *_ = _calibration_arrays(model, n_poses=2)
     spec = SessionSpec("calib-s000", SessionKind.STATIC_CALIBRATION, seed=0, cameras=False)

@@ -15,7 +15,7 @@ from compliance.identification.wrench import (
     stage_rmse,
 )
 from compliance.robot_model import Q_HOME, Fr3Model
-from hardware.session import Phase, SessionKind, SessionMetadata, SessionRecording, SessionSpec
+from compliance.session import Phase, SessionKind, SessionMetadata, SessionRecording, SessionSpec
 
 THETA = np.array([0.5, 0.5 * 0.01, 0.5 * -0.015, 0.5 * 0.06])
 

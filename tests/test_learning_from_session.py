@@ -5,10 +5,10 @@ import pytest
 
 from compliance.identification.labels import ComplianceLabels
 from compliance.learning.from_session import episode_from_session, force_history_indices, nearest_frames
+from compliance.session import SessionKind, SessionSpec
 from hardware.fake import FakeRig, FakeRigConfig
 from hardware.recording import mcap_sink_factory, read_session
 from hardware.rig import CameraConfig
-from hardware.session import SessionKind, SessionSpec
 
 
 def test_force_history_indices_end_at_the_frame_and_span_500_ms():

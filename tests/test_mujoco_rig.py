@@ -10,13 +10,13 @@ import pinocchio as pin
 import pytest
 
 from compliance.robot_model import Fr3Model
+from compliance.session import STATE_CHANNELS, TRUTH_CHANNELS, Phase, SessionSpec
 from hardware.mujoco_fr3 import MujocoRig, MujocoRigConfig
 from hardware.mujoco_fr3.ink import InkBoard
 from hardware.mujoco_fr3.scene import ModelMismatch, SceneConfig, build_model
 from hardware.mujoco_fr3.sessions import payload_regressor
 from hardware.mujoco_fr3.torque_sensor import TorqueSensorConfig
 from hardware.rig import CameraConfig
-from hardware.session import STATE_CHANNELS, TRUTH_CHANNELS, Phase, SessionSpec
 
 NOISE_FREE = TorqueSensorConfig((0.0,) * 7, (0.0,) * 7)
 

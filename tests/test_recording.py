@@ -14,6 +14,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 from mcap_protobuf.decoder import DecoderFactory
 
+from compliance.session import STATE_CHANNELS, ChannelLayout, SessionKind, SessionMetadata, SessionSpec
 from hardware.fake import FakeRig, FakeRigConfig, MemorySink
 from hardware.recording import (
     McapSessionWriter,
@@ -24,7 +25,6 @@ from hardware.recording import (
     validate_recording,
 )
 from hardware.recording import messages as m
-from hardware.session import STATE_CHANNELS, ChannelLayout, SessionKind, SessionMetadata, SessionSpec
 
 LAYOUT = ChannelLayout.of(STATE_CHANNELS)
 CREATED = "2025-03-01T12:00:00.000000+00:00"
@@ -514,7 +514,7 @@ def test_killed_process_leaves_a_readable_prefix(tmp_path):
     script = f"""
 import os, numpy as np
 from hardware.recording import McapSessionWriter
-from hardware.session import STATE_CHANNELS, ChannelLayout, SessionKind, SessionMetadata, SessionSpec
+from compliance.session import STATE_CHANNELS, ChannelLayout, SessionKind, SessionMetadata, SessionSpec
 layout = ChannelLayout.of(STATE_CHANNELS)
 md = SessionMetadata(SessionSpec("k", SessionKind.FREE_SPACE_SWEEP, seed=0), {{"name": "t"}}, "0.1.0")
 w = McapSessionWriter.open({str(path)!r}, md, layout, flush_interval_s=0.1)

@@ -32,7 +32,7 @@ import numpy as np
 from compliance.control import ImpedanceConfig, SafetyConfig, ShapingConfig, VariableImpedanceLoop
 from compliance.evaluation.simrig import LeaderHold, normal_force
 from compliance.identification.labels import ComplianceLabels, pose6_from_pose7
-from hardware.session import Phase
+from compliance.session import Phase
 
 __all__ = ["ReplayResult", "label_stiffness_schedule", "lowpass", "replay_labels", "compare_traces"]
 
@@ -147,7 +147,7 @@ def replay_labels(rig, recording, labels: ComplianceLabels, *, fill: str = "near
                   stiffness_mode: str = "full", seed: int = 0) -> ReplayResult:
     """Replay ``labels`` of demonstration ``recording`` on the connected simulated ``rig`` (module docstring).
 
-    ``recording`` a demonstration :class:`hardware.session.SessionRecording` with the channels
+    ``recording`` a demonstration :class:`compliance.session.SessionRecording` with the channels
     ``leader.pose``, ``leader.q``, ``follower.q``, ``phase`` and ``truth.contact_wrench``.
     ``impedance`` defaults to the controller defaults with the nullspace posture pinned at the
     recorded start posture; ``shaping`` defaults to the paper's rate limit and tank (unlogged).

@@ -69,7 +69,7 @@ from compliance.evaluation.simrig import (
 from compliance.identification.wrench import WrenchEstimator
 from compliance.learning.episode import FORCE_HISTORY_LEN, task_string
 from compliance.learning.from_session import force_history_indices
-from hardware.session import Phase, SessionKind, SessionMetadata, SessionSpec
+from compliance.session import Phase, SessionKind, SessionMetadata, SessionSpec
 
 __all__ = [
     "FIXED_K",

@@ -1,7 +1,7 @@
 """Sensorless wrench estimation and masked compliance labels (Dagster-free numerics).
 
 Array-level functions are the core; ``*_from_recording`` helpers read a
-:class:`hardware.session.SessionRecording`.
+:class:`compliance.session.SessionRecording`.
 """
 
 from compliance.identification.benchmark import (

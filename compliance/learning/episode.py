@@ -6,8 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hardware.session import MANNERS, REFERENTS
-from hardware.session import instruction_for as task_string
+from compliance.session import MANNERS, REFERENTS
+from compliance.session import instruction_for as task_string
 
 CAMERAS = ("scene", "wrist")
 STATE_DIM = 20  # q (7), dq (7), x_f (6: position m, rotation vector rad; base frame)

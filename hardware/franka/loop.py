@@ -31,9 +31,9 @@ import numpy as np
 import pinocchio as pin
 
 from compliance.robot_model import Fr3Model
+from compliance.session import Phase
 from hardware.franka.config import FrankaRigConfig
 from hardware.franka.safety import ContactMonitor, TorqueLimiter, Watchdog, hold_torque
-from hardware.session import Phase
 
 ARMS = ("leader", "follower")
 _G = 9.81

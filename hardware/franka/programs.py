@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hardware.session import Phase
+from compliance.session import Phase
 
 #: Shortest planned move between two static poses (s).
 MIN_MOVE_S = 0.1

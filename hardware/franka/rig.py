@@ -3,7 +3,7 @@
 :class:`FrankaRig` implements :class:`hardware.rig.BilateralRig` on a leader and a follower arm
 (addresses in :class:`hardware.franka.config.FrankaRigConfig`). While connected, both arms run in
 torque control at 1 kHz (:mod:`hardware.franka.loop`); when nothing else drives them they hold
-(zero gravity-free torque, with damping). Sessions record exactly :data:`hardware.session.STATE_CHANNELS`.
+(zero gravity-free torque, with damping). Sessions record exactly :data:`compliance.session.STATE_CHANNELS`.
 
 pylibfranka is imported only inside this package, and only when connecting.
 """
@@ -22,6 +22,7 @@ from typing import Any, Callable
 import numpy as np
 
 from compliance.robot_model import Fr3Model
+from compliance.session import ChannelLayout, Phase, SessionKind, SessionMetadata, SessionSpec
 from hardware.franka.config import FrankaRigConfig
 from hardware.franka.errors import (
     ConnectionLostError,
@@ -51,7 +52,6 @@ from hardware.franka.loop import (
 from hardware.franka.programs import plan_calibration, plan_sweep
 from hardware.franka.safety import error_names, realtime_report, warn_if_not_realtime
 from hardware.rig import ArmState, BilateralRig, BilateralState, SessionSink, SinkFactory
-from hardware.session import ChannelLayout, Phase, SessionKind, SessionMetadata, SessionSpec
 
 FCI_PORT = 1337
 DESK_PORT = 443

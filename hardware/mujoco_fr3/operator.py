@@ -2,7 +2,7 @@
 
 The hand is an impedance (anisotropic, time-varying stiffness and damping) around an intended
 hand trajectory; it applies its wrench at the leader TCP. The trajectory runs through the phases of
-:class:`hardware.session.Phase`: a still hold, approach above the instructed mark, pre-contact
+:class:`compliance.session.Phase`: a still hold, approach above the instructed mark, pre-contact
 descent, contact (pressing up to the intended force), wiping strokes over the mark, retract.
 
 A human closes the loop on felt force: from contact on, the operator adjusts its intended depth
@@ -29,7 +29,7 @@ import numpy as np
 from numpy._core.umath import clip as _clip
 from scipy.signal import butter, sosfilt
 
-from hardware.session import MANNERS, REFERENTS, Phase
+from compliance.session import MANNERS, REFERENTS, Phase
 
 OPERATORS = ("op0", "op1", "op2", "op3")
 #: Phase durations (s) except wiping, which takes the rest of the demonstration.

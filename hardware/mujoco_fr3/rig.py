@@ -22,6 +22,7 @@ import mujoco
 import numpy as np
 
 from compliance.robot_model import Fr3Model
+from compliance.session import STATE_CHANNELS, TRUTH_CHANNELS, ChannelLayout, Phase, SessionMetadata, SessionSpec
 from hardware.mujoco_fr3.coupling import BilateralCoupling, CouplingConfig, EndEffectorLoad, FirmwareModel
 from hardware.mujoco_fr3.ink import InkBoard
 from hardware.mujoco_fr3.operator import OPERATORS
@@ -29,7 +30,6 @@ from hardware.mujoco_fr3.scene import TAU_MAX, TIMESTEP, ModelMismatch, SceneCon
 from hardware.mujoco_fr3.sessions import LEADER_KD, LEADER_KP, WORKSPACE_BOX, Postures, SessionProgram, build_program
 from hardware.mujoco_fr3.torque_sensor import StreamingSensorError, TorqueSensorConfig, sensor_error, true_joint_torque
 from hardware.rig import ArmState, BilateralRig, BilateralState, CameraConfig, RigConfig, SinkFactory
-from hardware.session import STATE_CHANNELS, TRUTH_CHANNELS, ChannelLayout, Phase, SessionMetadata, SessionSpec
 
 _XYZW = np.array([1, 2, 3, 0])  # MuJoCo wxyz -> xyzw
 

@@ -15,9 +15,9 @@ import numpy as np
 import pinocchio as pin
 
 from compliance.robot_model import Fr3Model
+from compliance.session import Phase, SessionKind, SessionSpec
 from hardware.mujoco_fr3.operator import DEFAULT_DEMO_S, HandPlan, OperatorHand, OperatorStyle, min_jerk, plan_demonstration
 from hardware.mujoco_fr3.scene import SceneConfig, _rot_z
-from hardware.session import Phase, SessionKind, SessionSpec
 
 # Joint-space PD with which the leader is moved through calibration poses and sweeps.
 LEADER_KP = np.array([300.0, 300.0, 300.0, 300.0, 60.0, 60.0, 30.0])

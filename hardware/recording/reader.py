@@ -1,4 +1,4 @@
-"""Read a session MCAP back into a :class:`hardware.session.SessionRecording`, validating it.
+"""Read a session MCAP back into a :class:`compliance.session.SessionRecording`, validating it.
 
 The reader walks the file record by record (no summary needed), so the prefix of a crashed
 session (``<path>.partial``, or any file cut short) reads as far as its last whole chunk and comes
@@ -23,9 +23,9 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
 from mcap.stream_reader import breakup_chunk
 
+from compliance.session import CameraStream, ChannelLayout, SessionMetadata, SessionRecording
 from hardware.recording import messages as m
 from hardware.recording.writer import CAMERA_PREFIX, EVENTS_TOPIC, STATE_TOPIC
-from hardware.session import CameraStream, ChannelLayout, SessionMetadata, SessionRecording
 
 _MAGIC = bytes([137, 77, 67, 65, 80, 48, 13, 10])
 _RECORD_HEADER = 9  # opcode (1) + length (8)

@@ -23,8 +23,8 @@ from typing import Any
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from compliance.session import ChannelLayout, Phase, SessionMetadata
 from hardware.recording import messages as m
-from hardware.session import ChannelLayout, Phase, SessionMetadata
 
 #: MCAP header profile and library of every session file.
 PROFILE = "free-compliance.session"
