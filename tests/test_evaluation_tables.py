@@ -78,15 +78,60 @@ def test_missing_field_is_named():
                         "success": True, "removal": 1.0, "peak_est": 1.0, "stopped": False}])
 
 
-def test_profiles_and_figures():
+def _decode(png: bytes) -> np.ndarray:
+    import io
+
+    from PIL import Image
+
+    assert png[:4] == b"\x89PNG"
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+
+
+def _pixels_near(img: np.ndarray, rgb: tuple[int, int, int], tol: int = 40) -> int:
+    return int((np.abs(img - np.asarray(rgb)).max(axis=-1) <= tol).sum())
+
+
+def test_profiles():
     from compliance.evaluation import PROFILES, evaluation_cells
-    from compliance.evaluation.figures import force_traces_by_manner, video_strip
 
     cells = list(evaluation_cells(PROFILES["demo"], ["fixed_k", "ours"], [0]))
     assert len(cells) == 4 * (1 + 2)  # ours also frozen
     assert len({c["seed"] for c in cells}) == 4
     full = list(evaluation_cells(PROFILES["full"], ["ours"], [0, 1, 2], frozen_policies=()))
     assert len(full) == 2 * 4 * 3  # 8 per seed over the 2x2 grid, 24 per policy
+
+
+def test_force_traces_draw_each_manner_in_its_colour():
+    from compliance.evaluation.figures import force_traces_by_manner
+
     t = np.linspace(0, 1, 10)
-    assert force_traces_by_manner({"firmly": [(t, t)], "normally": [(t, 0.5 * t)]})[:4] == b"\x89PNG"
-    assert video_strip(np.zeros((2, 3, 8, 8, 3), np.uint8), [0, 1, 2], rows=["a", "b"])[:4] == b"\x89PNG"
+    both = _decode(force_traces_by_manner({"firmly": [(t, t)], "normally": [(t, 0.5 * t)]}))
+    firm_only = _decode(force_traces_by_manner({"firmly": [(t, t)]}))
+    # The manner colours drawn at alpha 0.7 over the white axes.
+    red, blue = (tuple(round(0.7 * c + 0.3 * 255) for c in rgb) for rgb in ((0xC0, 0x39, 0x2B), (0x3A, 0x6F, 0xB0)))
+    assert _pixels_near(both, red) > 100 and _pixels_near(both, blue) > 100
+    assert _pixels_near(firm_only, red) > 100 and _pixels_near(firm_only, blue) == 0
+
+
+def test_video_strip_places_frames_on_a_grid():
+    from compliance.evaluation.figures import video_strip
+
+    # Row 0 red, row 1 green; column 2 of row 1 blue: each must show up in its own grid cell.
+    frames = np.zeros((2, 3, 8, 8, 3), np.uint8)
+    frames[0, ..., 0] = 255
+    frames[1, ..., 1] = 255
+    frames[1, 2] = (0, 0, 255)
+    img = _decode(video_strip(frames, [0, 1, 2], rows=["a", "b"]))
+    h, w = img.shape[:2]
+    assert w > h  # three columns, two rows
+    red = np.abs(img - (255, 0, 0)).max(-1) < 30
+    green = np.abs(img - (0, 255, 0)).max(-1) < 30
+    blue = np.abs(img - (0, 0, 255)).max(-1) < 30
+    ry, _ = np.nonzero(red)
+    gy, gx = np.nonzero(green)
+    by, bx = np.nonzero(blue)
+    assert red.sum() > 500 and green.sum() > 500 and blue.sum() > 200
+    assert ry.max() < gy.min()  # the red row above the green one
+    assert by.min() > ry.max() and bx.min() > gx.max()  # blue: second row, right of the green cells
+    with pytest.raises(ValueError, match="frames: expected"):
+        video_strip(np.zeros((8, 8, 3), np.uint8))
