@@ -218,10 +218,33 @@ def test_backbone_choices():
         resolve_backbone("/nonexistent/backbone")
     with pytest.raises(ValueError, match="patch grid side"):
         TinySmolVLMSpec(image_size=48, patch_size=16, scale_factor=2)
-    try:
+
+
+def test_smolvlm2_is_found_only_with_config_and_weights(tmp_path, monkeypatch):
+    """The cache lookup on a hub cache laid out by hand: empty, config only, then config and weights."""
+    import json
+
+    from huggingface_hub import constants
+
+    from compliance.learning.backbone import SMOLVLM2_REPO_ID
+
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path))
+    with pytest.raises(FileNotFoundError, match=f"huggingface-cli download {SMOLVLM2_REPO_ID}"):
         find_smolvlm2_in_cache()
-    except FileNotFoundError as exc:
-        assert "huggingface-cli download HuggingFaceTB/SmolVLM2-500M-Video-Instruct" in str(exc)
+    repo = tmp_path / f"models--{SMOLVLM2_REPO_ID.replace('/', '--')}"
+    snapshot = repo / "snapshots" / "abc123"
+    snapshot.mkdir(parents=True)
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text("abc123")
+    (snapshot / "config.json").write_text(json.dumps(
+        {"vision_config": {"image_size": 512}, "text_config": {"num_hidden_layers": 32}}))
+    with pytest.raises(FileNotFoundError, match="safetensors weights"):
+        find_smolvlm2_in_cache()
+    (snapshot / "model.safetensors").write_bytes(b"")
+    assert find_smolvlm2_in_cache() == snapshot
+    chosen = resolve_backbone("smolvlm2-500m")
+    assert (chosen.vlm_model_name, chosen.load_vlm_weights, chosen.image_size, chosen.num_text_layers) == (
+        SMOLVLM2_REPO_ID, True, 512, 32)
 
 
 def test_tiny_tokenizer_has_smolvlm_special_tokens():

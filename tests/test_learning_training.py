@@ -54,23 +54,28 @@ def test_train_checkpoint_resume_and_predict(dataset, tmp_path):
     again = train_policy("ours", root, REPO, tmp_path / "resumed", TINY, seed=0, progress=False)
     assert again.resumed_from == 6 and again.checkpoint_dir == rest.checkpoint_dir
 
-    # Inference from raw observations equals the policy on the same preprocessed batch.
+    # Inference from raw observations equals the policy on the same preprocessed batch: feed the
+    # predictor the dataset's own (decoded) frame as uint8, so both paths see identical inputs.
     predictor = ChunkPredictor(full.checkpoint_dir, device="cpu")
     ep, f = eps[1], 7
-    images = {cam: ep.images[cam][f] for cam in ("scene", "wrist")}
+    item = open_dataset(root, REPO)[40 + f]
+    images = {cam: np.rint(item[f"observation.images.{cam}"].permute(1, 2, 0).numpy() * 255).astype(np.uint8)
+              for cam in ("scene", "wrist")}
+    state, force = item["observation.state"].numpy(), item["observation.force_history"].numpy()
     noise = torch.randn(1, 32, predictor.config.max_action_dim, generator=torch.Generator().manual_seed(0))
-    a = predictor.predict(images, ep.state[f], ep.force_history[f], ep.task, noise=noise)
-    b = predictor.predict(images, ep.state[f], ep.force_history[f], ep.task, noise=noise)
+    a = predictor.predict(images, state, force, item["task"], noise=noise)
+    b = predictor.predict(images, state, force, item["task"], noise=noise)
     assert a["x_eq"].shape == (32, 6) and a["log_k"].shape == (32, 6)
     np.testing.assert_array_equal(a["x_eq"], b["x_eq"])
-    item = open_dataset(root, REPO)[40 + f]
     batch = {k: v for k, v in item.items() if k.startswith("observation.")}
     batch["observation.force_history"] = batch["observation.force_history"][None]
     batch["task"] = item["task"]
     direct = predictor.policy.predict_chunk(predictor.preprocessor(batch), noise=noise)
-    # Video decoding is lossy, so compare shapes and that both are finite and in the same range.
-    assert direct["x_eq"].shape == (1, 32, 6)
-    assert np.all(np.isfinite(a["x_eq"])) and np.all(np.isfinite(direct["x_eq"].numpy()))
+    for key in ("x_eq", "log_k"):
+        np.testing.assert_allclose(a[key], direct[key][0].numpy(), rtol=1e-5, atol=1e-6)
+    # A different force history changes the Ours chunk (the force token is live).
+    other = predictor.predict(images, state, force + 5.0, item["task"], noise=noise)
+    assert np.abs(other["log_k"] - a["log_k"]).max() > 1e-6
 
 
 @pytest.mark.slow
