@@ -52,7 +52,7 @@ def _contact_frame(contact_frames: dict[str, ident.ContactFrame]) -> np.ndarray:
 def controller_validation(context: dg.AssetExecutionContext, rig: RigResource,
                           storage: ProjectStorage) -> pd.DataFrame:
     """20 s sinusoidal stiffness probe on all six axes: commanded vs applied vs realized K, and the energy tank."""
-    from compliance.evaluation.probe import probe_table, run_stiffness_probe
+    from hardware.mujoco_fr3.evaluation.probe import probe_table, run_stiffness_probe
 
     sim = _simulated_rig(rig, None)
     with sim:
@@ -77,8 +77,8 @@ def policy_rollouts(context: dg.AssetExecutionContext, trained_policies: dict, f
                     rig: RigResource, evaluation: EvaluationConfig, storage: ProjectStorage) -> list[dict]:
     """Closed-loop rollouts of one trained policy over the 2x2 instruction grid (and frozen force where it applies)."""
     from compliance.evaluation.profiles import PROFILES, evaluation_cells
-    from compliance.evaluation.rollout import FIXED_K, RolloutConfig, predictor_policy, run_rollout
-    from compliance.evaluation.scoring import SceneScorer
+    from hardware.mujoco_fr3.evaluation.rollout import FIXED_K, RolloutConfig, predictor_policy, run_rollout
+    from hardware.mujoco_fr3.evaluation.scoring import SceneScorer
     from compliance.learning.inference import ChunkPredictor
     from compliance.robot_model import Fr3Model
     from hardware.recording import mcap_sink_factory

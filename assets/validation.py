@@ -86,7 +86,7 @@ def _label_replay(context, labels: dict[str, ident.ComplianceLabels], refs: dict
     """Replay x_eq = leader pose and K = labels through the impedance controller on the simulated follower
     (one demonstration per manner, up to ``REPLAY_SESSIONS``) and compare the contact force it produces with
     the demonstrated one. Skipped (and said so) on real hardware, which has no ground-truth force."""
-    from compliance.evaluation.replay import replay_labels
+    from hardware.mujoco_fr3.evaluation.replay import replay_labels
     from hardware.mujoco_fr3.rig import MujocoRig, MujocoRigConfig
 
     device = rig.build_rig()

@@ -17,7 +17,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 
-from compliance.evaluation.rollout import RolloutConfig, run_rollout, scripted_press_policy  # noqa: E402
+from hardware.mujoco_fr3.evaluation.rollout import RolloutConfig, run_rollout, scripted_press_policy  # noqa: E402
 
 
 def main() -> None:

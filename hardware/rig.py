@@ -151,3 +151,72 @@ class BilateralRig(abc.ABC):
     def _check_connected(self) -> None:
         if not self.is_connected:
             raise RuntimeError(f"{self.name}: not connected; call connect() first")
+
+
+class SimulatedRig(BilateralRig):
+    """The simulator extension of the rig contract: what only a simulated rig can offer.
+
+    The closed-loop evaluation harness (:mod:`hardware.mujoco_fr3.evaluation`) drives a rig through
+    :class:`BilateralRig` plus these members, never through the simulator's internals. Units: SI;
+    poses and wrenches in the follower base frame; wrenches about the follower TCP.
+
+    Attributes a subclass provides once connected:
+        dt: control period (s).
+        fr3: the nominal robot model (:class:`compliance.robot_model.Fr3Model`) with the rig's TCP.
+        postures: named joint postures (7,) rad: ``start`` (demonstrations), ``null`` (nullspace
+            target), ``sweep_center`` (free space, off the board).
+        scene: the board scene geometry: ``base_R_board`` (3, 3), ``board_center`` (3,), ``marks``
+            (each with ``name``, ``rgba``, ``center_uv``, ``size_uv``, ``rect_uv()``), ``mark(name)``,
+            ``board_to_base(uvw)``, ``eraser`` (the pad, ``yaw_deg``).
+    """
+
+    dt: float
+
+    @abc.abstractmethod
+    def reset_posture(self, q_leader: np.ndarray, q_follower: np.ndarray, seed: int | None = None) -> None:
+        """Both arms at rest at joint positions (7,) rad; ink restored, time zero, sensor noise from ``seed``."""
+
+    @abc.abstractmethod
+    def true_contact_wrench(self) -> np.ndarray:
+        """Wrench (6,) of the tool on the scene during the last cycle (N, N m), simulator truth."""
+
+    @abc.abstractmethod
+    def follower_tcp_frame(self) -> tuple[np.ndarray, np.ndarray]:
+        """Simulator truth of the follower TCP now: position (3,) m and ``base_R_tcp`` (3, 3)."""
+
+    @abc.abstractmethod
+    def apply_tcp_wrench(self, wrench: np.ndarray) -> None:
+        """External wrench (6,) on the follower at its TCP for the next steps (N, N m); zeros removes it."""
+
+    # -- ink ------------------------------------------------------------------------------------
+    @abc.abstractmethod
+    def ink_remaining(self) -> np.ndarray:
+        """Fraction (n_marks,) of ink left per mark, in ``scene.marks`` order."""
+
+    @abc.abstractmethod
+    def ink_cells(self, mark: str) -> np.ndarray:
+        """Ink fraction (n_cells,) left in each cell of ``mark`` (a copy)."""
+
+    @abc.abstractmethod
+    def set_ink_cells(self, mark: str, fraction: np.ndarray | float) -> None:
+        """Set the ink of ``mark``'s cells (scalar or (n_cells,) in [0, 1]); cameras see it at once."""
+
+    @abc.abstractmethod
+    def wipe_ink(self, normal_force: float) -> None:
+        """One ink update at the pad's current pose with ``normal_force`` (N, pressing in)."""
+
+    @property
+    @abc.abstractmethod
+    def ink_update_every(self) -> int:
+        """Control cycles per ink update."""
+
+    # -- cameras --------------------------------------------------------------------------------
+    @abc.abstractmethod
+    def render_camera(self, camera: str, height: int, width: int, *, show_arms: bool = True) -> np.ndarray:
+        """RGB uint8 (height, width, 3) of a configured camera now; ``show_arms=False`` draws the
+        board and ink only (the frame a real rig takes after the arm has retracted)."""
+
+    @abc.abstractmethod
+    def camera_pose(self, camera: str) -> tuple[np.ndarray, np.ndarray, float]:
+        """Position (3,) m, ``base_R_camera`` (3, 3) (the camera looks along its -z, y up) and
+        vertical field of view (deg) of a configured camera."""

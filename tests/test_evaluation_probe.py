@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from compliance.control import K_MAX, K_MIN
-from compliance.evaluation.probe import (
+from hardware.mujoco_fr3.evaluation.probe import (
     AXES,
     probe_table,
     run_stiffness_probe,

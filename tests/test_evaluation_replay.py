@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from compliance.evaluation.replay import compare_traces, label_stiffness_schedule, replay_labels
 from compliance.identification.labels import K_BOUNDS, ComplianceLabels
+from hardware.mujoco_fr3.evaluation.replay import compare_traces, label_stiffness_schedule, replay_labels
 
 
 def _labels(log_k, mask, idx):

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from compliance.evaluation.rollout import RolloutConfig, run_rollout, scripted_press_policy
+from hardware.mujoco_fr3.evaluation.rollout import RolloutConfig, run_rollout, scripted_press_policy
 
 
 @pytest.fixture(scope="module")

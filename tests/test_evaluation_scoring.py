@@ -3,8 +3,7 @@
 import numpy as np
 import pytest
 
-from compliance.evaluation.scoring import SceneScorer, chroma_threshold, ink_pixel_mask, pixel_removal
-from compliance.evaluation.simrig import recolour_mark
+from hardware.mujoco_fr3.evaluation.scoring import SceneScorer, chroma_threshold, ink_pixel_mask, pixel_removal
 
 
 @pytest.fixture(scope="module")
@@ -16,11 +15,6 @@ def rig():
     r.connect()
     yield r
     r.disconnect()
-
-
-def _set_ink(rig, name, values):
-    rig.ink.ink[name][:] = values
-    recolour_mark(rig, name)
 
 
 def test_chroma_threshold_is_half_ink():
@@ -46,7 +40,7 @@ def test_pixel_score_tracks_ink_grid(rig):
     cells = rig.ink.cells["left"]
     wiped = cells[:, 0] < np.median(cells[:, 0])
     rng = np.random.default_rng(0)
-    _set_ink(rig, "left", np.where(wiped, rng.uniform(0.0, 0.3, wiped.size), rng.uniform(0.7, 1.0, wiped.size)))
+    rig.set_ink_cells("left", np.where(wiped, rng.uniform(0.0, 0.3, wiped.size), rng.uniform(0.7, 1.0, wiped.size)))
     end = sc.render()
     s = sc.score(start, end, "left")
     assert s.grid_removal == pytest.approx(wiped.mean())
@@ -57,10 +51,9 @@ def test_pixel_score_tracks_ink_grid(rig):
     s_right = sc.score(start, end, "right")
     assert s_right.removal < 0.02 and not s_right.success
     # Fully wiped.
-    _set_ink(rig, "left", 0.0)
+    rig.set_ink_cells("left", 0.0)
     assert sc.score(start, sc.render(), "left").removal > 0.97
-    rig.ink.reset()
-    recolour_mark(rig, "left")
+    rig.set_ink_cells("left", 1.0)
     sc.close()
 
 

@@ -1,20 +1,11 @@
-"""Closed-loop evaluation on the simulated follower: label replay, policy rollouts, ink scoring, tables, figures.
+"""Simulator-free evaluation: the evaluation profiles and cells, the paper's tables and the figures.
 
-Dagster-free; drives :class:`hardware.mujoco_fr3.MujocoRig` through its public step API.
+The closed-loop harness that produces the rollout results (rollouts, ink scoring, the stiffness
+probe, label replay) drives the simulated rig and lives beside it, in
+:mod:`hardware.mujoco_fr3.evaluation`.
 """
 
 from compliance.evaluation.profiles import FORCE_POLICIES, PROFILES, EvalProfile, evaluation_cells
-from compliance.evaluation.replay import ReplayResult, label_stiffness_schedule, replay_labels
-from compliance.evaluation.rollout import (
-    FIXED_K,
-    RolloutConfig,
-    RolloutResult,
-    predictor_policy,
-    rollout_metrics,
-    run_rollout,
-    scripted_press_policy,
-)
-from compliance.evaluation.scoring import SUCCESS_THRESHOLD, InkScore, SceneScorer, grid_removal, pixel_removal
 from compliance.evaluation.tables import (
     demonstrated_kx,
     results_frame,
@@ -27,9 +18,5 @@ from compliance.evaluation.tables import (
 
 __all__ = [
     "FORCE_POLICIES", "PROFILES", "EvalProfile", "evaluation_cells",
-    "ReplayResult", "label_stiffness_schedule", "replay_labels",
-    "FIXED_K", "RolloutConfig", "RolloutResult", "predictor_policy", "rollout_metrics", "run_rollout",
-    "scripted_press_policy",
-    "SUCCESS_THRESHOLD", "InkScore", "SceneScorer", "grid_removal", "pixel_removal",
     "demonstrated_kx", "results_frame", "table_chain", "table_e1", "table_frozen", "table_manner_force", "to_markdown",
 ]

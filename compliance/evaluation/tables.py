@@ -1,6 +1,6 @@
 """The paper's evaluation tables from rollout results, as pandas DataFrames plus markdown.
 
-Input: rollout results (:class:`~compliance.evaluation.rollout.RolloutResult` or mappings) with
+Input: rollout results (:class:`~hardware.mujoco_fr3.evaluation.rollout.RolloutResult` or mappings) with
 ``policy``, ``seed``, ``referent``, ``manner``, ``frozen`` and the metrics ``success``,
 ``removal``, ``peak_est``, ``rms_est``, ``stopped`` and (chain table) ``cmd_k_x``.
 

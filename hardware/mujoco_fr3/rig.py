@@ -29,9 +29,11 @@ from hardware.mujoco_fr3.operator import OPERATORS
 from hardware.mujoco_fr3.scene import TAU_MAX, TIMESTEP, ModelMismatch, SceneConfig, build_model
 from hardware.mujoco_fr3.sessions import LEADER_KD, LEADER_KP, WORKSPACE_BOX, Postures, SessionProgram, build_program
 from hardware.mujoco_fr3.torque_sensor import StreamingSensorError, TorqueSensorConfig, sensor_error, true_joint_torque
-from hardware.rig import ArmState, BilateralRig, BilateralState, CameraConfig, RigConfig, SinkFactory
+from hardware.rig import ArmState, BilateralState, CameraConfig, RigConfig, SimulatedRig, SinkFactory
 
 _XYZW = np.array([1, 2, 3, 0])  # MuJoCo wxyz -> xyzw
+#: MuJoCo geom groups drawn without the arms: 0 (board, floor) and 1 (ink cells); arms are 2 and 3.
+BOARD_GEOM_GROUPS = (1, 1, 0, 0, 0, 0)
 
 
 def _software_version() -> str:
@@ -73,7 +75,7 @@ class MujocoRigConfig(RigConfig):
                 raise ValueError(f"cameras: no pose for {c.name!r}; known: {sorted(self.scene.camera_poses)}")
 
 
-class MujocoRig(BilateralRig):
+class MujocoRig(SimulatedRig):
     """Two simulated FR3 arms, a whiteboard with ink, an eraser on the follower, two cameras."""
 
     name = "mujoco_fr3"
@@ -90,6 +92,7 @@ class MujocoRig(BilateralRig):
         self.model: mujoco.MjModel | None = None
         self.data: mujoco.MjData | None = None
         self._renderers: dict[str, mujoco.Renderer] = {}
+        self._view_renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         self._postures: Postures | None = None
 
     # -- descriptions -----------------------------------------------------------------------------
@@ -161,9 +164,10 @@ class MujocoRig(BilateralRig):
         self.reset_posture(self._postures.start, self._postures.start)
 
     def disconnect(self) -> None:
-        for r in self._renderers.values():
+        for r in (*self._renderers.values(), *self._view_renderers.values()):
             r.close()
         self._renderers = {}
+        self._view_renderers = {}
         self.model = None
         self.data = None
 
@@ -338,13 +342,81 @@ class MujocoRig(BilateralRig):
             out[cam.name] = r.render().copy()
         return out
 
+    def render_camera(self, camera: str, height: int, width: int, *, show_arms: bool = True) -> np.ndarray:
+        self._check_connected()
+        if camera not in self.index.cameras:
+            raise ValueError(f"camera: the rig has no {camera!r} camera (configured: {sorted(self.index.cameras)})")
+        key = (int(height), int(width))
+        r = self._view_renderers.get(key)
+        if r is None:
+            r = self._view_renderers[key] = mujoco.Renderer(self.model, height=key[0], width=key[1])
+        opt = mujoco.MjvOption()
+        if not show_arms:
+            opt.geomgroup[:] = BOARD_GEOM_GROUPS
+        r.update_scene(self.data, camera=self.index.cameras[camera], scene_option=opt)
+        # Shadows and reflections quadruple the CPU (Mesa) render time; the task needs neither.
+        r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        return r.render().copy()
+
+    def camera_pose(self, camera: str) -> tuple[np.ndarray, np.ndarray, float]:
+        self._check_connected()
+        if camera not in self.index.cameras:
+            raise ValueError(f"camera: the rig has no {camera!r} camera (configured: {sorted(self.index.cameras)})")
+        i = self.index.cameras[camera]
+        return self.data.cam_xpos[i].copy(), self.data.cam_xmat[i].reshape(3, 3).copy(), float(self.model.cam_fovy[i])
+
+    # -- simulator truth ----------------------------------------------------------------------------
+    def follower_tcp_frame(self) -> tuple[np.ndarray, np.ndarray]:
+        self._check_connected()
+        b = self.index.tcp_body["follower"]
+        return self.data.xpos[b].copy(), self.data.xmat[b].reshape(3, 3).copy()
+
+    def apply_tcp_wrench(self, wrench: np.ndarray) -> None:
+        self._check_connected()
+        w = np.asarray(wrench, dtype=float)
+        if w.shape != (6,) or not np.all(np.isfinite(w)):
+            raise ValueError(f"wrench: expected 6 finite values (N, N m), found {wrench!r}")
+        d = self.data
+        b = self.index.tcp_body["follower"]
+        # xfrc_applied acts at the body's CoM point (xipos): move the moment of the TCP force there.
+        r = d.xpos[b] - d.xipos[b]
+        xf = np.empty(6)
+        xf[:3] = w[:3]
+        xf[3:] = w[3:] + np.cross(r, w[:3])
+        d.xfrc_applied[b] = xf
+
     # -- ink ----------------------------------------------------------------------------------------
+    @property
+    def ink_update_every(self) -> int:
+        return max(1, int(round(1.0 / (self.config.ink_hz * self.dt))))
+
+    def ink_remaining(self) -> np.ndarray:
+        self._check_connected()
+        return self.ink.remaining()
+
+    def ink_cells(self, mark: str) -> np.ndarray:
+        self._check_connected()
+        if mark not in self.ink.ink:
+            raise ValueError(f"mark: expected one of {list(self.ink.names)}, found {mark!r}")
+        return self.ink.ink[mark].copy()
+
+    def set_ink_cells(self, mark: str, fraction: np.ndarray | float) -> None:
+        self._check_connected()
+        if mark not in self.ink.ink:
+            raise ValueError(f"mark: expected one of {list(self.ink.names)}, found {mark!r}")
+        f = np.broadcast_to(np.asarray(fraction, dtype=float), self.ink.ink[mark].shape)
+        if not np.all((f >= 0.0) & (f <= 1.0)):
+            raise ValueError(f"fraction: expected ink fractions in [0, 1] for {mark!r}, found {fraction!r}")
+        self.ink.ink[mark][:] = f
+        self._update_ink_geoms((mark,))
+
     def _update_ink_geoms(self, names) -> None:
         for k in names:
             ids = self.index.ink_geoms[k].ravel()
             self.model.geom_rgba[ids] = self.ink.colors(k)
 
-    def _wipe(self, normal_force: float) -> None:
+    def wipe_ink(self, normal_force: float) -> None:
         d = self.data
         b = self.index.tcp_body["follower"]
         R = self._R_board
@@ -475,7 +547,7 @@ class MujocoRig(BilateralRig):
         n_depth = R[:, 2].copy()
         n0, n1, n2 = (float(x) for x in n_depth)
 
-        ink_every = max(1, int(round(1.0 / (self.config.ink_hz * dt))))
+        ink_every = self.ink_update_every
         sensor_adr = ix.contact_sensor_adr
         sensordata = d.sensordata
         cams = list(self.config.cameras) if spec.cameras else []
@@ -571,7 +643,7 @@ class MujocoRig(BilateralRig):
                 fn = 0.0
             sample[s_w] = wrench
             if k % ink_every == 0:
-                self._wipe(fn)
+                self.wipe_ink(fn)
                 ink_left = self.ink.remaining()
             sample[s_ink] = ink_left
             sample[s_pc] = phase_cal[k]

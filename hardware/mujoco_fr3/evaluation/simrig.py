@@ -1,14 +1,12 @@
 """Small helpers for driving the simulated follower from the evaluation code.
 
-They use only the public state of :class:`hardware.mujoco_fr3.MujocoRig` (``model``, ``data``,
-``index``, ``scene``, ``ink``) so that replay and rollouts do not depend on the rig's private
-session loop:
+They use only the :class:`hardware.rig.SimulatedRig` contract, so that replay and rollouts do
+not depend on the rig's private session loop:
 
 * :class:`LeaderHold`: joint PD that keeps the (unused) leader arm where it started;
-* :class:`InkWiper`: the rig's wiping model (``InkBoard.wipe`` at ``ink_hz``) driven by the
-  normal force averaged over each ink period (the simulated contact force is impulsive at 1 kHz,
-  so a single sample per period would be a random pick among spikes), with the ink geoms recoloured
-  so the scene camera sees the wiped board;
+* :class:`InkWiper`: the rig's wiping model (``rig.wipe_ink`` every ink period) driven by the
+  normal force averaged over each period (the simulated contact force is impulsive at 1 kHz, so a
+  single sample per period would be a random pick among spikes);
 * pose conversions for single samples, and the board's contact frame.
 """
 
@@ -26,7 +24,6 @@ __all__ = [
     "pose7_from_pose6_one",
     "board_contact_frame",
     "normal_force",
-    "recolour_mark",
 ]
 
 #: Joint PD of the idle leader (N m/rad, N m s/rad): firm enough to hold still, gravity is compensated.
@@ -92,22 +89,17 @@ def normal_force(wrench: np.ndarray, R_contact_from_base: np.ndarray) -> np.ndar
 
 
 class InkWiper:
-    """Ink removal on a connected ``MujocoRig`` driven from an external control loop.
+    """Ink removal on a connected :class:`hardware.rig.SimulatedRig` driven from an external control loop.
 
     Call :meth:`add` once per control cycle with the true contact wrench (6,) (base frame); every
-    ``1 / ink_hz`` s the averaged normal force and the pad pose update ``rig.ink`` as the rig's
-    own session loop does, and the changed marks are recoloured.
+    ``rig.ink_update_every`` cycles the normal force averaged over the period goes to
+    ``rig.wipe_ink``, as in the rig's own session loop.
     """
 
     def __init__(self, rig) -> None:
         self.rig = rig
-        self.every = max(1, int(round(1.0 / (rig.config.ink_hz * rig.dt))))
-        R = rig.scene.base_R_board
-        self._R = R
-        self._n = R[:, 2].copy()  # board normal, towards the robot
-        self._c = np.asarray(rig.scene.board_center, dtype=float)
-        yaw = np.deg2rad(rig.scene.eraser.yaw_deg)
-        self._pad_x = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+        self.every = int(rig.ink_update_every)
+        self._n = rig.scene.base_R_board[:, 2].copy()  # board normal, towards the robot
         self._acc = 0.0
         self._count = 0
 
@@ -119,23 +111,6 @@ class InkWiper:
         self._acc += max(-float(wrench[0] * self._n[0] + wrench[1] * self._n[1] + wrench[2] * self._n[2]), 0.0)
         self._count += 1
         if self._count >= self.every:
-            self._apply(self._acc / self._count)
+            self.rig.wipe_ink(self._acc / self._count)
             self._acc = 0.0
             self._count = 0
-
-    def _apply(self, fn: float) -> None:
-        rig = self.rig
-        d = rig.data
-        b = rig.index.tcp_body["follower"]
-        uvw = (d.xpos[b] - self._c) @ self._R
-        axis_uv = (d.xmat[b].reshape(3, 3) @ self._pad_x) @ self._R[:, :2]
-        if uvw[2] > 0.01:  # pad away from the board: only track where it is
-            fn = 0.0
-        for k in rig.ink.wipe(uvw[:2], axis_uv, fn):
-            recolour_mark(rig, k)
-
-
-def recolour_mark(rig, name: str) -> None:
-    """Set the ink geoms of mark ``name`` to the colours of its current ink state."""
-    ids = rig.index.ink_geoms[name].ravel()
-    rig.model.geom_rgba[ids] = rig.ink.colors(name)

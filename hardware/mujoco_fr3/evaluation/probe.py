@@ -48,7 +48,7 @@ import numpy as np
 import pinocchio as pin
 
 from compliance.control import ImpedanceConfig, SafetyConfig, ShapingConfig, VariableImpedanceLoop
-from compliance.evaluation.simrig import LeaderHold
+from hardware.mujoco_fr3.evaluation.simrig import LeaderHold
 
 __all__ = ["AXES", "ProbeResult", "run_stiffness_probe", "probe_table", "summarize_probe", "windowed_stiffness"]
 
@@ -209,7 +209,7 @@ def run_stiffness_probe(
     seed: int = 0,
     figures: bool = True,
 ) -> ProbeResult:
-    """Run the stiffness probe on a connected :class:`hardware.mujoco_fr3.MujocoRig` (module docstring).
+    """Run the stiffness probe on a connected :class:`hardware.rig.SimulatedRig` (module docstring).
 
     Args:
         duration_s: probe length (s).
@@ -265,12 +265,11 @@ def run_stiffness_probe(
     loop.reset(s0.follower.q, k0=lo, x_eq=x_eq)
     hold = LeaderHold(q_leader)
 
-    d = rig.data
-    b = rig.index.tcp_body["follower"]
     R_eq = pin.exp3(x_eq[3:])
     # Rest deflection: the simulator's TCP against the nominal model's at the start (kinematics only).
-    p_rest = d.xpos[b] - x_eq[:3]
-    r_rest = pin.log3(d.xmat[b].reshape(3, 3) @ R_eq.T)
+    p_tcp, R_tcp = rig.follower_tcp_frame()
+    p_rest = p_tcp - x_eq[:3]
+    r_rest = pin.log3(R_tcp @ R_eq.T)
 
     t = np.arange(n) * dt
     k_cmd = np.exp(log_mid[None, :] - log_amp[None, :] * np.cos(2.0 * np.pi * t / period)[:, None])
@@ -281,8 +280,6 @@ def run_stiffness_probe(
     defl = np.empty((n, 6))
     energy = np.empty(n)
     vetoed = np.zeros((n, 6), dtype=bool)
-    xfrc_saved = d.xfrc_applied[b].copy()
-    xf = np.zeros(6)
     wall0 = time.perf_counter()
     try:
         for k in range(n):
@@ -295,15 +292,11 @@ def run_stiffness_probe(
             if loop.shaper.last is not None:
                 vetoed[k] = loop.shaper.last.vetoed
             # deflection of state k (the pose the controller just read)
-            defl[k, :3] = d.xpos[b] - x_eq[:3] - p_rest
-            defl[k, 3:] = pin.log3(d.xmat[b].reshape(3, 3) @ R_eq.T) - r_rest
+            p_tcp, R_tcp = rig.follower_tcp_frame()
+            defl[k, :3] = p_tcp - x_eq[:3] - p_rest
+            defl[k, 3:] = pin.log3(R_tcp @ R_eq.T) - r_rest
             rig.send_torques(hold.torque(s.leader.q, s.leader.dq), tau)
-            # xfrc_applied acts at the body's CoM point (xipos): move the moment of the TCP force there.
-            w = wrench[k]
-            r = d.xpos[b] - d.xipos[b]
-            xf[:3] = w[:3]
-            xf[3:] = w[3:] + np.cross(r, w[:3])
-            d.xfrc_applied[b] = xf
+            rig.apply_tcp_wrench(wrench[k])
             rig.step()
             c = rig.true_contact_wrench()
             cn = float(np.sqrt(c[:3] @ c[:3]))
@@ -313,7 +306,7 @@ def run_stiffness_probe(
                     "start it further from the board or probe with a smaller wrench"
                 )
     finally:
-        d.xfrc_applied[b] = xfrc_saved
+        rig.apply_tcp_wrench(np.zeros(6))
     wall = time.perf_counter() - wall0
 
     idx = np.arange(0, n, every)

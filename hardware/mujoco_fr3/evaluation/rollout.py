@@ -19,7 +19,7 @@ One rollout (:func:`run_rollout`), at the 1 kHz control rate:
    latches a stop, the target is frozen at the follower's current pose (the spring relaxes) for
    ``stop_hold_s`` and the rollout ends, flagged;
 5. a final scoring frame; ink removal of the instructed and of the other mark
-   (:class:`~compliance.evaluation.scoring.SceneScorer`) and the simulator's ink grid as truth.
+   (:class:`~hardware.mujoco_fr3.evaluation.scoring.SceneScorer`) and the simulator's ink grid as truth.
 
 Observation passed to the policy at each query (a dict): ``images`` {"scene", "wrist"} (H, W, 3)
 uint8 (rendered only at queries, resized to ``image_size`` if the rig's cameras differ); ``state``
@@ -58,18 +58,18 @@ from compliance.control import (
     TemporalEnsembler,
     VariableImpedanceLoop,
 )
-from compliance.evaluation.scoring import InkScore, SceneScorer
-from compliance.evaluation.simrig import (
+from compliance.identification.wrench import WrenchEstimator
+from compliance.learning.episode import FORCE_HISTORY_LEN, task_string
+from compliance.learning.from_session import force_history_indices
+from compliance.session import Phase, SessionKind, SessionMetadata, SessionSpec
+from hardware.mujoco_fr3.evaluation.scoring import InkScore, SceneScorer
+from hardware.mujoco_fr3.evaluation.simrig import (
     InkWiper,
     LeaderHold,
     board_contact_frame,
     pose6_from_pose7_one,
     pose7_from_pose6_one,
 )
-from compliance.identification.wrench import WrenchEstimator
-from compliance.learning.episode import FORCE_HISTORY_LEN, task_string
-from compliance.learning.from_session import force_history_indices
-from compliance.session import Phase, SessionKind, SessionMetadata, SessionSpec
 
 __all__ = [
     "FIXED_K",
@@ -283,24 +283,18 @@ class PolicyCameras:
     without shadows and reflections (4x cheaper on a software GL)."""
 
     def __init__(self, rig, size: tuple[int, int] | None = None) -> None:
-        import mujoco
-
         self.rig = rig
-        self._r = {}
-        for cam in rig.config.cameras:
-            h, w = (cam.height, cam.width) if size is None else (int(size[0]), int(size[1]))
-            self._r[cam.name] = mujoco.Renderer(rig.model, height=h, width=w)
+        self.names = tuple(cam.name for cam in rig.config.cameras)
+        self._hw = {cam.name: (cam.height, cam.width) if size is None else (int(size[0]), int(size[1]))
+                    for cam in rig.config.cameras}
         self.n_renders = 0
 
     def capture(self) -> dict[str, np.ndarray]:
-        from compliance.evaluation.scoring import fast_render
-
         self.n_renders += 1
-        return {name: fast_render(r, self.rig.data, self.rig.index.cameras[name]) for name, r in self._r.items()}
+        return {name: self.rig.render_camera(name, *hw) for name, hw in self._hw.items()}
 
     def close(self) -> None:
-        for r in self._r.values():
-            r.close()
+        """Nothing to release: the rig owns its renderers."""
 
 
 class LazyImages(Mapping):
@@ -308,7 +302,7 @@ class LazyImages(Mapping):
 
     def __init__(self, cameras: PolicyCameras, on_render=None) -> None:
         self._cams = cameras
-        self._names = tuple(cam.name for cam in cameras.rig.config.cameras)
+        self._names = cameras.names
         self._frames: dict[str, np.ndarray] | None = None
         self._on_render = on_render
 
@@ -368,7 +362,7 @@ def run_rollout(
     shaping: ShapingConfig | None = None,
     scorer: SceneScorer | None = None,
 ) -> RolloutResult:
-    """Run one closed-loop rollout on a connected ``MujocoRig`` (module docstring).
+    """Run one closed-loop rollout on a connected :class:`hardware.rig.SimulatedRig` (module docstring).
 
     Args:
         policy_fn: observation dict -> {"x_eq": (H, 6) base frame [m, rotvec], "log_k": (H, 6)
@@ -445,7 +439,7 @@ def run_rollout(
             sample[sl["truth.hand_stiffness"]] = k_app
             sample[sl["truth.hand_damping"]] = 2.0 * np.sqrt(k_app)
             sample[sl["truth.intended_force"]] = 0.0
-            sample[sl["truth.ink_remaining"]] = rig.ink.remaining()
+            sample[sl["truth.ink_remaining"]] = rig.ink_remaining()
         sink.write_state(k * dt, sample)
 
     # observation state shared with the policy wrapper

@@ -13,8 +13,8 @@ their ink (the simulator's ink grid gives the truth, :func:`grid_removal`). Rend
 gamma) makes the rendered chroma non-linear in the ink, so :class:`SceneScorer` calibrates that
 threshold once per mark by rendering the mark at exactly half its ink.
 
-:class:`SceneScorer` renders the rig's ``scene`` camera with the arms hidden (MuJoCo geom groups
-2 and 3): on the real rig the frame is taken after the arm has retracted; hiding it is the
+:class:`SceneScorer` renders the rig's ``scene`` camera with the arms hidden
+(``render_camera(..., show_arms=False)``): on the real rig the frame is taken after the arm has retracted; hiding it is the
 simulated equivalent and costs no simulated time. The mark region is the mark's rectangle
 projected through the camera, dilated by a few pixels.
 """
@@ -28,22 +28,9 @@ import numpy as np
 from hardware.mujoco_fr3.ink import BOARD_RGB
 
 __all__ = ["InkScore", "SceneScorer", "ink_pixel_mask", "chroma_threshold", "pixel_removal", "grid_removal",
-           "SUCCESS_THRESHOLD", "fast_render"]
+           "SUCCESS_THRESHOLD"]
 
 SUCCESS_THRESHOLD = 0.5
-#: MuJoCo geom groups drawn when scoring: 0 (board, floor) and 1 (ink cells); arms are 2 and 3.
-SCORING_GEOM_GROUPS = (1, 1, 0, 0, 0, 0)
-
-
-def fast_render(renderer, data, camera_id: int, option=None) -> np.ndarray:
-    """Render (H, W, 3) uint8 without shadows and reflections (4x cheaper on a software GL)."""
-    import mujoco
-
-    renderer.update_scene(data, camera=camera_id, scene_option=option)
-    flags = renderer.scene.flags
-    flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-    flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-    return renderer.render().copy()
 
 
 def _chroma(rgb: np.ndarray, channel: int) -> np.ndarray:
@@ -98,7 +85,7 @@ def pixel_removal(start: np.ndarray, end: np.ndarray, ink_rgb, *, region: np.nda
 
 def grid_removal(rig, mark: str, threshold: float = 0.5) -> tuple[float, float]:
     """Truth from the simulator's ink grid: (fraction of cells at or below ``threshold`` ink, 1 - mean ink)."""
-    ink = rig.ink.ink[mark]
+    ink = rig.ink_cells(mark)
     return float(np.mean(ink <= threshold)), float(1.0 - ink.mean())
 
 
@@ -119,26 +106,20 @@ class InkScore:
 
 
 class SceneScorer:
-    """Renders scoring frames of a connected ``MujocoRig`` and scores ink removal between two.
+    """Renders scoring frames of a connected :class:`hardware.rig.SimulatedRig` and scores ink removal between two.
 
     The rig must have a ``scene`` camera configured (its pose, not its size, is used: the scorer
     renders at its own ``width`` x ``height``).
     """
 
     def __init__(self, rig, width: int = 320, height: int = 240, margin_px: int = 3, camera: str = "scene") -> None:
-        import mujoco
-
-        if camera not in rig.index.cameras:
-            raise ValueError(f"camera: the rig has no {camera!r} camera (configured: {sorted(rig.index.cameras)})")
+        configured = [c.name for c in rig.config.cameras]
+        if camera not in configured:
+            raise ValueError(f"camera: the rig has no {camera!r} camera (configured: {sorted(configured)})")
         self.rig = rig
         self.camera = camera
-        self.cam_id = rig.index.cameras[camera]
         self.width, self.height = int(width), int(height)
         self.margin = int(margin_px)
-        self._renderer = mujoco.Renderer(rig.model, height=self.height, width=self.width)
-        self._opt = mujoco.MjvOption()
-        self._opt.geomgroup[:] = SCORING_GEOM_GROUPS
-        self._opt_all = mujoco.MjvOption()
         self._regions: dict[str, np.ndarray] = {}
         self.colours = {m.name: np.asarray(m.rgba[:3], float) for m in rig.scene.marks}
         self.thresholds = {m.name: self._calibrate(m.name) for m in rig.scene.marks}
@@ -146,34 +127,29 @@ class SceneScorer:
     def _calibrate(self, mark: str, fraction: float = 0.5) -> float:
         """Chroma of the mark's cells rendered at ``fraction`` ink (lighting and gamma make the
         rendered chroma non-linear in the ink); the ink state is restored afterwards."""
-        from compliance.evaluation.simrig import recolour_mark
-
-        saved = self.rig.ink.ink[mark].copy()
+        saved = self.rig.ink_cells(mark)
         try:
-            self.rig.ink.ink[mark][:] = fraction
-            recolour_mark(self.rig, mark)
+            self.rig.set_ink_cells(mark, fraction)
             img = self.render()
         finally:
-            self.rig.ink.ink[mark][:] = saved
-            recolour_mark(self.rig, mark)
+            self.rig.set_ink_cells(mark, saved)
         c, _ = chroma_threshold(self.colours[mark], fraction=fraction)
         ch = _chroma(img.astype(float) / 255.0, c)[self.region(mark, margin=-1)]
         # the interior of the mark: pixels of the cells, not the board around them
         return float(np.median(ch))
 
     def close(self) -> None:
-        self._renderer.close()
+        """Nothing to release: the rig owns its renderers (kept for callers that close scorers)."""
 
     def render(self, show_arm: bool = False) -> np.ndarray:
         """Scoring frame (H, W, 3) uint8 of the current board (arms hidden unless ``show_arm``)."""
-        return fast_render(self._renderer, self.rig.data, self.cam_id, self._opt_all if show_arm else self._opt)
+        return self.rig.render_camera(self.camera, self.height, self.width, show_arms=show_arm)
 
     def project(self, points: np.ndarray) -> np.ndarray:
         """Pixel coordinates (N, 2) [column, row] of base-frame points (N, 3) in the scoring camera."""
-        d, m = self.rig.data, self.rig.model
-        R = d.cam_xmat[self.cam_id].reshape(3, 3)
-        pc = (np.asarray(points, float) - d.cam_xpos[self.cam_id]) @ R  # camera looks along -z, y up
-        f = 0.5 * self.height / np.tan(0.5 * np.deg2rad(m.cam_fovy[self.cam_id]))
+        pos, base_R_cam, fovy = self.rig.camera_pose(self.camera)
+        pc = (np.asarray(points, float) - pos) @ base_R_cam  # camera looks along -z, y up
+        f = 0.5 * self.height / np.tan(0.5 * np.deg2rad(fovy))
         depth = -pc[:, 2]
         if np.any(depth <= 0):
             raise ValueError("points: behind the scoring camera")

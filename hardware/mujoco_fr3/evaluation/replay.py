@@ -30,9 +30,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from compliance.control import ImpedanceConfig, SafetyConfig, ShapingConfig, VariableImpedanceLoop
-from compliance.evaluation.simrig import LeaderHold, normal_force
 from compliance.identification.labels import ComplianceLabels, pose6_from_pose7
 from compliance.session import Phase
+from hardware.mujoco_fr3.evaluation.simrig import LeaderHold, normal_force
 
 __all__ = ["ReplayResult", "label_stiffness_schedule", "lowpass", "replay_labels", "compare_traces"]
 
