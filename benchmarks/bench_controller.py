@@ -2,8 +2,8 @@
 
 Runs a seeded rollout-like loop (a chunking "policy" queried every 3 action steps at 30 Hz with a
 33-cycle latency, temporal ensembling, interpolation to 1 kHz, safety gate, stiffness shaping,
-impedance law) on a fixed-noise joint state and prints mean and p99 microseconds per cycle for each
-part and for the whole cycle, and the share of the 1 ms budget.
+impedance law) on a fixed-noise joint state and prints median, mean and p99 microseconds per cycle for each
+part and for the whole cycle, and the median as a fraction of the 1 ms budget.
 
     python benchmarks/bench_controller.py [--cycles 20000]
 """
@@ -28,7 +28,12 @@ from compliance.robot_model import Q_HOME, Fr3Model
 
 def summarize(name: str, samples_s: np.ndarray) -> None:
     us = samples_s * 1e6
-    print(f"{name:<34s} mean {us.mean():7.1f} us   p99 {np.percentile(us, 99):7.1f} us   ({us.mean() / 10:.1f} % of 1 ms)")
+    # The median is the figure to compare on a shared machine: the mean takes every preemption.
+    med = float(np.median(us))
+    print(
+        f"{name:<34s} median {med:7.1f} us   mean {us.mean():7.1f} us   p99 {np.percentile(us, 99):7.1f} us   "
+        f"(median {med / 1000:.3f} of the 1 ms budget)"
+    )
 
 
 def main() -> None:

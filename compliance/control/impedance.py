@@ -251,17 +251,61 @@ class CartesianImpedanceController:
         else:
             raise ValueError(f"K: expected shape (6,) or (6, 6), found {K.shape}")
 
-        model, data = self._model, self._data
-        J = pin.computeFrameJacobian(model, data, q, self._fid, _LWA)  # also updates oMf[tcp]
-        M_tcp = data.oMf[self._fid]
+        return self._law(q, dq, p_eq, R_eq, K, full, xd_eq)
+
+    def compute_validated(
+        self,
+        q: np.ndarray,
+        dq: np.ndarray,
+        p_eq: np.ndarray,
+        R_eq: np.ndarray,
+        K: np.ndarray,
+        xd_eq: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """:meth:`compute` for an equilibrium already split and checked: position (3,) m, rotation (3, 3).
+
+        For callers that hold a validated target (the safety gate of
+        :class:`~compliance.control.loop.VariableImpedanceLoop`): it skips the pose parsing and the
+        exp/log round trip. ``q``, ``dq`` and ``K`` (6,) diagonal >= 0 are still checked.
+        """
+        q = np.asarray(q, dtype=float)
+        dq = np.asarray(dq, dtype=float)
+        if q.shape != (N_JOINTS,) or dq.shape != (N_JOINTS,) or not math.isfinite(q @ q + dq @ dq):
+            self._check_joint_vector(q, "q")
+            self._check_joint_vector(dq, "dq")
+        if K.shape != (6,) or not (K.min() >= 0 and math.isfinite(K @ K)):
+            raise ValueError(f"K: expected (6,) finite stiffnesses >= 0, found {K}")
+        return self._law(q, dq, p_eq, R_eq, K, False, xd_eq)
+
+    def _law(self, q, dq, p_eq, R_eq, K, full, xd_eq) -> np.ndarray:
+        """The control law on checked inputs (module docstring); one pass per pinocchio call."""
+        c = self.config
+        J = pin.computeFrameJacobian(self._model, self._data, q, self._fid, _LWA)  # also updates oMf[tcp]
+        M_tcp = self._data.oMf[self._fid]
         p = M_tcp.translation
         R = M_tcp.rotation
         e_raw = np.empty(6)
         e_raw[:3] = p_eq - p
         e_raw[3:] = pin.log3(R_eq @ R.T)
-        e_t, clip_t = _clip_norm(e_raw[:3], c.max_translation_error)
-        e_r, clip_r = _clip_norm(e_raw[3:], c.max_rotation_error)
-        e = np.concatenate((e_t, e_r)) if (clip_t or clip_r) else e_raw
+        # Norms on Python floats: cheaper than numpy reductions on 3-vectors.
+        ex, ey, ez, erx, ery, erz = e_raw.tolist()
+        e = e_raw
+        clip_t = clip_r = False
+        lim = c.max_translation_error
+        if lim is not None:
+            n = math.sqrt(ex * ex + ey * ey + ez * ez)
+            if n > lim:
+                e = e_raw.copy()
+                e[:3] *= lim / n
+                clip_t = True
+        lim = c.max_rotation_error
+        if lim is not None:
+            n = math.sqrt(erx * erx + ery * ery + erz * erz)
+            if n > lim:
+                if e is e_raw:
+                    e = e_raw.copy()
+                e[3:] *= lim / n
+                clip_r = True
 
         xd = J @ dq
         ed = -xd if xd_eq is None else self._check_6(xd_eq, "xd_eq") - xd
@@ -287,7 +331,8 @@ class CartesianImpedanceController:
         if c.torque_rate_limit is not None:
             r = c.torque_rate_limit
             delta = tau - self._tau_prev
-            if np.abs(delta).max() > r:
+            dl = delta.tolist()
+            if max(dl) > r or min(dl) < -r:
                 tau = self._tau_prev + delta.clip(-r, r)
                 rate_limited = True
         self._tau_prev = tau
@@ -296,21 +341,8 @@ class CartesianImpedanceController:
         x[:3] = p
         x[3:] = pin.log3(R)
         self.last = ControllerDiagnostics(
-            x=x,
-            xd=xd,
-            pose_error_raw=e_raw,
-            pose_error=e,
-            translation_clipped=clip_t,
-            rotation_clipped=clip_r,
-            wrench=wrench,
-            tau_task=tau_task,
-            tau_coriolis=tau_cor,
-            tau_null=tau_null,
-            nullspace_capped=capped,
-            tau_desired=tau_des,
-            torque_limited=torque_limited,
-            rate_limited=rate_limited,
-            tau=tau,
+            x, xd, e_raw, e, clip_t, clip_r, wrench, tau_task, tau_cor, tau_null, capped, tau_des,
+            torque_limited, rate_limited, tau,
         )
         return tau.copy()
 

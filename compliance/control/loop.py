@@ -80,7 +80,7 @@ class VariableImpedanceLoop:
         """Set the contact frame (3, 3) (columns: contact x, y, z in base coordinates)."""
         R = check_rotation(R_base_from_contact, "R_base_from_contact").copy()
         self._R = R
-        self._R2 = R * R  # diag(R diag(k) R^T) = (R * R) @ k
+        self._R2T = (R * R).T  # diag(R diag(k) R^T) = (R * R) @ k = k @ (R * R)^T
 
     @property
     def R_base_from_contact(self) -> np.ndarray:
@@ -122,23 +122,28 @@ class VariableImpedanceLoop:
         if prev is None:
             k = self.shaper.step(decision.k)
         else:
-            e_c = contact_from_base(prev.pose_error, self._R)
-            ed_c = contact_from_base(-prev.xd, self._R) if xd_eq is None else contact_from_base(xd_eq - prev.xd, self._R)
-            k = self.shaper.step(decision.k, e_c, ed_c)
-        kt, kr = k[:3], k[3:]
+            # Pose error and error rate into the contact frame in one product: rows are 3-blocks.
+            v = np.empty((4, 3))
+            v[:2] = prev.pose_error.reshape(2, 3)
+            if xd_eq is None:
+                np.negative(prev.xd.reshape(2, 3), out=v[2:])
+            else:
+                v[2:] = (np.asarray(xd_eq, dtype=float) - prev.xd).reshape(2, 3)
+            vc = (v @ self._R).reshape(2, 6)
+            k = self.shaper.step(decision.k, vc[0], vc[1])
         if self.stiffness_mode == "diagonal":
-            K = np.empty(6)
-            K[:3] = self._R2 @ kt
-            K[3:] = self._R2 @ kr
-            total = float(kt @ kt + kr @ kr)  # ||R diag(k) R^T||_F^2 = sum k^2
+            K = (k.reshape(2, 3) @ self._R2T).reshape(6)  # diag(R diag(k) R^T) per 3-block
+            total = float(k @ k)  # ||R diag(k) R^T||_F^2 = sum k^2
             off = total - float(K @ K)
             frac = math.sqrt(max(off, 0.0) / total) if total > 0 else 0.0
+            p_eq, R_eq = self.gate.held_position_rotation
+            tau = self.controller.compute_validated(q, dq, p_eq, R_eq, K, xd_eq)
         else:
             K = contact_to_base_stiffness(k, self._R)
             d = np.diag(K)
             total = float(np.sum(K * K))
             frac = math.sqrt(max(total - float(d @ d), 0.0) / total) if total > 0 else 0.0
-        tau = self.controller.compute(q, dq, decision.x_eq, K, xd_eq)
+            tau = self.controller.compute(q, dq, decision.x_eq, K, xd_eq)
         stopped = self.gate.check_force(f_est) if f_est is not None else self.gate.stopped
         self.last = LoopStep(tau, k, K, frac, decision, stopped)
         return tau

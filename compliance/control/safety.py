@@ -26,6 +26,8 @@ from compliance.control.shaping import K_MAX, K_MIN
 
 __all__ = ["SafetyConfig", "GateDecision", "SafetyGate"]
 
+_PI_SQ = (math.pi - 1e-6) ** 2
+
 
 @dataclass
 class SafetyConfig:
@@ -110,22 +112,35 @@ class SafetyGate:
         """
         reason = None
         p = R = None
-        try:
-            p, R = as_position_rotation(x_eq, "x_eq")
-        except ValueError as err:
-            reason = str(err)
+        rotvec = None
+        if type(x_eq) is np.ndarray and x_eq.shape == (6,) and math.isfinite(x_eq @ x_eq):
+            # Fast path for [p, rotvec], the controller's own form: no parse, no exp/log round trip.
+            p, rotvec = x_eq[:3].copy(), x_eq[3:].copy()
+            R = pin.exp3(rotvec)
+            if rotvec @ rotvec >= _PI_SQ:  # log3 would pick another, equivalent rotation vector
+                rotvec = None
+        else:
+            try:
+                p, R = as_position_rotation(x_eq, "x_eq")
+            except ValueError as err:
+                reason = str(err)
         ka = np.asarray(k, dtype=float)
         if reason is None:
             if ka.shape != (6,):
                 raise ValueError(f"k: expected shape (6,), found {ka.shape}")
-            if not (math.isfinite(ka @ ka) and ka.min() > 0):
+            kl = ka.tolist()
+            if not (math.isfinite(sum(kl)) and min(kl) > 0):
                 reason = f"k: non-finite or non-positive stiffness {ka}"
         if reason is None and self._p is not None:
-            jump = math.sqrt(float((p - self._p) @ (p - self._p)))
+            px, py, pz = (p - self._p).tolist()
+            jump = math.sqrt(px * px + py * py + pz * pz)
             if jump > self.config.max_translation_jump:
                 reason = f"x_eq: position jump {jump:.3f} m > {self.config.max_translation_jump} m"
             else:
-                angle = math.sqrt(float(np.sum(pin.log3(self._R.T @ R) ** 2)))
+                # Angle of R_prev^T R from its trace, tr(A^T B) = sum(A * B); well conditioned near
+                # the 90 degree threshold, where the decision is made.
+                cos = 0.5 * (float(np.vdot(self._R, R)) - 1.0)
+                angle = math.acos(min(1.0, max(-1.0, cos)))
                 if angle > self.config.max_rotation_jump:
                     reason = (
                         f"x_eq: orientation jump {math.degrees(angle):.1f} deg > "
@@ -136,11 +151,22 @@ class SafetyGate:
             if self._p is None or self._k is None:
                 raise ValueError(f"SafetyGate: first target refused and no held target to fall back on ({reason})")
             return GateDecision(np.concatenate([self._p, pin.log3(self._R)]), self._k.copy(), False, False, reason)
-        k_ok = ka.clip(self._k_min, self._k_max)
-        clipped = bool((k_ok != ka).any())
+        k_ok = np.minimum(np.maximum(ka, self._k_min), self._k_max)  # np.clip, at half the call cost
+        clipped = k_ok.tolist() != kl
         self.n_k_clipped += clipped
         self._p, self._R, self._k = p, R, k_ok
-        return GateDecision(np.concatenate([p, pin.log3(R)]), k_ok.copy(), True, clipped, None)
+        x_ok = np.empty(6)
+        x_ok[:3] = p
+        x_ok[3:] = pin.log3(R) if rotvec is None else rotvec
+        return GateDecision(x_ok, k_ok.copy(), True, clipped, None)
+
+    @property
+    def held_position_rotation(self) -> tuple[np.ndarray, np.ndarray]:
+        """The held target as position (3,) m and rotation (3, 3), after :meth:`filter_target`
+        (read only: the gate's own arrays)."""
+        if self._p is None:
+            raise RuntimeError("SafetyGate: no target held yet")
+        return self._p, self._R
 
     def check_force(self, f_est: np.ndarray) -> bool:
         """Update the stop latch with an estimated contact wrench (6,) or force (3,) [N]; returns ``stopped``."""

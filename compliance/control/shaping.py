@@ -52,6 +52,8 @@ __all__ = [
 K_MIN = np.array([50.0, 50.0, 50.0, 5.0, 5.0, 5.0])
 K_MAX = np.array([1500.0, 1500.0, 1500.0, 100.0, 100.0, 100.0])
 
+_NO_VETO = (False,) * 6
+
 
 def _vec6(v, name: str, positive: bool = True) -> np.ndarray:
     a = np.broadcast_to(np.asarray(v, dtype=float), (6,)).copy() if np.ndim(v) == 0 else np.asarray(v, dtype=float)
@@ -165,6 +167,7 @@ class StiffnessShaper:
             raise ValueError(f"energy: expected 0 <= E <= {self.config.tank_max} J, found {energy}")
         self._k = k
         self._k_list = k.tolist()
+        self._sqrt_k_list = [math.sqrt(v) for v in self._k_list]
         self._state_list = np.log(k).tolist()
         self._energy = e
         self.last = None
@@ -198,42 +201,57 @@ class StiffnessShaper:
         kt = np.asarray(k_target, dtype=float)
         if kt.shape != (6,):
             raise ValueError(f"k_target: expected shape (6,), found {kt.shape}")
-        if not (kt.min() > 0 and math.isfinite(kt @ kt)):
-            raise ValueError(f"k_target: expected finite positive stiffnesses, found {kt}")
-
         # Six axes: plain float arithmetic is several times faster than numpy on (6,) arrays.
+        ktl = kt.tolist()
+        if not (min(ktl) > 0 and math.isfinite(sum(ktl))):
+            raise ValueError(f"k_target: expected finite positive stiffnesses, found {kt}")
         k_old = self._k_list
         refill = 0.0
         if c.tank and edot is not None:
             ed = np.asarray(edot, dtype=float)
             if ed.shape != (6,):
                 raise ValueError(f"edot: expected shape (6,), found {ed.shape}")
-            refill = self._two_zeta_dt * sum(math.sqrt(k) * v * v for k, v in zip(k_old, ed.tolist()))
+            refill = self._two_zeta_dt * math.sumprod(self._sqrt_k_list, [v * v for v in ed.tolist()])
             if not math.isfinite(refill):
                 raise ValueError(f"edot: expected finite values, found {ed}")
             self._energy = min(self._energy + refill, c.tank_max)
-
         bound = self._bound_list
         s_new = []
         k_lim = []
-        for i, kti in enumerate(kt.tolist()):
+        changed = False
+        for i, kti in enumerate(ktl):
             si = math.log(kti)
             if bound is not None:
-                prev = self._state_list[i]
-                si = min(max(si, prev - bound[i]), prev + bound[i])
-            si = min(max(si, self._log_min_list[i]), self._log_max_list[i])
+                lo = self._state_list[i] - bound[i]
+                if si < lo:
+                    si = lo
+                else:
+                    hi = self._state_list[i] + bound[i]
+                    if si > hi:
+                        si = hi
+            lo = self._log_min_list[i]
+            if si < lo:
+                si = lo
+            else:
+                hi = self._log_max_list[i]
+                if si > hi:
+                    si = hi
             ki = math.exp(si)
             # exp(log k) round-off must not read as a change (an "increase" would be priced and vetoed).
-            if abs(ki - k_old[i]) <= 1e-12 * k_old[i]:
-                ki = k_old[i]
+            ko = k_old[i]
+            if abs(ki - ko) <= 1e-12 * ko:
+                ki = ko
+            else:
+                changed = True
             s_new.append(si)
             k_lim.append(ki)
-
+        if not changed:
+            k_lim = k_old  # same values: keeps the cached square roots
         cost = 0.0
-        vetoed = [False] * 6
+        vetoed = _NO_VETO
         k_new = k_lim
-        inc = [k_lim[i] > k_old[i] for i in range(6)]
-        if c.tank and any(inc):
+        inc = [k_lim[i] > k_old[i] for i in range(6)] if changed else _NO_VETO
+        if c.tank and changed and True in inc:
             e2 = [0.0] * 6 if e is None else [v * v for v in self._vec_list(e, "e")]
             axis_cost = [0.5 * (k_lim[i] - k_old[i]) * e2[i] if inc[i] else 0.0 for i in range(6)]
             if not math.isfinite(sum(axis_cost)):
@@ -245,6 +263,7 @@ class StiffnessShaper:
                 else:
                     vetoed = inc
             else:
+                vetoed = [False] * 6
                 energy = self._energy
                 for i in range(6):
                     if not inc[i]:
@@ -254,13 +273,14 @@ class StiffnessShaper:
                         cost += axis_cost[i]
                     else:
                         vetoed[i] = True
-            if any(vetoed):
+            if True in vetoed:
                 k_new = [k_old[i] if vetoed[i] else k_lim[i] for i in range(6)]
                 s_new = [math.log(k_old[i]) if vetoed[i] else s_new[i] for i in range(6)]
             self._energy = max(self._energy - cost, 0.0)
-
         self._state_list = s_new
-        self._k_list = k_new
+        if k_new is not k_old:
+            self._k_list = k_new
+            self._sqrt_k_list = [math.sqrt(v) for v in k_new]
         k_new = np.array(k_new)
         k_lim = np.array(k_lim)
         vetoed = np.array(vetoed, dtype=bool)
