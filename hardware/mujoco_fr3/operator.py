@@ -3,7 +3,10 @@
 The hand is an impedance (anisotropic, time-varying stiffness and damping) around an intended
 hand trajectory; it applies its wrench at the leader TCP. The trajectory runs through the phases of
 :class:`compliance.session.Phase`: a still hold, approach above the instructed mark, pre-contact
-descent, contact (pressing up to the intended force), wiping strokes over the mark, retract.
+descent, contact (pressing up to the intended force), wiping strokes over the mark, retract and
+a short still hold. A person wipes until the mark is clean: the operator looks at the instructed
+mark while wiping and, once less than :data:`CLEAN_FRACTION` of its ink is left, finishes the pass
+under way and retracts; the session's duration is only a time limit.
 
 A human closes the loop on felt force: from contact on, the operator adjusts its intended depth
 (along the board normal) until the normal force it feels through the leader matches the force it
@@ -22,8 +25,10 @@ leader base frame is compared with the board as if the board were at the same pl
 
 from __future__ import annotations
 
+import math
 import zlib
-from dataclasses import asdict, dataclass
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from numpy._core.umath import clip as _clip
@@ -32,18 +37,23 @@ from scipy.signal import butter, sosfilt
 from compliance.session import MANNERS, REFERENTS, Phase
 
 OPERATORS = ("op0", "op1", "op2", "op3")
-#: Phase durations (s) except wiping, which takes the rest of the demonstration.
+#: Phase durations (s) around the wiping, which lasts until the mark is clean (or the time limit).
 PHASE_DURATIONS = {
     Phase.HOLD: 1.0,
     Phase.APPROACH: 2.5,
     Phase.PRE_CONTACT: 2.0,
     Phase.CONTACT: 1.0,
-    Phase.RETRACT: 2.0,
+    Phase.RETRACT: 2.5,
 }
+RETRACT_MOVE_S = 2.0  # of the retract phase: back to the start pose, then held still
 MIN_WIPING_S = 3.0
+#: The operator stops wiping, at the end of the pass under way, once the instructed mark holds
+#: less than this fraction of its ink (the mean over the mark, as judged by looking at it).
+CLEAN_FRACTION = 0.10
 PRE_CONTACT_HOVER = 0.015  # m above the board where the slow final approach starts
 PRE_CONTACT_FAST = 0.4  # fraction of the pre-contact phase spent getting there
-DEFAULT_DEMO_S = 20.0
+#: Default time limit of a demonstration (s); it ends earlier once the mark is clean.
+DEFAULT_DEMO_S = 45.0
 
 
 def min_jerk(s: np.ndarray) -> np.ndarray:
@@ -130,6 +140,10 @@ class HandPlan:
     orientation (base frame); ``K`` and ``D`` (N, 6) hand stiffness and damping on board axes
     ``[u, v, n, rot_u, rot_v, rot_n]``; ``force`` (N,) intended normal force (N);
     ``force_loop`` (N,) whether the depth loop is active; ``phase`` (N,) :class:`Phase` values.
+
+    Wiping is ``n_passes`` passes of ``pass_s`` seconds each (one pass = one half stroke over the
+    mark, ending at rest at a turning point) from ``wiping_start_s``; :meth:`end_wiping` cuts it
+    short, after which the plan (and N) is shorter.
     """
 
     intent_uvw: np.ndarray
@@ -142,10 +156,34 @@ class HandPlan:
     phase: np.ndarray
     referent: str
     manner: str
+    wiping_start_s: float = 0.0
+    pass_s: float = 1.0
+    n_passes: int = 1
+    ended_by: str = "time_limit"  # or "clean": the operator saw the mark clean
+    seen_clean_s: float | None = None
+    _build: Callable[[int], dict] | None = field(default=None, repr=False)
 
     @property
     def n_steps(self) -> int:
         return int(self.phase.shape[0])
+
+    @property
+    def wiping_s(self) -> float:
+        return self.n_passes * self.pass_s
+
+    def end_wiping(self, t: float) -> bool:
+        """Wipe no further than the end of the pass under way at time ``t`` (s): the rows from
+        there on become the retract and the final still hold (the rows before are unchanged).
+        Returns whether the plan changed (False when that pass is the last one anyway)."""
+        if self._build is None:
+            raise RuntimeError("end_wiping: this plan cannot be re-planned")
+        passes = max(1, int(math.ceil((t - self.wiping_start_s) / self.pass_s - 1e-9)))
+        if passes >= self.n_passes:
+            return False
+        for name, value in self._build(passes).items():
+            setattr(self, name, value)
+        self.n_passes = passes
+        return True
 
 
 def plan_demonstration(
@@ -160,7 +198,11 @@ def plan_demonstration(
     dt: float,
     rng: np.random.Generator,
 ) -> HandPlan:
-    """Plan the hand trajectory and impedance of one demonstration (all arrays precomputed)."""
+    """Plan the hand trajectory and impedance of one demonstration (all arrays precomputed).
+
+    ``duration_s`` is the time limit: the plan wipes as many whole passes as fit, and the
+    operator may end the wiping earlier (:meth:`HandPlan.end_wiping`) once the mark is clean.
+    """
     if referent not in REFERENTS:
         raise ValueError(f"referent: expected one of {REFERENTS}, found {referent!r}")
     if manner not in MANNERS:
@@ -169,7 +211,8 @@ def plan_demonstration(
     if duration_s < fixed + MIN_WIPING_S:
         raise ValueError(f"duration_s: a demonstration needs >= {fixed + MIN_WIPING_S} s, found {duration_s}")
     firm = manner == "firmly"
-    # Per-episode variation of the operator's style.
+    # Per-episode variation of the operator's style; every draw happens here, before any
+    # re-planning, so a re-planned tail matches the plan it replaces row for row.
     jitter = lambda s: float(np.exp(rng.normal(0.0, s)))  # noqa: E731
     k_in = style.k_inplane * (style.firm_inplane_factor if firm else 1.0) * jitter(0.08)
     k_n = style.k_normal * (style.firm_normal_factor if firm else 1.0) * jitter(0.08)
@@ -178,86 +221,101 @@ def plan_demonstration(
     force = (style.force_firmly if firm else style.force_normally) + rng.normal(0.0, 0.3)
     speed = style.stroke_speed * (style.firm_speed_factor if firm else 1.0) * jitter(0.08)
     side = -1.0 if rng.random() < 0.5 else 1.0  # which end of the mark the strokes start from
+    v_off = rng.normal(0.0, 0.004)
+    sweep_sign = float(rng.choice([-1.0, 1.0]))
+    phases = rng.uniform(0.0, 2.0 * np.pi, 6)
 
-    n = int(round(duration_s / dt))
-    t = np.arange(n) * dt
-    d = dict(PHASE_DURATIONS)
-    d[Phase.WIPING] = duration_s - fixed
     order = [Phase.HOLD, Phase.APPROACH, Phase.PRE_CONTACT, Phase.CONTACT, Phase.WIPING, Phase.RETRACT]
     starts = {}
     acc = 0.0
-    for ph in order:
+    for ph in order[:4]:
         starts[ph] = acc
-        acc += d[ph]
-    phase = np.full(n, int(Phase.RETRACT), dtype=np.int64)
-    for ph in reversed(order):
-        phase[t < starts[ph] + d[ph]] = int(ph)
-
+        acc += PHASE_DURATIONS[ph]
+    t_wipe = starts[Phase.WIPING] = acc
     cu, cv = mark_center_uv
     amp = mark_size_uv[0] / 2 + style.stroke_overshoot
-    v_off = rng.normal(0.0, 0.004)
+    pass_s = 2.0 * amp / speed  # one half stroke over the mark
+    max_passes = max(1, int((duration_s - fixed) / pass_s + 1e-9))
+    n_max = int(round((t_wipe + max_passes * pass_s + PHASE_DURATIONS[Phase.RETRACT]) / dt))
+    # Physiological tremor (8-12 Hz band), small.
+    sos = butter(2, [8.0, 12.0], btype="bandpass", fs=1.0 / dt, output="sos")
+    tremor_all = sosfilt(sos, rng.standard_normal((n_max + 2000, 3)), axis=0)[2000:]
+    tremor_all *= style.tremor_std / max(float(tremor_all.std()), 1e-12)
+    tremor_all[:, 2] *= 0.5
+
     start = np.asarray(start_uvw, dtype=float)
     above = np.array([cu + side * amp, cv + v_off, 0.04])
     touch = np.array([above[0], above[1], -0.002])
-    pos = np.empty((n, 3))
-    for ph, a, b in ((Phase.HOLD, start, start), (Phase.APPROACH, start, above), (Phase.CONTACT, touch, touch)):
-        m = phase == int(ph)
-        s = min_jerk((t[m] - starts[ph]) / d[ph])
-        pos[m] = a + s[:, None] * (b - a)
-    # Pre-contact: down to just above the board, then a slow guarded final approach.
-    m = phase == int(Phase.PRE_CONTACT)
-    tp = (t[m] - starts[Phase.PRE_CONTACT]) / d[Phase.PRE_CONTACT]
     hover = np.array([above[0], above[1], PRE_CONTACT_HOVER])
-    fast = PRE_CONTACT_FAST
-    pos[m] = above + min_jerk(tp / fast)[:, None] * (hover - above)
-    slow = tp > fast
-    pos[np.nonzero(m)[0][slow]] = hover + np.clip((tp[slow] - fast) / (1.0 - fast), 0.0, 1.0)[:, None] * (touch - hover)
-    # Wiping: whole half strokes so the last one ends at rest at a turning point.
-    m = phase == int(Phase.WIPING)
-    half = 2.0 * amp / speed
-    n_half = max(1, int(round(d[Phase.WIPING] / half)))
-    period = 2.0 * d[Phase.WIPING] / n_half
-    tw = t[m] - starts[Phase.WIPING]
-    pos[m, 0] = cu + side * amp * np.cos(2.0 * np.pi * tw / period)
     sweep_v = min(0.3 * mark_size_uv[1], 0.012)
-    pos[m, 1] = cv + v_off + sweep_v * np.sin(np.pi * tw / (1.7 * period)) ** 2 * rng.choice([-1.0, 1.0])
-    pos[m, 2] = touch[2]
-    end_wipe = np.array([cu + side * amp * np.cos(2.0 * np.pi * n_half / 2.0), pos[m, 1][-1], touch[2]])
-    m = phase == int(Phase.RETRACT)
-    s = min_jerk((t[m] - starts[Phase.RETRACT]) / d[Phase.RETRACT])
-    pos[m] = end_wipe + s[:, None] * (start - end_wipe)
-    # Physiological tremor (8-12 Hz band), small.
-    sos = butter(2, [8.0, 12.0], btype="bandpass", fs=1.0 / dt, output="sos")
-    tremor = sosfilt(sos, rng.standard_normal((n + 2000, 3)), axis=0)[2000:]
-    tremor *= style.tremor_std / max(float(tremor.std()), 1e-12)
-    tremor[:, 2] *= 0.5
-    pos += tremor
-    vel = np.gradient(pos - tremor, dt, axis=0)
 
-    # Impedance schedule: free-space stiffness, blending into the contact stiffness.
-    blend = 0.4
-    c0 = starts[Phase.CONTACT] - 0.3
-    c1 = starts[Phase.RETRACT]
-    contact_w = min_jerk((t - c0) / blend) * (1.0 - min_jerk((t - c1) / blend))
-    K = np.empty((n, 6))
-    K[:, 0] = k_free + contact_w * (k_in - k_free)
-    K[:, 1] = k_free + contact_w * (style.v_over_u * k_in - k_free)
-    K[:, 2] = k_free + contact_w * (k_n - k_free)
-    K[:, 3:6] = k_rot * (1.0 + 0.3 * contact_w)[:, None]
-    phases = rng.uniform(0.0, 2.0 * np.pi, 6)
-    mod = 1.0 + style.modulation * np.sin(2.0 * np.pi * style.modulation_hz * t[:, None] + phases[None, :])
-    K *= mod
-    D = np.empty((n, 6))
-    D[:, :3] = 2.0 * style.zeta * np.sqrt(K[:, :3] * style.hand_mass)
-    D[:, 3:] = 2.0 * style.zeta * np.sqrt(K[:, 3:] * style.hand_inertia)
+    def wipe_uv(tw):
+        u = cu + side * amp * np.cos(np.pi * tw / pass_s)
+        v = cv + v_off + sweep_sign * sweep_v * np.sin(np.pi * tw / (3.4 * pass_s)) ** 2
+        return u, v
 
-    f_target = np.zeros(n)
-    m = phase == int(Phase.CONTACT)
-    f_target[m] = force * min_jerk((t[m] - starts[Phase.CONTACT]) / (0.8 * d[Phase.CONTACT]))
-    m = phase == int(Phase.WIPING)
-    f_target[m] = force * (1.0 + 0.04 * np.sin(2.0 * np.pi * 0.3 * t[m] + phases[0]))
-    force_loop = (phase == int(Phase.CONTACT)) | (phase == int(Phase.WIPING))
-    return HandPlan(pos, vel, np.asarray(R_intent, float), K, D, f_target, force_loop, phase, referent, manner)
+    def build(n_passes: int) -> dict:
+        d = dict(PHASE_DURATIONS)
+        d[Phase.WIPING] = n_passes * pass_s
+        starts[Phase.RETRACT] = t_wipe + d[Phase.WIPING]
+        n = int(round((starts[Phase.RETRACT] + d[Phase.RETRACT]) / dt))
+        t = np.arange(n) * dt
+        phase = np.full(n, int(Phase.RETRACT), dtype=np.int64)
+        for ph in reversed(order):
+            phase[t < starts[ph] + d[ph]] = int(ph)
+        pos = np.empty((n, 3))
+        for ph, a, b in ((Phase.HOLD, start, start), (Phase.APPROACH, start, above), (Phase.CONTACT, touch, touch)):
+            m = phase == int(ph)
+            s = min_jerk((t[m] - starts[ph]) / d[ph])
+            pos[m] = a + s[:, None] * (b - a)
+        # Pre-contact: down to just above the board, then a slow guarded final approach.
+        m = phase == int(Phase.PRE_CONTACT)
+        tp = (t[m] - starts[Phase.PRE_CONTACT]) / d[Phase.PRE_CONTACT]
+        fast = PRE_CONTACT_FAST
+        pos[m] = above + min_jerk(tp / fast)[:, None] * (hover - above)
+        slow = tp > fast
+        pos[np.nonzero(m)[0][slow]] = hover + np.clip((tp[slow] - fast) / (1.0 - fast), 0.0, 1.0)[:, None] * (touch - hover)
+        # Wiping: whole passes, so the last one ends at rest at a turning point.
+        m = phase == int(Phase.WIPING)
+        pos[m, 0], pos[m, 1] = wipe_uv(t[m] - t_wipe)
+        pos[m, 2] = touch[2]
+        end_wipe = np.array([*wipe_uv(d[Phase.WIPING]), touch[2]])
+        m = phase == int(Phase.RETRACT)
+        s = min_jerk((t[m] - starts[Phase.RETRACT]) / RETRACT_MOVE_S)
+        pos[m] = end_wipe + s[:, None] * (start - end_wipe)
+        tremor = tremor_all[:n]
+        pos += tremor
+        vel = np.gradient(pos - tremor, dt, axis=0)
+
+        # Impedance schedule: free-space stiffness, blending into the contact stiffness.
+        blend = 0.4
+        c0 = starts[Phase.CONTACT] - 0.3
+        c1 = starts[Phase.RETRACT]
+        contact_w = min_jerk((t - c0) / blend) * (1.0 - min_jerk((t - c1) / blend))
+        K = np.empty((n, 6))
+        K[:, 0] = k_free + contact_w * (k_in - k_free)
+        K[:, 1] = k_free + contact_w * (style.v_over_u * k_in - k_free)
+        K[:, 2] = k_free + contact_w * (k_n - k_free)
+        K[:, 3:6] = k_rot * (1.0 + 0.3 * contact_w)[:, None]
+        mod = 1.0 + style.modulation * np.sin(2.0 * np.pi * style.modulation_hz * t[:, None] + phases[None, :])
+        K *= mod
+        D = np.empty((n, 6))
+        D[:, :3] = 2.0 * style.zeta * np.sqrt(K[:, :3] * style.hand_mass)
+        D[:, 3:] = 2.0 * style.zeta * np.sqrt(K[:, 3:] * style.hand_inertia)
+
+        f_target = np.zeros(n)
+        m = phase == int(Phase.CONTACT)
+        f_target[m] = force * min_jerk((t[m] - starts[Phase.CONTACT]) / (0.8 * d[Phase.CONTACT]))
+        m = phase == int(Phase.WIPING)
+        f_target[m] = force * (1.0 + 0.04 * np.sin(2.0 * np.pi * 0.3 * t[m] + phases[0]))
+        force_loop = (phase == int(Phase.CONTACT)) | (phase == int(Phase.WIPING))
+        return {"intent_uvw": pos, "intent_vel": vel, "K": K, "D": D, "force": f_target,
+                "force_loop": force_loop, "phase": phase}
+
+    return HandPlan(
+        R_intent=np.asarray(R_intent, float), referent=referent, manner=manner, wiping_start_s=t_wipe,
+        pass_s=pass_s, n_passes=max_passes, _build=build, **build(max_passes),
+    )
 
 
 class OperatorHand:
@@ -339,6 +397,17 @@ class OperatorHand:
         else:
             self.depth *= self._decay
         return F
+
+    def look(self, k: int, remaining: float) -> bool:
+        """The operator looks at the instructed mark at sample ``k`` and sees ``remaining``, the
+        fraction of its ink left. Once it is clean during the wiping, the wiping ends at the end of
+        the pass under way; returns True when that re-planned the rows from there on."""
+        plan = self.plan
+        if plan.seen_clean_s is not None or plan.phase[k] != Phase.WIPING or not remaining < CLEAN_FRACTION:
+            return False
+        plan.seen_clean_s = k * self.dt
+        plan.ended_by = "clean"
+        return plan.end_wiping(k * self.dt)
 
     def equilibrium_offset(self) -> tuple[np.ndarray, np.ndarray]:
         """Current offset of the hand's equilibrium from the plan: translation (3,) m and

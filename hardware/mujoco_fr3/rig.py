@@ -472,6 +472,7 @@ class MujocoRig(SimulatedRig):
             "frames": stats["frames"],
             "ink_remaining": self.ink.remaining().tolist(),
             "max_contact_force_N": stats["max_force"],
+            **({"demonstration": stats["demonstration"]} if stats["demonstration"] is not None else {}),
         }
 
     def _run(self, spec: SessionSpec, program: SessionProgram, sink, layout: ChannelLayout) -> dict:
@@ -517,10 +518,17 @@ class MujocoRig(SimulatedRig):
         ip_q = slice(s_ip.start + 3, s_ip.stop)
         wrench = np.zeros(6)
 
-        phase = program.phase
-        cal = program.calibration_pose
-        intent = program.intent_pose
-        intent_wxyz = np.ascontiguousarray(intent[:, [6, 3, 4, 5]])
+        def rows() -> tuple:
+            """Per-sample rows of the program; the operator's watch may shorten them mid-session."""
+            pc = np.column_stack([program.phase, program.calibration_pose]).astype(float)
+            kdf = np.column_stack([program.hand_K, program.hand_D, program.intended_force])
+            wxyz = np.ascontiguousarray(program.intent_pose[:, [6, 3, 4, 5]])
+            return program.phase, program.calibration_pose, program.intent_pose, wxyz, pc, kdf
+
+        phase, cal, intent, intent_wxyz, phase_cal, hand_kdf = rows()
+        watch = program.watch
+        if watch is not None and watch.mark_names != self.ink.names:
+            raise RuntimeError(f"{self.name}: the operator watches marks {watch.mark_names}, the board has {self.ink.names}")
         ip_off = np.zeros(3)
         q_off, q_int = np.zeros(4), np.zeros(4)
         q_int_xyzw = intent[0, 3:].copy()
@@ -529,8 +537,6 @@ class MujocoRig(SimulatedRig):
             raise RuntimeError(f"{self.name}: unexpected channel layout {layout.channels}")
         s_pc = slice(i_phase, i_cal + 1)
         s_kdf = slice(s_hk.start, i_if + 1)
-        phase_cal = np.column_stack([program.phase, program.calibration_pose]).astype(float)
-        hand_kdf = np.column_stack([program.hand_K, program.hand_D, program.intended_force])
         hand = program.hand
         joint_ref, joint_vel, kp, kd = program.joint_ref, program.joint_vel_ref, program.kp, program.kd
         tmp7 = np.zeros(7)
@@ -564,6 +570,8 @@ class MujocoRig(SimulatedRig):
         fn = 0.0
 
         for k in range(n):
+            if k >= n:  # the operator ended the session early
+                break
             t = k * dt
             ph = phase[k]
             if ph != last_phase:
@@ -645,6 +653,9 @@ class MujocoRig(SimulatedRig):
             if k % ink_every == 0:
                 self.wipe_ink(fn)
                 ink_left = self.ink.remaining()
+                if watch is not None and watch(k, ink_left):
+                    n = program.n_steps
+                    phase, cal, intent, intent_wxyz, phase_cal, hand_kdf = rows()
             sample[s_ink] = ink_left
             sample[s_pc] = phase_cal[k]
             sample[s_kdf] = hand_kdf[k]
@@ -666,4 +677,8 @@ class MujocoRig(SimulatedRig):
         self._wrench_last[:] = wrench
         self.t = n * dt
         qfrc_applied[:] = 0.0
-        return {"frames": n_frames, "max_force": max_force}
+        result = None
+        if watch is not None:  # the demonstration's own outcome, as the file's last event
+            result = watch.result(self.ink.remaining())
+            sink.write_event((n - 1) * dt, "demonstration_result", result)
+        return {"frames": n_frames, "max_force": max_force, "demonstration": result}

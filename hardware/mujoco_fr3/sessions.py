@@ -16,7 +16,7 @@ import pinocchio as pin
 
 from compliance.robot_model import Fr3Model
 from compliance.session import Phase, SessionKind, SessionSpec
-from hardware.mujoco_fr3.operator import DEFAULT_DEMO_S, HandPlan, OperatorHand, OperatorStyle, min_jerk, plan_demonstration
+from hardware.mujoco_fr3.operator import CLEAN_FRACTION, DEFAULT_DEMO_S, HandPlan, OperatorHand, OperatorStyle, min_jerk, plan_demonstration
 from hardware.mujoco_fr3.scene import SceneConfig, _rot_z
 
 # Joint-space PD with which the leader is moved through calibration poses and sweeps.
@@ -135,7 +135,8 @@ class SessionProgram:
     ``phase`` (N,) and ``calibration_pose`` (N,) are recorded as channels. The leader is driven by
     exactly one of ``joint_ref``/``joint_vel_ref`` (N, 7) with ``kp``/``kd`` (7,) or ``hand``.
     ``intent_pose`` (N, 7) is the driver's intended TCP pose ``[p, quat xyzw]`` (leader base frame);
-    for the hand it is completed per cycle with the operator's depth adjustment.
+    for the hand it is completed per cycle with the operator's depth adjustment. ``watch``
+    (demonstrations) sees the ink and may end the wiping early, which shortens every row array.
     """
 
     kind: SessionKind
@@ -153,10 +154,78 @@ class SessionProgram:
     hand: OperatorHand | None = None
     null_posture: np.ndarray | None = None
     info: dict = field(default_factory=dict)
+    watch: WipeWatch | None = None
 
     @property
     def n_steps(self) -> int:
         return int(self.phase.shape[0])
+
+
+class WipeWatch:
+    """The operator's eye on the instructed mark: ends the wiping once the mark is clean.
+
+    Call with the sample index and the ink left on every mark (``mark_names`` order) whenever the
+    ink changes; returns True when the hand re-planned, after which the program's row arrays
+    are the new, shorter ones. :meth:`result` is the demonstration's own outcome.
+    """
+
+    def __init__(
+        self, program: SessionProgram, plan: HandPlan, scene: SceneConfig, intent_quat: np.ndarray, time_limit_s: float, dt: float
+    ) -> None:
+        self.program = program
+        self.intent_quat = np.asarray(intent_quat, dtype=float)  # (4,) xyzw, base frame
+        self.plan = plan
+        self.mark_names = tuple(m.name for m in scene.marks)
+        self.instructed = self.mark_names.index(plan.referent)
+        self._to_base = scene.board_to_base
+        self._to_board = scene.base_to_board
+        self.time_limit_s = float(time_limit_s)
+        self.dt = dt
+        self.refresh()
+
+    def refresh(self) -> None:
+        """Row arrays of the program from the (re-)planned hand."""
+        plan, prog = self.plan, self.program
+        # Keep the intent inside the working volume (base frame box).
+        p = np.clip(self._to_base(plan.intent_uvw), WORKSPACE_BOX[0], WORKSPACE_BOX[1])
+        plan.intent_uvw = self._to_board(p)
+        n = plan.n_steps
+        intent = np.empty((n, 7))
+        intent[:, :3] = p
+        intent[:, 3:] = self.intent_quat
+        prog.intent_pose = intent
+        prog.phase = plan.phase
+        prog.calibration_pose = np.full(n, -1)
+        prog.hand_K, prog.hand_D, prog.intended_force = plan.K, plan.D, plan.force
+
+    def __call__(self, k: int, ink_remaining: np.ndarray) -> bool:
+        hand = self.program.hand
+        if hand is None or not hand.look(k, float(ink_remaining[self.instructed])):
+            return False
+        self.refresh()
+        return True
+
+    def result(self, ink_remaining: np.ndarray) -> dict:
+        """The outcome (JSON-ready): how the wiping ended, its duration (s), and the ink-grid
+        removal (1 - remaining fraction) of the instructed and of the other mark."""
+        plan = self.plan
+        left = {name: float(ink_remaining[i]) for i, name in enumerate(self.mark_names)}
+        other = [name for name in self.mark_names if name != plan.referent]
+        return {
+            "referent": plan.referent,
+            "manner": plan.manner,
+            "ended_by": plan.ended_by,
+            "clean_fraction": CLEAN_FRACTION,
+            "seen_clean_s": plan.seen_clean_s,
+            "time_limit_s": self.time_limit_s,
+            "wiping_start_s": plan.wiping_start_s,
+            "wiping_s": plan.wiping_s,
+            "passes": plan.n_passes,
+            "duration_s": plan.n_steps * self.dt,
+            "ink_remaining": left,
+            "instructed_removal": 1.0 - left[plan.referent],
+            "other_removal": float(np.mean([1.0 - left[name] for name in other])) if other else 0.0,
+        }
 
 
 def _pose_rows(fr3: Fr3Model, Q: np.ndarray, every: int = 1) -> np.ndarray:
@@ -340,28 +409,23 @@ def demonstration_program(spec: SessionSpec, scene: SceneConfig, fr3: Fr3Model, 
     plan: HandPlan = plan_demonstration(
         style, spec.referent, spec.manner, mark.center_uv, mark.size_uv, start_uvw, R_tool, duration, dt, rng
     )
-    # Keep the intent inside the working volume (base frame box).
-    p = scene.board_to_base(plan.intent_uvw)
-    p = np.clip(p, WORKSPACE_BOX[0], WORKSPACE_BOX[1])
-    plan.intent_uvw = scene.base_to_board(p)
-    hand = OperatorHand(plan, style, scene.base_R_board, dt)
-    n = plan.n_steps
-    intent = np.empty((n, 7))
-    intent[:, :3] = p
-    intent[:, 3:] = Rotation.from_matrix(R_tool).as_quat()
-    return SessionProgram(
+    program = SessionProgram(
         kind=SessionKind.DEMONSTRATION,
         q0=postures.start.copy(),
         phase=plan.phase,
-        calibration_pose=np.full(n, -1),
-        intent_pose=intent,
+        calibration_pose=np.full(plan.n_steps, -1),
+        intent_pose=np.empty((0, 7)),  # filled by the watch
         hand_K=plan.K,
         hand_D=plan.D,
         intended_force=plan.force,
-        hand=hand,
         null_posture=postures.null.copy(),
-        info={"operator_style": style.to_settings(), "referent": spec.referent, "manner": spec.manner},
+        info={"operator_style": style.to_settings(), "referent": spec.referent, "manner": spec.manner,
+              "time_limit_s": duration, "clean_fraction": CLEAN_FRACTION, "pass_s": plan.pass_s,
+              "max_passes": plan.n_passes},
     )
+    program.watch = WipeWatch(program, plan, scene, Rotation.from_matrix(R_tool).as_quat(), duration, dt)
+    program.hand = OperatorHand(plan, style, scene.base_R_board, dt)
+    return program
 
 
 PROGRAMS = {
