@@ -33,23 +33,19 @@ def _of_kind(refs: dict[str, SessionRef], kind: SessionKind, held_out: bool | No
 
 
 def _tcp_offset(recording) -> float:
-    rig = recording.metadata.rig
-    for key in ("tcp_offset", "tcp_offset_m"):
-        if key in rig:
-            return float(rig[key])
-    raise dg.Failure(f"session {recording.spec.session_id}: rig settings lack 'tcp_offset' "
-                     f"(found keys {sorted(rig)})")
+    return recording.metadata.rig.tcp_offset_m
 
 
 def _board_rotation(recording) -> np.ndarray | None:
     """The simulator's true ``base_R_board`` (columns u, v, n), None on real hardware."""
-    rig = recording.metadata.rig
-    R = rig.get("base_R_board", rig.get("scene", {}).get("base_R_board"))
-    return None if R is None else np.asarray(R, float)
+    truth = recording.metadata.rig.simulator_truth
+    return None if truth is None else truth.board_rotation
 
 
-def _payload_truth(recording) -> dict | None:
-    return recording.metadata.rig.get("payload_truth")
+def _payload_truth(recording):
+    """The simulator's true payload (:class:`PayloadTruth`), None on real hardware."""
+    truth = recording.metadata.rig.simulator_truth
+    return None if truth is None else truth.payload
 
 
 def _png(context, storage: ProjectStorage, asset: str, name: str, data: bytes) -> dg.MetadataValue:
@@ -93,9 +89,9 @@ def payload_calibration(context: dg.AssetExecutionContext, recorded_session: dic
         "sessions": [r.session_id for r in calib],
     }
     if truth:
-        meta["true_mass_kg"] = float(truth["mass_kg"])
-        meta["mass_error_pct"] = round(100 * abs(est.mass - truth["mass_kg"]) / truth["mass_kg"], 3)
-        meta["com_error_mm"] = round(1000 * float(np.linalg.norm(est.com - np.asarray(truth["com_flange_m"]))), 3)
+        meta["true_mass_kg"] = truth.mass_kg
+        meta["mass_error_pct"] = round(100 * abs(est.mass - truth.mass_kg) / truth.mass_kg, 3)
+        meta["com_error_mm"] = round(1000 * float(np.linalg.norm(est.com - np.asarray(truth.com_flange_m))), 3)
     context.add_output_metadata(meta)
     return est
 
@@ -107,8 +103,8 @@ def payload_error(payload_calibration: ident.PayloadEstimate, recorded_session: 
     truth = _payload_truth(load_recording(calib[0])) if calib else None
     if not truth:
         return dg.AssetCheckResult(passed=True, metadata={"note": "rig has no payload ground truth (real arm)"})
-    rel = abs(payload_calibration.mass - truth["mass_kg"]) / truth["mass_kg"]
-    com = float(np.linalg.norm(payload_calibration.com - np.asarray(truth["com_flange_m"])))
+    rel = abs(payload_calibration.mass - truth.mass_kg) / truth.mass_kg
+    com = float(np.linalg.norm(payload_calibration.com - np.asarray(truth.com_flange_m)))
     return dg.AssetCheckResult(
         passed=bool(rel <= PAYLOAD_MASS_TOL and com <= PAYLOAD_COM_TOL_M),
         metadata={"mass_error_rel": rel, "mass_threshold": PAYLOAD_MASS_TOL,

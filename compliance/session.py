@@ -124,6 +124,8 @@ class SessionSpec:
     speed: str | None = None  # free-space sweep: "slow" | "fast"
     cameras: bool = True
     camera_hz: float = 30.0
+    camera_width: int = 224  # px, every camera of the session
+    camera_height: int = 224
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "kind", SessionKind(self.kind))
@@ -149,22 +151,161 @@ class SessionSpec:
         return cls(**{k: v for k, v in d.items() if k in names})
 
 
+def _fields_from(cls, d: Any, where: str) -> dict[str, Any]:
+    """Constructor arguments of dataclass ``cls`` from mapping ``d``; a missing required field is named."""
+    if not isinstance(d, dict):
+        raise ValueError(f"{where}: expected a JSON object, found {type(d).__name__}")
+    out = {}
+    for f in dataclasses.fields(cls):
+        if f.name in d:
+            out[f.name] = d[f.name]
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ValueError(f"{where}: missing field {f.name!r} ({cls.__name__}); found fields {sorted(d)}")
+    return out
+
+
+def _floats(v: Any, n: int | None, where: str) -> tuple[float, ...]:
+    out = tuple(float(x) for x in np.asarray(v, dtype=float).ravel())
+    if n is not None and len(out) != n:
+        raise ValueError(f"{where}: expected {n} numbers, found {len(out)}")
+    return out
+
+
+@dataclass(frozen=True)
+class CouplingGains:
+    """Joint-space bilateral coupling (authors' release): follower tau = K_q (q_l - q_f) - D_q dq_f
+    + G_ff tau_ext,leader; leader tau = -G_fr tau_ext,follower; leader goal slew-limited."""
+
+    K_q: tuple[float, ...]  # (7,) N m/rad
+    D_q: tuple[float, ...]  # (7,) N m s/rad
+    G_ff: float
+    G_fr: float
+    leader_slew_rad_s: float | None = None  # None: no slew limit
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "K_q", _floats(self.K_q, 7, "coupling.K_q"))
+        object.__setattr__(self, "D_q", _floats(self.D_q, 7, "coupling.D_q"))
+        object.__setattr__(self, "G_ff", float(self.G_ff))
+        object.__setattr__(self, "G_fr", float(self.G_fr))
+
+
+@dataclass(frozen=True)
+class CameraSettings:
+    """One recorded camera stream: name and frame size in pixels."""
+
+    name: str
+    width: int
+    height: int
+
+
+@dataclass(frozen=True)
+class PayloadTruth:
+    """The tool a simulator mounts on the follower flange: mass (kg), CoM in the flange frame (m)."""
+
+    mass_kg: float
+    com_flange_m: tuple[float, ...]  # (3,)
+    inertia_diag_kgm2: tuple[float, ...] = (0.0, 0.0, 0.0)  # (3,) about the CoM
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "mass_kg", float(self.mass_kg))
+        object.__setattr__(self, "com_flange_m", _floats(self.com_flange_m, 3, "payload.com_flange_m"))
+        object.__setattr__(self, "inertia_diag_kgm2", _floats(self.inertia_diag_kgm2, 3, "payload.inertia_diag_kgm2"))
+
+
+@dataclass(frozen=True)
+class SimulatorTruth:
+    """What only a simulator knows about its scene (absent on real hardware)."""
+
+    payload: PayloadTruth
+    base_R_board: tuple[tuple[float, ...], ...]  # (3, 3) board axes (columns u, v, n) in the follower base
+    board_center_m: tuple[float, ...]  # (3,) follower base frame
+    mismatch_seed: int | None  # seed of the simulator's deviation from the nominal model; None: no mismatch
+
+    def __post_init__(self) -> None:
+        if isinstance(self.payload, dict):
+            object.__setattr__(self, "payload", PayloadTruth(**_fields_from(PayloadTruth, self.payload, "payload")))
+        R = np.asarray(self.base_R_board, dtype=float)
+        if R.shape != (3, 3):
+            raise ValueError(f"simulator_truth.base_R_board: expected shape (3, 3), found {R.shape}")
+        object.__setattr__(self, "base_R_board", tuple(tuple(float(x) for x in row) for row in R))
+        object.__setattr__(self, "board_center_m", _floats(self.board_center_m, 3, "simulator_truth.board_center_m"))
+        if self.mismatch_seed is not None:
+            object.__setattr__(self, "mismatch_seed", int(self.mismatch_seed))
+
+    @property
+    def board_rotation(self) -> np.ndarray:
+        """``base_R_board`` as a (3, 3) array."""
+        return np.asarray(self.base_R_board, dtype=float)
+
+
+#: Rig kinds that write a :class:`RigSettings` record.
+RIG_KINDS = ("mujoco_fr3", "fake", "franka_fr3")
+
+
+@dataclass(frozen=True)
+class RigSettings:
+    """The rig's settings, written by every rig the same way into each session's metadata.
+
+    Fixed fields are what downstream code may read; ``description`` is a free-form account of the
+    rig's models and configuration for people reading the file (no code reads it);
+    ``simulator_truth`` is filled only by a simulator.
+    """
+
+    kind: str  # one of RIG_KINDS
+    control_hz: float  # Hz
+    tcp_offset_m: float  # flange to tool centre point along the flange z axis (m)
+    coupling: CouplingGains
+    cameras: tuple[CameraSettings, ...] = ()
+    software: dict[str, str | None] = field(default_factory=dict)  # package -> version (None: not installed)
+    description: dict[str, Any] = field(default_factory=dict)
+    simulator_truth: SimulatorTruth | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in RIG_KINDS:
+            raise ValueError(f"rig settings: kind: expected one of {RIG_KINDS}, found {self.kind!r}")
+        object.__setattr__(self, "control_hz", float(self.control_hz))
+        object.__setattr__(self, "tcp_offset_m", float(self.tcp_offset_m))
+        if isinstance(self.coupling, dict):
+            object.__setattr__(self, "coupling", CouplingGains(**_fields_from(CouplingGains, self.coupling, "coupling")))
+        cams = tuple(CameraSettings(**_fields_from(CameraSettings, c, "cameras[]")) if isinstance(c, dict) else c
+                     for c in self.cameras)
+        object.__setattr__(self, "cameras", cams)
+        # Stored as JSON: normalise now so a record equals itself read back.
+        object.__setattr__(self, "software", json.loads(json.dumps(dict(self.software))))
+        object.__setattr__(self, "description", json.loads(json.dumps(dict(self.description))))
+        if isinstance(self.simulator_truth, dict):
+            object.__setattr__(self, "simulator_truth", SimulatorTruth(
+                **_fields_from(SimulatorTruth, self.simulator_truth, "simulator_truth")))
+
+    def to_dict(self) -> dict[str, Any]:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RigSettings:
+        """Parse a stored record; raises ValueError naming the first missing field."""
+        return cls(**_fields_from(cls, d, "rig settings"))
+
+
 @dataclass(frozen=True)
 class SessionMetadata:
     """Stored in the MCAP ``session`` metadata record."""
 
     spec: SessionSpec
-    rig: dict[str, Any]  # rig name and settings (rates, gains, model, payload truth where simulated)
+    rig: RigSettings
     software_version: str
     control_hz: float = 1000.0
     created_at: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        if not isinstance(self.rig, RigSettings):
+            raise TypeError(f"session {self.spec.session_id}: rig: expected RigSettings, found {type(self.rig).__name__}")
+
     def to_record(self) -> dict[str, str]:
         """Flat string map for ``mcap`` metadata."""
         return {
             "spec": json.dumps(self.spec.to_dict()),
-            "rig": json.dumps(self.rig),
+            "rig": json.dumps(self.rig.to_dict()),
             "software_version": self.software_version,
             "control_hz": repr(self.control_hz),
             "created_at": self.created_at,
@@ -173,9 +314,15 @@ class SessionMetadata:
 
     @classmethod
     def from_record(cls, rec: dict[str, str]) -> SessionMetadata:
+        spec = SessionSpec.from_dict(json.loads(rec["spec"]))
+        try:
+            rig = RigSettings.from_dict(json.loads(rec["rig"]))
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"session {spec.session_id}: {exc} (recorded before the typed rig settings "
+                             "record? re-record the session)") from None
         return cls(
-            spec=SessionSpec.from_dict(json.loads(rec["spec"])),
-            rig=json.loads(rec["rig"]),
+            spec=spec,
+            rig=rig,
             software_version=rec["software_version"],
             control_hz=float(rec["control_hz"]),
             created_at=rec.get("created_at", ""),

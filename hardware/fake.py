@@ -26,13 +26,15 @@ from compliance.robot_model import Q_HOME, Fr3Model
 from compliance.session import (
     CameraStream,
     ChannelLayout,
+    CouplingGains,
+    RigSettings,
     Phase,
     SessionKind,
     SessionMetadata,
     SessionRecording,
     SessionSpec,
 )
-from hardware.rig import N_JOINTS, ArmState, BilateralRig, BilateralState, RigConfig, SinkFactory
+from hardware.rig import N_JOINTS, ArmState, BilateralRig, BilateralState, RigConfig, SinkFactory, software_versions
 
 #: Bilateral coupling gains (joint space, from the authors' release).
 K_Q = np.array([600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0])
@@ -117,20 +119,23 @@ class FakeRig(BilateralRig):
 
     # -- contract ---------------------------------------------------------------------------------
     @property
-    def settings(self) -> dict:
+    def settings(self) -> RigSettings:
         c = self.config
-        return {
-            "name": self.name,
-            "control_hz": c.control_hz,
-            "seed": c.seed,
-            "follower_time_constant_s": c.follower_time_constant_s,
-            "tau_noise_std": c.tau_noise_std,
-            "tcp_offset": c.tcp_offset,
-            "contact_force_n": dict(c.contact_force_n),
-            "friction_coefficient": c.friction_coefficient,
-            "cameras": [{"name": k.name, "width": k.width, "height": k.height} for k in c.cameras],
-            "coupling": {"K_q": K_Q.tolist(), "D_q": D_Q.tolist(), "G_ff": 1.0, "G_fr": 1.0},
-        }
+        return RigSettings(
+            kind="fake",
+            control_hz=c.control_hz,
+            tcp_offset_m=c.tcp_offset,
+            coupling=CouplingGains(K_Q, D_Q, G_ff=1.0, G_fr=1.0),
+            cameras=self.camera_settings(),
+            software=software_versions("pinocchio"),
+            description={
+                "seed": c.seed,
+                "follower_time_constant_s": c.follower_time_constant_s,
+                "tau_noise_std_Nm": c.tau_noise_std,
+                "contact_force_N": dict(c.contact_force_n),
+                "friction_coefficient": c.friction_coefficient,
+            },
+        )
 
     @property
     def is_connected(self) -> bool:

@@ -17,10 +17,23 @@ from typing import Protocol
 
 import numpy as np
 
-from compliance.session import ChannelLayout, SessionMetadata, SessionSpec
+from compliance.session import CameraSettings, ChannelLayout, RigSettings, SessionMetadata, SessionSpec
 
 N_JOINTS = 7
 CONTROL_HZ = 1000.0
+
+
+def software_versions(*packages: str) -> dict[str, str | None]:
+    """Installed version of this project and of ``packages`` (None where not installed)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out: dict[str, str | None] = {}
+    for name in ("free-compliance", *packages):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    return out
 
 
 @dataclass
@@ -100,9 +113,12 @@ class BilateralRig(abc.ABC):
         return {c.name: (c.height, c.width, 3) for c in self.config.cameras}
 
     @property
-    def settings(self) -> dict:
-        """Rig settings stored in every session's metadata."""
-        return {"name": self.name, "control_hz": self.config.control_hz}
+    @abc.abstractmethod
+    def settings(self) -> RigSettings:
+        """The typed settings record every session's metadata carries (see :class:`RigSettings`)."""
+
+    def camera_settings(self) -> tuple[CameraSettings, ...]:
+        return tuple(CameraSettings(c.name, int(c.width), int(c.height)) for c in self.config.cameras)
 
     # -- lifecycle ----------------------------------------------------------------------------
     @property

@@ -209,5 +209,7 @@ def test_record_session_to_mcap_for_every_kind(tmp_path, kind, extra, duration):
     assert sorted(rec.channels) == sorted(STATE_CHANNELS)  # no truth channels from a fake
     assert rec.n_samples == summary["n_samples"] == round(duration * 1000)
     assert summary["frames"] == {"scene": int(np.ceil(duration * 10)), "wrist": int(np.ceil(duration * 10))}
-    assert rec.metadata.rig["name"] == "fake" and rec.metadata.rig["seed"] == 3
+    assert rec.metadata.rig == rig.settings
+    assert rec.metadata.rig.kind == "fake" and rec.metadata.rig.description["seed"] == 3
+    assert rec.metadata.rig.simulator_truth is None  # a fake has no ground truth
     np.testing.assert_allclose(np.diff(rec.cameras["scene"].t), 0.1, atol=1e-9)

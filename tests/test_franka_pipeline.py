@@ -49,5 +49,5 @@ def test_each_session_kind_records_through_the_asset(server, tmp_path):
             rec = read_session(storage.session_path(sid))
             assert rec.complete and rec.spec.kind is kind
             assert set(STATE_CHANNELS) <= set(rec.channels)
-            assert rec.metadata.rig["name"] != "mujoco_fr3"
+            assert rec.metadata.rig.kind == "franka_fr3" and rec.metadata.rig.simulator_truth is None
             assert rec.n_samples > 100

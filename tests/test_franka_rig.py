@@ -133,7 +133,7 @@ def test_connect_reads_state_and_pose_convention(connected):
     np.testing.assert_allclose(s.follower.pose[:3], T[:3, 3], atol=1e-5)  # float32 state on the wire
     # measured torque includes gravity (libfranka convention), the command does not
     assert abs(s.follower.tau_J[1]) > 5.0
-    info = connected.settings["robots"]
+    info = connected.settings.description["robots"]
     assert info["follower"]["model_check_error_m"] < 1e-4 and info["leader"]["address"] != info["follower"]["address"]
 
 
@@ -167,7 +167,8 @@ def test_record_static_calibration_through_mcap(connected, tmp_path):
     assert np.ptp(rec["leader.q"], axis=0).max() < 0.01
     names = [e[1] for e in rec.events]
     assert names.count("calibration_pose") == 15 and "loop_timing" in names
-    assert rec.metadata.rig["name"] == "franka_fr3" and rec.metadata.extra["tau_ext_source"] == "residual"
+    assert rec.metadata.rig.kind == "franka_fr3" and rec.metadata.rig.simulator_truth is None
+    assert rec.metadata.rig.tcp_offset_m == pytest.approx(0.1) and rec.metadata.extra["tau_ext_source"] == "residual"
     timing = summary["timing"]["follower"]
     assert timing["rate_hz"] > 100 and timing["period_ms"]["p50"] > 0
 

@@ -15,6 +15,7 @@ from compliance.identification.labels import (
 )
 from compliance.identification.stiffness import fit_stiffness
 from compliance.session import Phase, SessionKind, SessionMetadata, SessionRecording, SessionSpec
+from hardware.fake import FakeRig
 
 FS = 1000.0
 SIGMA_F = np.array([0.726, 0.418, 0.461, 0.275, 0.434, 0.155])
@@ -178,7 +179,7 @@ def _recording(demo):
 
     spec = SessionSpec("demo-op0-left-firmly-e00", SessionKind.DEMONSTRATION, 0, operator="op0", referent="left",
                        manner="firmly")
-    return SessionRecording(SessionMetadata(spec, {}, "0"), demo["t"],
+    return SessionRecording(SessionMetadata(spec, FakeRig().settings, "0"), demo["t"],
                             {"leader.pose": p7(demo["x_l"]), "follower.pose": p7(demo["x_f"]), "phase": phase,
                              "truth.contact_wrench": demo["wrench"]}, {}, True)
 

@@ -151,10 +151,11 @@ def test_static_pose_means_skip_settling(model):
 
 def test_static_pose_means_from_recording(model):
     from compliance.session import SessionKind, SessionMetadata, SessionRecording, SessionSpec
+    from hardware.fake import FakeRig
 
     t, q, tau, idx, qs, *_ = _calibration_arrays(model, n_poses=2)
     spec = SessionSpec("calib-s000", SessionKind.STATIC_CALIBRATION, seed=0, cameras=False)
-    rec = SessionRecording(SessionMetadata(spec, {"rig": "test"}, "0"), t,
+    rec = SessionRecording(SessionMetadata(spec, FakeRig().settings, "0"), t,
                            {"follower.q": q, "follower.tau_J": tau, "calibration_pose": idx[:, None]}, {}, True)
     sp = static_pose_means_from_recording(rec)
     np.testing.assert_allclose(sp.q, qs, atol=1e-12)

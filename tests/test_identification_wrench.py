@@ -16,6 +16,7 @@ from compliance.identification.wrench import (
 )
 from compliance.robot_model import Q_HOME, Fr3Model
 from compliance.session import Phase, SessionKind, SessionMetadata, SessionRecording, SessionSpec
+from hardware.fake import FakeRig
 
 THETA = np.array([0.5, 0.5 * 0.01, 0.5 * -0.015, 0.5 * 0.06])
 
@@ -216,7 +217,7 @@ def test_estimate_from_recording(model):
     phase[:1000] = Phase.HOLD
     spec = SessionSpec("demo-op0-left-firmly-e00", SessionKind.DEMONSTRATION, 0, operator="op0", referent="left",
                        manner="firmly")
-    rec = SessionRecording(SessionMetadata(spec, {}, "0"), t,
+    rec = SessionRecording(SessionMetadata(spec, FakeRig().settings, "0"), t,
                            {"follower.q": q, "follower.dq": dq, "follower.tau_J": _torques(model, q, w + bias_w),
                             "phase": phase}, {}, True)
     st = estimate_wrench_from_recording(rec, WrenchEstimator(model, payload=_payload()))

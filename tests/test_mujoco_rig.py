@@ -197,9 +197,9 @@ def test_static_calibration_recovers_the_payload_without_noise_or_mismatch():
         A.append(payload_regressor(flange, q))
         y.append(ch["follower.tau_J"][idx].mean(axis=0) - flange.gravity(q))
     x = np.linalg.lstsq(np.concatenate(A), np.concatenate(y), rcond=None)[0]
-    truth = rig_.settings["payload_truth"]
-    assert x[0] == pytest.approx(truth["mass_kg"], abs=0.01)
-    np.testing.assert_allclose(x[1:] / x[0], truth["com_flange_m"], atol=3e-3)
+    truth = rig_.settings.simulator_truth.payload
+    assert x[0] == pytest.approx(truth.mass_kg, abs=0.01)
+    np.testing.assert_allclose(x[1:] / x[0], truth.com_flange_m, atol=3e-3)
 
 
 # -- sessions: tracking, contact, labels, ink ---------------------------------------------------------
@@ -303,10 +303,14 @@ def test_layout_metadata_and_settings(demos, rig):
     np.testing.assert_allclose(np.linalg.norm(ch["leader.pose"][:, 3:], axis=1), 1.0, atol=1e-9)
     np.testing.assert_allclose(np.linalg.norm(ch["truth.intent_pose"][:, 3:], axis=1), 1.0, atol=1e-6)
     st = rig.settings
-    assert st["tcp_offset_m"] == pytest.approx(rig.scene.eraser.adapter_length + rig.scene.eraser.block_height)
-    assert st["payload_truth"]["mass_kg"] == rig.scene.eraser.mass
-    assert set(st["scene"]["ink_marks_uv"]) == {"left", "right"}
-    assert st["model_mismatch"]["seed"] == rig.config.mismatch_seed
+    assert st.kind == "mujoco_fr3" and st.control_hz == 1000.0
+    assert st.tcp_offset_m == pytest.approx(rig.scene.eraser.adapter_length + rig.scene.eraser.block_height)
+    assert st.simulator_truth.payload.mass_kg == rig.scene.eraser.mass
+    np.testing.assert_allclose(st.simulator_truth.board_rotation, rig.scene.base_R_board)
+    assert st.simulator_truth.mismatch_seed == rig.config.mismatch_seed
+    assert st.coupling.K_q == (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0)
+    assert set(st.description["scene"]["ink_marks_uv"]) == {"left", "right"}
+    assert type(st).from_dict(json.loads(json.dumps(st.to_dict()))) == st
 
 
 def test_recording_is_deterministic_for_a_seed(rig):
@@ -336,7 +340,8 @@ def test_contract_features_while_disconnected_and_errors_when_not_connected():
     assert not rig_.is_connected
     assert rig_.state_features == STATE_CHANNELS
     assert rig_.camera_features == {"scene": (64, 96, 3), "wrist": (224, 224, 3)}
-    json.dumps(rig_.settings)
+    assert [(c.name, c.width, c.height) for c in rig_.settings.cameras] == [("scene", 96, 64), ("wrist", 224, 224)]
+    json.dumps(rig_.settings.to_dict())
     spec = SessionSpec("x", "free_space_sweep", seed=0, duration_s=5.0, cameras=False)
     for call in (rig_.read_state, rig_.step, rig_.capture_frames, lambda: rig_.send_torques(np.zeros(7), np.zeros(7)),
                  lambda: rig_.record_session(spec, MemorySink)):

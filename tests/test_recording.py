@@ -32,7 +32,7 @@ CREATED = "2025-03-01T12:00:00.000000+00:00"
 
 def _metadata(session_id: str = "s0", **spec_kw) -> SessionMetadata:
     spec = SessionSpec(session_id, spec_kw.pop("kind", SessionKind.FREE_SPACE_SWEEP), seed=spec_kw.pop("seed", 0), **spec_kw)
-    return SessionMetadata(spec, {"name": "test"}, "0.1.0", created_at=CREATED)
+    return SessionMetadata(spec, FakeRig().settings, "0.1.0", created_at=CREATED)
 
 
 def _smooth(n: int, seed: int = 0) -> np.ndarray:
@@ -516,7 +516,8 @@ import os, numpy as np
 from hardware.recording import McapSessionWriter
 from compliance.session import STATE_CHANNELS, ChannelLayout, SessionKind, SessionMetadata, SessionSpec
 layout = ChannelLayout.of(STATE_CHANNELS)
-md = SessionMetadata(SessionSpec("k", SessionKind.FREE_SPACE_SWEEP, seed=0), {{"name": "t"}}, "0.1.0")
+from hardware.fake import FakeRig
+md = SessionMetadata(SessionSpec("k", SessionKind.FREE_SPACE_SWEEP, seed=0), FakeRig().settings, "0.1.0")
 w = McapSessionWriter.open({str(path)!r}, md, layout, flush_interval_s=0.1)
 for i in range(1555):
     w.write_state(i / 1000, np.full(layout.width, float(i)))

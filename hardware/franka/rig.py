@@ -22,7 +22,9 @@ from typing import Any, Callable
 import numpy as np
 
 from compliance.robot_model import Fr3Model
-from compliance.session import ChannelLayout, Phase, SessionKind, SessionMetadata, SessionSpec
+from compliance.session import (
+    ChannelLayout, CouplingGains, Phase, RigSettings, SessionKind, SessionMetadata, SessionSpec,
+)
 from hardware.franka.config import FrankaRigConfig
 from hardware.franka.errors import (
     ConnectionLostError,
@@ -51,7 +53,7 @@ from hardware.franka.loop import (
 )
 from hardware.franka.programs import plan_calibration, plan_sweep
 from hardware.franka.safety import error_names, realtime_report, warn_if_not_realtime
-from hardware.rig import ArmState, BilateralRig, BilateralState, SessionSink, SinkFactory
+from hardware.rig import ArmState, BilateralRig, BilateralState, SessionSink, SinkFactory, software_versions
 
 FCI_PORT = 1337
 DESK_PORT = 443
@@ -144,24 +146,17 @@ class FrankaRig(BilateralRig):
 
     # -- descriptions ------------------------------------------------------------------------------
     @property
-    def settings(self) -> dict:
+    def settings(self) -> RigSettings:
         c = self.config
-        try:
-            import pylibfranka
-
-            libfranka = pylibfranka.__version__
-        except ImportError:  # settings must stay readable without the SDK
-            libfranka = None
-        return {
-            "name": self.name,
-            "control_hz": c.control_hz,
-            "config": c.to_dict(),
-            "coupling": {"K_q": list(c.k_q), "D_q": list(c.d_q), "G_ff": c.g_ff, "G_fr": c.g_fr,
-                         "leader_slew_rad_s": c.leader_slew_rad_s},
-            "pylibfranka": libfranka,
-            "loop": LOOP_DESIGN,
-            "robots": self.last_connect_info,
-        }
+        return RigSettings(
+            kind="franka_fr3",
+            control_hz=c.control_hz,
+            tcp_offset_m=c.tcp_offset,
+            coupling=CouplingGains(c.k_q, c.d_q, G_ff=c.g_ff, G_fr=c.g_fr, leader_slew_rad_s=c.leader_slew_rad_s),
+            cameras=self.camera_settings(),
+            software=software_versions("pylibfranka", "pinocchio"),
+            description={"config": c.to_dict(), "loop": LOOP_DESIGN, "robots": self.last_connect_info},
+        )
 
     # -- lifecycle ---------------------------------------------------------------------------------
     @property

@@ -22,14 +22,17 @@ import mujoco
 import numpy as np
 
 from compliance.robot_model import Fr3Model
-from compliance.session import STATE_CHANNELS, TRUTH_CHANNELS, ChannelLayout, Phase, SessionMetadata, SessionSpec
+from compliance.session import (
+    STATE_CHANNELS, TRUTH_CHANNELS, ChannelLayout, CouplingGains, PayloadTruth, Phase, RigSettings, SessionMetadata,
+    SessionSpec, SimulatorTruth,
+)
 from hardware.mujoco_fr3.coupling import BilateralCoupling, CouplingConfig, EndEffectorLoad, FirmwareModel
 from hardware.mujoco_fr3.ink import InkBoard
 from hardware.mujoco_fr3.operator import OPERATORS
 from hardware.mujoco_fr3.scene import TAU_MAX, TIMESTEP, ModelMismatch, SceneConfig, build_model
 from hardware.mujoco_fr3.sessions import LEADER_KD, LEADER_KP, WORKSPACE_BOX, Postures, SessionProgram, build_program
 from hardware.mujoco_fr3.torque_sensor import StreamingSensorError, TorqueSensorConfig, sensor_error, true_joint_torque
-from hardware.rig import ArmState, BilateralState, CameraConfig, RigConfig, SimulatedRig, SinkFactory
+from hardware.rig import ArmState, BilateralState, CameraConfig, RigConfig, SimulatedRig, SinkFactory, software_versions
 
 _XYZW = np.array([1, 2, 3, 0])  # MuJoCo wxyz -> xyzw
 #: MuJoCo geom groups drawn without the arms: 0 (board, floor) and 1 (ink cells); arms are 2 and 3.
@@ -105,34 +108,42 @@ class MujocoRig(SimulatedRig):
         return ChannelLayout.of({**STATE_CHANNELS, **TRUTH_CHANNELS})
 
     @property
-    def settings(self) -> dict:
+    def settings(self) -> RigSettings:
         c = self.config
         er = self.scene.eraser
-        return {
-            "name": self.name,
-            "control_hz": float(c.control_hz),
-            "physics_timestep_s": TIMESTEP,
-            "integrator": "implicitfast",
-            "tcp_offset_m": self.tcp_offset,
-            "flange_frame": "link8: 0.107 m along joint 7 axis, z along the flange axis",
-            "payload_truth": {"mass_kg": er.mass, "com_flange_m": list(er.com_flange), "inertia_diag_kgm2": er.inertia_diag().tolist()},
-            "firmware_load": c.firmware_load.to_settings(),
-            "gravity_compensation": "exact (MuJoCo gravcomp through the actuators), incl. the eraser",
-            "scene": self.scene.to_settings(),
-            "coupling": c.coupling.to_settings(),
-            "torque_sensor": c.torque_sensor.to_settings(),
-            "model_mismatch": self.mismatch.to_settings(),
-            "leader_joint_driver": {"kp": LEADER_KP.tolist(), "kd": LEADER_KD.tolist()},
-            "workspace_box_m": WORKSPACE_BOX.tolist(),
-            "ink": {"rate_per_N_m": c.ink_rate, "update_hz": c.ink_hz, "min_force_N": 0.5},
-            "operators": list(OPERATORS),
-            "hand_impedance_axes": "board frame [u, v, n, rot_u, rot_v, rot_n] (see scene.base_R_board)",
-            "leader_pose_frame": "leader base (coincides with the follower base for the task)",
-            "cameras": [
-                {"name": cam.name, "width": cam.width, "height": cam.height, **self._camera_pose_settings(cam.name)}
-                for cam in c.cameras
-            ],
-        }
+        cp = c.coupling
+        return RigSettings(
+            kind="mujoco_fr3",
+            control_hz=c.control_hz,
+            tcp_offset_m=self.tcp_offset,
+            coupling=CouplingGains(cp.K_q, cp.D_q, G_ff=cp.G_ff, G_fr=cp.G_fr, leader_slew_rad_s=cp.goal_slew),
+            cameras=self.camera_settings(),
+            software=software_versions("mujoco", "pinocchio", "franky-sim"),
+            simulator_truth=SimulatorTruth(
+                payload=PayloadTruth(er.mass, tuple(er.com_flange), tuple(er.inertia_diag())),
+                base_R_board=self.scene.base_R_board,
+                board_center_m=tuple(self.scene.board_center),
+                mismatch_seed=c.mismatch_seed if c.model_mismatch else None,
+            ),
+            description={
+                "physics_timestep_s": TIMESTEP,
+                "integrator": "implicitfast",
+                "flange_frame": "link8: 0.107 m along joint 7 axis, z along the flange axis",
+                "firmware_load": c.firmware_load.to_settings(),
+                "gravity_compensation": "exact (MuJoCo gravcomp through the actuators), incl. the eraser",
+                "scene": self.scene.to_settings(),
+                "coupling": cp.to_settings(),
+                "torque_sensor": c.torque_sensor.to_settings(),
+                "model_mismatch": self.mismatch.to_settings(),
+                "leader_joint_driver": {"kp": LEADER_KP.tolist(), "kd": LEADER_KD.tolist()},
+                "workspace_box_m": WORKSPACE_BOX.tolist(),
+                "ink": {"rate_per_N_m": c.ink_rate, "update_hz": c.ink_hz, "min_force_N": 0.5},
+                "operators": list(OPERATORS),
+                "hand_impedance_axes": "board frame [u, v, n, rot_u, rot_v, rot_n] (see scene.base_R_board)",
+                "leader_pose_frame": "leader base (coincides with the follower base for the task)",
+                "camera_poses": {cam.name: self._camera_pose_settings(cam.name) for cam in c.cameras},
+            },
+        )
 
     def _camera_pose_settings(self, name: str) -> dict:
         p = self.scene.camera_poses[name]
