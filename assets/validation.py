@@ -10,13 +10,13 @@ from assets.identification import ALL_LABELS, ALL_SESSIONS, _json, _md_table, _p
 from assets.recording import load_recording
 from compliance import identification as ident
 from compliance.evaluation import figures
-from compliance.session import MANNERS, Phase, SessionRef
+from compliance.robot_model import Fr3Model
+from compliance.session import MANNERS, SessionRef
 from resources.rig import RigResource
 from resources.storage import ProjectStorage
 
 ALL_WRENCH = dg.AssetIn("estimated_wrench", metadata={"allow_missing_partitions": True})
 AXES = figures.AXES
-CONTACT = (int(Phase.CONTACT), int(Phase.WIPING))
 
 
 def _benchmark_sessions(labels: dict[str, ident.ComplianceLabels], refs: dict[str, SessionRef]):
@@ -28,18 +28,12 @@ def _benchmark_sessions(labels: dict[str, ident.ComplianceLabels], refs: dict[st
     return out
 
 
-def _split(session_ids: list[str]) -> dict[str, str]:
-    n = len(session_ids)
-    n_eval = max(1, n // 5)  # ~60/20/20 by session; at least one of each
-    return ident.split_by_session(session_ids, n_val=n_eval, n_test=n_eval, seed=0)
-
-
 @dg.asset(group_name="validation", ins={"compliance_labels": ALL_LABELS, "recorded_session": ALL_SESSIONS})
 def compliance_benchmark(context: dg.AssetExecutionContext, compliance_labels: dict[str, ident.ComplianceLabels],
                          recorded_session: dict[str, SessionRef]) -> ident.BenchmarkResult:
     """Offline benchmark: predict masked log K from [q, dq, manner, referent]; constant vs RFF ridge, split by session."""
     sessions = _benchmark_sessions(compliance_labels, recorded_session)
-    split = _split([s.session_id for s in sessions])
+    split = ident.default_split([s.session_id for s in sessions])
     result = ident.offline_benchmark(sessions, split)
     rows = [[AXES[i], f"{result.rmse_constant[i]:.4f}", f"{result.rmse_rff[i]:.4f}", f"{result.improvement[i]:.3f}",
              int(result.n_test[i])] for i in range(6)]
@@ -56,24 +50,15 @@ def compliance_benchmark(context: dg.AssetExecutionContext, compliance_labels: d
 def fitted_stiffness(context: dg.AssetExecutionContext, compliance_labels: dict[str, ident.ComplianceLabels],
                      recorded_session: dict[str, SessionRef]) -> np.ndarray:
     """Per-axis constant stiffness (6,) minimising validation RMSE of log K: the Fitted-K policy's gains."""
-    split = _split(sorted(compliance_labels))
+    split = ident.default_split(sorted(compliance_labels))
     val = [compliance_labels[s] for s, part in split.items() if part == "val"]
     bounds = next(iter(compliance_labels.values())).k_bounds
-    log_k = [lab.log_k for lab in val]
     mask = [lab.mask for lab in val]
-    empty = np.flatnonzero(np.concatenate(mask).sum(0) == 0)
-    if empty.size:  # an axis never identifiable on validation sits at the lower bound, as in the paper
-        k = np.exp(np.array([np.log(bounds[0][i]) if i in empty else 0.0 for i in range(6)]))
-        keep = [i for i in range(6) if i not in empty]
-        L = np.concatenate(log_k)[:, keep]
-        M = np.concatenate(mask)[:, keep]
-        k[keep] = np.clip(np.exp((L * M).sum(0) / M.sum(0)), bounds[0][keep], bounds[1][keep])
-    else:
-        k = ident.fitted_constant_stiffness(log_k, mask, k_bounds=bounds)
+    k = ident.fitted_constant_stiffness([lab.log_k for lab in val], mask, k_bounds=bounds, empty="lower_bound")
     context.add_output_metadata({
         "k": _json(k.round(2)), "paper_k_translational": [141.1, 149.5, 158.4],
         "validation_sessions": [s for s, p in split.items() if p == "val"],
-        "axes_without_labels": [AXES[i] for i in empty],
+        "axes_without_labels": ident.axes_without_labels(mask),
     })
     return k
 
@@ -114,15 +99,18 @@ def _label_replay(context, labels: dict[str, ident.ComplianceLabels], refs: dict
     return meta
 
 
-def _episode_k(labels: ident.ComplianceLabels, phase: np.ndarray) -> np.ndarray:
-    """Geometric-mean K (6,) of one episode over its masked in-contact labels (NaN where none)."""
-    in_contact = np.isin(np.rint(phase[labels.frame_index]), CONTACT)
-    out = np.full(6, np.nan)
-    for i in range(6):
-        sel = labels.mask[:, i] & in_contact
-        if sel.any():
-            out[i] = float(np.exp(labels.log_k[sel, i].mean()))
-    return out
+def _operator_sources(rec, lab: ident.ComplianceLabels) -> ident.EpisodeSources | str:
+    """The labels against the simulated operator's hand, the coupling and both in series; a reason
+    string where the recording lacks the simulator's truth."""
+    truth = rec.metadata.rig.simulator_truth
+    if truth is None or "truth.hand_stiffness" not in rec.channels:
+        return "no simulator truth (hand stiffness, board pose) in the recording"
+    rig = rec.metadata.rig
+    idx = lab.frame_index
+    jac = ident.tcp_jacobians(Fr3Model(tcp_offset=rig.tcp_offset_m), rec["follower.q"][idx])
+    return ident.episode_sources(lab.log_k, lab.mask, lab.R_contact_from_base,
+                                 hand_k_board=rec["truth.hand_stiffness"][idx], base_R_board=truth.board_rotation,
+                                 jacobian=jac, k_q=rig.coupling.K_q)
 
 
 @dg.asset(group_name="validation",
@@ -131,51 +119,37 @@ def label_validation(context: dg.AssetExecutionContext, compliance_labels: dict[
                      recorded_session: dict[str, SessionRef], estimated_wrench: dict[str, ident.WrenchStages],
                      payload_calibration: ident.PayloadEstimate, free_space_noise_floor: ident.NoiseFloor,
                      rig: RigResource, storage: ProjectStorage) -> dict[str, pd.DataFrame]:
-    """What the labels mean, checked against what the simulator knows: wrench error per stage, label replay, manner signal."""
+    """What the labels mean, checked against what the simulator knows: wrench error per stage, label replay,
+    manner signal, and the labels against the operator's hand and the coupling."""
     tables: dict[str, pd.DataFrame] = {}
     replay_meta = _label_replay(context, compliance_labels, recorded_session, rig, storage, tables)
-    # Wrench: estimate vs truth per stage, in contact, pooled over demonstrations.
-    err = {s: [] for s in ident.STAGES}
-    coverage_rows, episode_rows = [], []
+    wrench_items, coverage_rows, episode_rows, sources, src_manners, skipped = [], [], [], [], [], {}
     for sid, lab in sorted(compliance_labels.items()):
         rec = load_recording(recorded_session[sid])
-        phase = rec["phase"][:, 0]
+        phase = rec["phase"]
         truth = rec.channels.get("truth.contact_wrench")
-        stages = estimated_wrench.get(sid)
-        if truth is not None and stages is not None:
-            sel = np.isin(np.rint(phase), CONTACT)
-            for s in ident.STAGES:
-                err[s].append((stages.stage(s) - truth)[sel])
-        in_contact = np.isin(np.rint(phase[lab.frame_index]), CONTACT)
-        cov = lab.mask[in_contact].mean(0) if in_contact.any() else np.full(6, np.nan)
+        if truth is not None and sid in estimated_wrench:
+            wrench_items.append((estimated_wrench[sid], truth, ident.in_phases(phase)))
+        cov = ident.contact_coverage(lab.mask, ident.in_phases(phase, lab.frame_index))
         coverage_rows.append({"session": sid, "manner": rec.spec.manner, **{f"cov_{a}": c for a, c in zip(AXES, cov)}})
-        k = _episode_k(lab, phase)
-        episode_rows.append({"session": sid, "operator": rec.spec.operator, "manner": rec.spec.manner,
-                             "referent": rec.spec.referent, **{f"K_{a}": v for a, v in zip(AXES, k)}})
-    if any(err.values()) and err["raw"]:
-        tables["wrench_rmse_in_contact"] = pd.DataFrame(
-            {s: np.sqrt(np.mean(np.concatenate(err[s]) ** 2, axis=0)) for s in ident.STAGES},
-            index=list(figures.FORCE_AXES)).T.rename_axis("stage").reset_index()
-    cov_df = pd.DataFrame(coverage_rows)
-    tables["mask_coverage"] = cov_df
-    episodes = pd.DataFrame(episode_rows)
-    tables["episode_stiffness"] = episodes
-    manner_rows = []
-    for a in AXES:
-        firm = episodes.loc[episodes.manner == "firmly", f"K_{a}"].dropna().to_numpy()
-        normal = episodes.loc[episodes.manner == "normally", f"K_{a}"].dropna().to_numpy()
-        row = {"axis": a, "n_firmly": firm.size, "n_normally": normal.size,
-               "gmean_firmly": ident.geometric_mean(firm) if firm.size else np.nan,
-               "gmean_normally": ident.geometric_mean(normal) if normal.size else np.nan,
-               "cohens_d": np.nan, "mann_whitney_p": np.nan}
-        if firm.size >= 2 and normal.size >= 2:
-            try:
-                cmp = ident.compare_groups(np.log(firm), np.log(normal))
-                row["cohens_d"], row["mann_whitney_p"] = cmp.cohens_d, cmp.p
-            except ValueError:
-                pass
-        manner_rows.append(row)
-    tables["manner_signal"] = pd.DataFrame(manner_rows)
+        src = _operator_sources(rec, lab)
+        row = {"session": sid, "operator": rec.spec.operator, "manner": rec.spec.manner, "referent": rec.spec.referent,
+               **{f"K_{a}": v for a, v in zip(AXES, ident.episode_stiffness(lab.log_k, lab.mask))}}
+        if isinstance(src, str):
+            skipped[sid] = src
+        else:
+            sources.append(src)
+            src_manners.append(rec.spec.manner)
+            row.update({f"K_{s}_{a}": v for s in ident.SOURCES for a, v in zip(AXES, getattr(src, s))})
+        episode_rows.append(row)
+    rmse = ident.pooled_stage_rmse(wrench_items)
+    if rmse is not None:
+        tables["wrench_rmse_in_contact"] = pd.DataFrame(rmse, index=list(figures.FORCE_AXES)).T \
+            .rename_axis("stage").reset_index()
+    cov_df = tables["mask_coverage"] = pd.DataFrame(coverage_rows)
+    episodes = tables["episode_stiffness"] = pd.DataFrame(episode_rows)
+    tables["manner_signal"] = pd.DataFrame(ident.manner_signal(episodes[[f"K_{a}" for a in AXES]].to_numpy(),
+                                                               episodes["manner"].tolist()))
     by_manner = {m: cov_df.loc[cov_df.manner == m, [f"cov_{a}" for a in AXES]].mean().to_numpy()
                  for m in MANNERS if (cov_df.manner == m).any()}
     meta = {
@@ -186,6 +160,16 @@ def label_validation(context: dg.AssetExecutionContext, compliance_labels: dict[
         "payload_mass_kg": round(payload_calibration.mass, 4),
         "sigma_f": _json(free_space_noise_floor.sigma.round(4)),
     }
+    if sources:
+        vs = tables["labels_vs_operator"] = pd.DataFrame(ident.compare_sources(sources))
+        meta["labels_vs_operator"] = dg.MetadataValue.md(vs.round(3).to_markdown(index=False))
+        stack = lambda name: np.stack([getattr(s, name) for s in sources])  # noqa: E731
+        meta["labels_vs_operator_figure"] = _png(
+            context, storage, "label_validation", "labels_vs_operator.png",
+            figures.labels_vs_sources(stack("label"), {s: stack(s) for s in ident.SOURCES},
+                                      src_manners))
+    if skipped:
+        meta["labels_vs_operator_skipped"] = _json(skipped)
     meta.update(replay_meta)
     if "wrench_rmse_in_contact" in tables:
         meta["wrench_rmse_in_contact"] = dg.MetadataValue.md(

@@ -6,12 +6,14 @@ import pytest
 from compliance.identification.benchmark import (
     N_BENCHMARK_FEATURES,
     BenchmarkSession,
+    axes_without_labels,
     benchmark_features,
+    default_split,
     fitted_constant_stiffness,
     offline_benchmark,
     split_by_session,
 )
-from compliance.identification.stats import cohens_d, compare_groups, geometric_mean, mann_whitney
+from compliance.identification.stats import cohens_d, contrast, geometric_mean, mann_whitney
 
 
 def test_features_layout():
@@ -99,6 +101,27 @@ def test_fitted_constant_is_validation_log_mean():
     mask[:, 4] = False
     with pytest.raises(ValueError, match=r"\['ry'\]"):
         fitted_constant_stiffness(lk, mask)
+    assert axes_without_labels([mask[:200], mask[200:]]) == ["ry"]
+    # An axis without labels sits at the lower bound; the others keep their clipped log means.
+    lo, hi = np.array([50.0] * 3 + [5.0] * 3), np.array([1500.0] * 3 + [100.0] * 3)
+    k_empty = fitted_constant_stiffness(lk, mask, (lo, hi), empty="lower_bound")
+    assert k_empty[4] == 5.0
+    keep = [0, 1, 2, 3, 5]
+    expected = np.clip([np.exp(lk[mask[:, i], i].mean()) for i in keep], lo[keep], hi[keep])
+    np.testing.assert_allclose(k_empty[keep], expected, rtol=1e-12)
+    with pytest.raises(ValueError, match="k_bounds"):
+        fitted_constant_stiffness(lk, mask, empty="lower_bound")
+    with pytest.raises(ValueError, match="empty"):
+        fitted_constant_stiffness(lk, mask, (lo, hi), empty="zero")
+
+
+def test_default_split_is_60_20_20_by_session():
+    ids = [f"s{i}" for i in range(10)]
+    split = default_split(ids)
+    assert sorted(split) == ids
+    assert [sum(p == part for p in split.values()) for part in ("train", "val", "test")] == [6, 2, 2]
+    assert default_split(ids) == split  # seeded
+    assert sorted(default_split(ids[:3]).values()) == ["test", "train", "val"]
 
 
 def test_statistics_exact_small_examples():
@@ -110,8 +133,18 @@ def test_statistics_exact_small_examples():
     assert u == 0 and p == pytest.approx(2 / 20, rel=1e-12)  # exact: 2 of C(6, 3) orderings
     u, p = mann_whitney([1, 3, 5], [2, 4, 6])
     assert u == 3 and p == pytest.approx(2 * 7 / 20, rel=1e-12)
-    c = compare_groups([4, 5, 6], [1, 2, 3])
-    assert c.mean_a == 5 and c.mean_b == 2 and c.u == 9 and c.cohens_d == pytest.approx(3.0)
+    c = contrast([4, 5, 6], [1, 2, 3], log=False)
+    assert c["firmly"] == 5 and c["normally"] == 2 and c["n_firmly"] == c["n_normally"] == 3
+    assert c["d"] == pytest.approx(3.0) and c["p"] == pytest.approx(2 / 20, rel=1e-12)
+    e = np.e
+    c = contrast([e ** 4, e ** 5, e ** 6], [e, e ** 2, e ** 3], log=True)  # geometric means, d on the logs
+    assert c["firmly"] == pytest.approx(e ** 5) and c["normally"] == pytest.approx(e ** 2)
+    assert c["d"] == pytest.approx(3.0)
+    c = contrast([2.0], [1.0, 1.0], log=True)  # under 2 per group: no d; equal values: no pooled SD
+    assert np.isnan(c["d"]) and c["firmly"] == pytest.approx(2.0) and np.isfinite(c["p"])
+    assert np.isnan(contrast([], [1.0], log=False)["p"])
+    with pytest.raises(ValueError, match="positive"):
+        contrast([1.0, -1.0], [1.0, 2.0], log=True)
     with pytest.raises(ValueError, match="positive"):
         geometric_mean([1.0, 0.0])
     with pytest.raises(ValueError, match="at least 2"):

@@ -234,3 +234,43 @@ def tank_energy_trace(t: np.ndarray, energy: np.ndarray, vetoed: np.ndarray | No
     ax.legend(loc="upper right", fontsize=8)
     ax.set_title(title or "energy tank")
     return _png(fig)
+
+
+def labels_vs_sources(label: np.ndarray, sources: Mapping[str, np.ndarray], manners: Sequence[str | None], *,
+                      title: str = "") -> bytes:
+    """Per-axis scatter of per-episode label K against each reference stiffness (one row per source,
+    e.g. hand, series), log-log with the identity line; ``label`` and each source (E, 6), coloured by
+    ``manners`` (E,)."""
+    plt = _plt()
+    label = np.asarray(label, float)
+    names = list(sources)
+    fig, axes = plt.subplots(len(names), 6, figsize=(17, 2.9 * len(names)), squeeze=False)
+    colours = {"firmly": "#c0392b", "normally": "#2e6fb0"}
+    man = np.asarray([m if m in colours else "other" for m in manners], dtype=object)
+    for r, name in enumerate(names):
+        ref = np.asarray(sources[name], float)
+        for i in range(6):
+            ax = axes[r, i]
+            ok = np.isfinite(label[:, i]) & np.isfinite(ref[:, i]) & (label[:, i] > 0) & (ref[:, i] > 0)
+            for m in ("normally", "firmly", "other"):
+                sel = ok & (man == m)
+                if sel.any():
+                    ax.scatter(ref[sel, i], label[sel, i], s=18, color=colours.get(m, "#777777"), label=m)
+            if ok.any():
+                lo = min(ref[ok, i].min(), label[ok, i].min()) / 1.3
+                hi = max(ref[ok, i].max(), label[ok, i].max()) * 1.3
+                ax.plot([lo, hi], [lo, hi], color="#999999", lw=0.8, ls="--", zorder=0)
+                ax.set_xscale("log")
+                ax.set_yscale("log")
+            unit = "N/m" if i < 3 else "N m/rad"
+            ax.set_xlabel(f"{name} K_{AXES[i]} ({unit})", fontsize=8)
+            if i == 0:
+                ax.set_ylabel("label K (per episode)", fontsize=8)
+            ax.tick_params(labelsize=7)
+    handles, names_l = axes[0, 0].get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, names_l, loc="upper right", fontsize=8)
+    fig.suptitle(title or "per-episode label stiffness vs the operator's hand and the series hand + coupling "
+                 "(dashed: identity)")
+    fig.tight_layout()
+    return _png(fig)

@@ -24,7 +24,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from compliance.identification.stats import cohens_d, mann_whitney
+from compliance.identification.stats import contrast
+from compliance.identification.validation import episode_stiffness
 
 __all__ = ["results_frame", "table_e1", "table_chain", "table_manner_force", "table_frozen", "to_markdown",
            "contrast", "demonstrated_kx"]
@@ -74,38 +75,19 @@ def table_e1(results, policies: Sequence[str] | None = None) -> pd.DataFrame:
     return pd.DataFrame(out)
 
 
-def contrast(firm: Sequence[float], normal: Sequence[float], *, log: bool) -> dict[str, float]:
-    """firmly vs normally: means (geometric if ``log``), Cohen's d (on log values if ``log``), MWU p, n."""
-    a = np.asarray(firm, float)
-    b = np.asarray(normal, float)
-    la, lb = (np.log(a), np.log(b)) if log else (a, b)
-    res = {"firmly": float(np.exp(la.mean()) if log else la.mean()) if a.size else float("nan"),
-           "normally": float(np.exp(lb.mean()) if log else lb.mean()) if b.size else float("nan"),
-           "n_firmly": int(a.size), "n_normally": int(b.size), "d": float("nan"), "p": float("nan")}
-    if a.size >= 2 and b.size >= 2:
-        try:
-            res["d"] = cohens_d(la, lb)
-        except ValueError:  # zero pooled SD
-            pass
-    if a.size >= 1 and b.size >= 1:
-        res["p"] = mann_whitney(la, lb)[1]
-    return res
-
-
 def demonstrated_kx(episodes: Iterable[Mapping[str, Any]], axis: int = 0) -> dict[str, list[float]]:
-    """Per-episode demonstrated K (exp of the mean masked log K of ``axis``) by manner.
+    """Per-episode demonstrated K of ``axis`` (:func:`~compliance.identification.validation.episode_stiffness`) by manner.
 
     ``episodes``: mappings with ``manner``, ``log_k`` (M, 6) and ``mask`` (M, 6) (e.g. from
     :class:`~compliance.identification.ComplianceLabels`); episodes without a valid label are skipped.
     """
     out: dict[str, list[float]] = {"firmly": [], "normally": []}
     for e in episodes:
-        lk = np.asarray(e["log_k"], float)[:, axis]
-        m = np.asarray(e["mask"], bool)[:, axis]
         if e["manner"] not in out:
             raise ValueError(f"episode manner: expected 'firmly' or 'normally', found {e['manner']!r}")
-        if m.any():
-            out[e["manner"]].append(float(np.exp(lk[m].mean())))
+        k = episode_stiffness(e["log_k"], e["mask"])[axis]
+        if np.isfinite(k):
+            out[e["manner"]].append(float(k))
     return out
 
 

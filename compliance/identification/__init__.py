@@ -8,8 +8,10 @@ from compliance.identification.benchmark import (
     N_BENCHMARK_FEATURES,
     BenchmarkResult,
     BenchmarkSession,
+    axes_without_labels,
     benchmark_features,
     benchmark_session,
+    default_split,
     fitted_constant_stiffness,
     offline_benchmark,
     split_by_session,
@@ -45,7 +47,7 @@ from compliance.identification.payload import (
     static_pose_means,
     static_pose_means_from_recording,
 )
-from compliance.identification.stats import GroupComparison, cohens_d, compare_groups, geometric_mean, mann_whitney
+from compliance.identification.stats import cohens_d, contrast, geometric_mean, mann_whitney
 from compliance.identification.stiffness import (
     StiffnessFit,
     fit_stiffness,
@@ -66,17 +68,38 @@ from compliance.identification.wrench import (
     stage_rmse,
 )
 
+from compliance.identification.validation import (
+    CONTACT_PHASES,
+    SOURCES,
+    EpisodeSources,
+    compare_sources,
+    contact_coverage,
+    coupling_stiffness,
+    episode_sources,
+    episode_stiffness,
+    hand_stiffness_matrix,
+    in_phases,
+    manner_signal,
+    pooled_stage_rmse,
+    rotate_stiffness,
+    series_stiffness,
+    tcp_jacobians,
+)
+
 __all__ = [
     "N_BENCHMARK_FEATURES", "BenchmarkResult", "BenchmarkSession", "benchmark_features", "benchmark_session",
-    "fitted_constant_stiffness", "offline_benchmark", "split_by_session",
+    "axes_without_labels", "default_split", "fitted_constant_stiffness", "offline_benchmark", "split_by_session",
     "ContactFrame", "ContactFrameError", "fit_contact_frame", "rotate_wrench",
     "K_BOUNDS", "ComplianceLabels", "extract_labels", "labels_from_recording", "pose6_from_pose7", "pose_error",
     "sample_rate",
     "SIGMA_E_DEFAULT", "IdentifiabilityMask", "contact_fraction", "identifiability_mask",
     "PayloadEstimate", "PayloadIdentificationError", "StaticPoses", "gravity_regressor", "identify_payload",
     "payload_torque", "static_pose_means", "static_pose_means_from_recording",
-    "GroupComparison", "cohens_d", "compare_groups", "geometric_mean", "mann_whitney",
+    "cohens_d", "contrast", "geometric_mean", "mann_whitney",
     "StiffnessFit", "fit_stiffness", "fit_stiffness_reference", "window_condition_number",
     "STAGES", "NoiseFloor", "RffRidge", "WrenchEstimator", "WrenchStages", "estimate_wrench_from_recording",
     "fit_bias_model", "initial_hold_mask", "noise_floor", "session_bias", "stage_rmse",
+    "CONTACT_PHASES", "SOURCES", "EpisodeSources", "compare_sources", "contact_coverage", "coupling_stiffness",
+    "episode_sources", "episode_stiffness", "hand_stiffness_matrix", "in_phases", "manner_signal",
+    "pooled_stage_rmse", "rotate_stiffness", "series_stiffness", "tcp_jacobians",
 ]

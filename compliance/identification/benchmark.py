@@ -28,6 +28,8 @@ __all__ = [
     "split_by_session",
     "offline_benchmark",
     "fitted_constant_stiffness",
+    "axes_without_labels",
+    "default_split",
 ]
 
 MANNER_SLOTS = ("normally", "firmly")
@@ -191,21 +193,42 @@ def offline_benchmark(
         ridges=tuple(float(v) for v in ridges), val_rmse=val_rmse)
 
 
-def fitted_constant_stiffness(log_k, mask, k_bounds=None) -> np.ndarray:
+def fitted_constant_stiffness(log_k, mask, k_bounds=None, *, empty: str = "error") -> np.ndarray:
     """Per-axis constant stiffness (6,) minimising validation RMSE in log space.
 
     ``log_k``, ``mask`` (N, 6) or lists of per-session arrays (the validation split). The
     minimiser of ``sum (log k_t - c)^2`` over masked rows is their mean, so ``k = exp(mean)``;
-    clipped to ``k_bounds`` ``(lo, hi)`` when given. An axis without masked rows is an error.
+    clipped to ``k_bounds`` ``(lo, hi)`` when given. An axis without masked rows is an error with
+    ``empty="error"``; with ``empty="lower_bound"`` it takes the lower bound (as the paper's
+    rotational Fitted-K constants sit at the floor), which needs ``k_bounds``.
     """
+    if empty not in ("error", "lower_bound"):
+        raise ValueError(f"empty: expected 'error' or 'lower_bound', found {empty!r}")
+    if empty == "lower_bound" and k_bounds is None:
+        raise ValueError("k_bounds: expected (lo, hi) with empty='lower_bound', found None")
     L = np.concatenate(log_k, 0) if isinstance(log_k, (list, tuple)) else np.asarray(log_k, float)
     Mk = np.concatenate(mask, 0) if isinstance(mask, (list, tuple)) else np.asarray(mask, bool)
     if L.ndim != 2 or L.shape[1] != 6 or Mk.shape != L.shape:
         raise ValueError(f"log_k, mask: expected equal shapes (N, 6), found {L.shape}, {Mk.shape}")
     n = Mk.sum(0)
-    if np.any(n == 0):
+    if empty == "error" and np.any(n == 0):
         raise ValueError(f"mask: axes {[AXES[i] for i in np.flatnonzero(n == 0)]} have no masked rows")
-    k = np.exp((L * Mk).sum(0) / n)
+    with np.errstate(invalid="ignore"):
+        log_mean = np.where(Mk, L, 0.0).sum(0) / n
     if k_bounds is not None:
-        k = np.clip(k, np.asarray(k_bounds[0], float), np.asarray(k_bounds[1], float))
-    return k
+        lo, hi = (np.broadcast_to(np.asarray(b, float), (6,)) for b in k_bounds)
+        log_mean = np.where(n > 0, log_mean, np.log(lo))
+        return np.clip(np.exp(log_mean), lo, hi)
+    return np.exp(log_mean)
+
+
+def axes_without_labels(mask) -> list[str]:
+    """Names of the axes with no masked-in row in ``mask`` (N, 6) or a list of per-session masks."""
+    Mk = np.concatenate(mask, 0) if isinstance(mask, (list, tuple)) else np.asarray(mask, bool)
+    return [AXES[i] for i in np.flatnonzero(Mk.reshape(-1, 6).sum(0) == 0)]
+
+
+def default_split(session_ids: Sequence[str], seed: int = 0) -> dict[str, str]:
+    """:func:`split_by_session` at about 60/20/20 by session (at least one validation and one test session)."""
+    n_eval = max(1, len(list(dict.fromkeys(session_ids))) // 5)
+    return split_by_session(session_ids, n_val=n_eval, n_test=n_eval, seed=seed)

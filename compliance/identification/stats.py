@@ -1,12 +1,10 @@
-"""Small statistics for manner comparisons: geometric mean, Cohen's d, Mann-Whitney U."""
+"""Small statistics for manner comparisons: geometric mean, Cohen's d, Mann-Whitney U, the manner contrast."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-__all__ = ["GroupComparison", "cohens_d", "compare_groups", "geometric_mean", "mann_whitney"]
+__all__ = ["cohens_d", "contrast", "geometric_mean", "mann_whitney"]
 
 
 def _sample(name: str, x, min_n: int = 1) -> np.ndarray:
@@ -45,21 +43,25 @@ def mann_whitney(a, b) -> tuple[float, float]:
     return float(r.statistic), float(r.pvalue)
 
 
-@dataclass(frozen=True)
-class GroupComparison:
-    """``a`` against ``b`` (e.g. firm against normal): means, Cohen's d, U and two-sided p."""
-
-    n_a: int
-    n_b: int
-    mean_a: float
-    mean_b: float
-    cohens_d: float
-    u: float
-    p: float
-
-
-def compare_groups(a, b) -> GroupComparison:
-    x, y = _sample("a", a, 2), _sample("b", b, 2)
-    u, p = mann_whitney(x, y)
-    return GroupComparison(n_a=x.size, n_b=y.size, mean_a=float(x.mean()), mean_b=float(y.mean()),
-                           cohens_d=cohens_d(x, y), u=u, p=p)
+def contrast(firm, normal, *, log: bool) -> dict[str, float]:
+    """The manner contrast, firmly vs normally: ``firmly``, ``normally`` (geometric means if ``log``,
+    else arithmetic), ``n_firmly``, ``n_normally``, Cohen's ``d`` (on log values if ``log``; NaN under
+    2 per group or at zero pooled SD) and the two-sided Mann-Whitney ``p`` (NaN with an empty group).
+    ``firm``, ``normal``: 1-D samples, positive if ``log``."""
+    a = np.asarray(firm, float).reshape(-1)
+    b = np.asarray(normal, float).reshape(-1)
+    if log and (np.any(a <= 0) or np.any(b <= 0)):
+        raise ValueError("firm, normal: expected positive values with log=True")
+    la, lb = (np.log(a), np.log(b)) if log else (a, b)
+    back = np.exp if log else float
+    res = {"firmly": float(back(la.mean())) if a.size else float("nan"),
+           "normally": float(back(lb.mean())) if b.size else float("nan"),
+           "n_firmly": int(a.size), "n_normally": int(b.size), "d": float("nan"), "p": float("nan")}
+    if a.size >= 2 and b.size >= 2:
+        try:
+            res["d"] = cohens_d(la, lb)
+        except ValueError:  # zero pooled SD
+            pass
+    if a.size >= 1 and b.size >= 1:
+        res["p"] = mann_whitney(la, lb)[1]
+    return res
