@@ -23,7 +23,7 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
 from mcap.stream_reader import breakup_chunk
 
-from compliance.session import CameraStream, ChannelLayout, SessionMetadata, SessionRecording
+from compliance.session import CameraStream, ChannelLayout, Phase, SessionKind, SessionMetadata, SessionRecording
 from hardware.recording import messages as m
 from hardware.recording.writer import CAMERA_PREFIX, EVENTS_TOPIC, STATE_TOPIC
 
@@ -302,3 +302,49 @@ def list_topics(path: str | os.PathLike) -> list[TopicInfo]:
             )
         )
     return sorted(out, key=lambda x: x.topic)
+
+
+#: Name of the event a simulated demonstration ends its file with (see :func:`demonstration_result`).
+DEMONSTRATION_RESULT_EVENT = "demonstration_result"
+_INK_MARKS = ("left", "right")  # column order of truth.ink_remaining
+
+
+def demonstration_result(rec: SessionRecording) -> dict[str, Any] | None:
+    """The demonstration's own outcome: how its wiping ended and what it removed.
+
+    Returns the payload of the recording's last ``demonstration_result`` event (written by the
+    simulated rig: ``ended_by`` ``"clean"``/``"time_limit"``, ``wiping_start_s``, ``wiping_s``,
+    ``duration_s`` (s), ``instructed_removal``/``other_removal`` (ink-grid fraction removed,
+    0..1), ``ink_remaining`` by mark, ...). Recordings without that event are summarised from
+    their channels instead (``ended_by`` ``"unknown"``; removals only where the
+    ``truth.ink_remaining`` channel exists, else None). Returns None for other session kinds.
+    """
+    if rec.spec.kind is not SessionKind.DEMONSTRATION:
+        return None
+    for _, name, payload in reversed(rec.events):
+        if name == DEMONSTRATION_RESULT_EVENT:
+            return dict(payload, source="event")
+    referent = rec.spec.referent
+    t = rec.t
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+    wiping = rec.channels["phase"][:, 0] == Phase.WIPING if "phase" in rec.channels else np.zeros(t.shape, bool)
+    out: dict[str, Any] = {
+        "referent": referent,
+        "manner": rec.spec.manner,
+        "ended_by": "unknown",
+        "wiping_start_s": float(t[wiping][0] - t[0]) if wiping.any() else None,
+        "wiping_s": float(wiping.sum() * dt),
+        "duration_s": float(t.size * dt),
+        "ink_remaining": None,
+        "instructed_removal": None,
+        "other_removal": None,
+        "source": "channels",
+    }
+    ink = rec.channels.get("truth.ink_remaining")
+    if ink is not None and ink.shape[0] and referent in _INK_MARKS:
+        left = {name: float(ink[-1, i]) for i, name in enumerate(_INK_MARKS)}
+        other = [name for name in _INK_MARKS if name != referent]
+        out["ink_remaining"] = left
+        out["instructed_removal"] = 1.0 - left[referent]
+        out["other_removal"] = float(np.mean([1.0 - left[name] for name in other]))
+    return out
