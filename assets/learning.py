@@ -82,25 +82,28 @@ def lerobot_dataset(context: dg.AssetExecutionContext, compliance_labels: dict[s
 def trained_policies(context: dg.AssetExecutionContext, lerobot_dataset: dict, fitted_stiffness: np.ndarray,
                      training: TrainingConfig, storage: ProjectStorage) -> dict:
     """One trained policy checkpoint per (policy, seed), resumable, with its loss curve."""
-    from compliance.learning.training import train_policy
+    from compliance.learning.training import TrainConfig, train_policy
 
     keys = context.partition_key.keys_by_dimension
     policy, seed = keys["policy"], int(keys["seed"])
     out_dir = storage.root / "policies" / f"{policy}-seed{seed}"
     overrides = {"fitted_stiffness": [float(k) for k in fitted_stiffness]} if policy == "fitted_k" else None
-    result = train_policy(policy, lerobot_dataset["root"], lerobot_dataset["repo_id"], Path(out_dir.path),
-                          profile=training.profile, seed=seed, log_fn=context.log.info,
-                          episodes=lerobot_dataset["split"]["train"], config_overrides=overrides,
-                          device=training.torch_device(), progress=False)
+    config = TrainConfig(policy, lerobot_dataset["root"], lerobot_dataset["repo_id"], Path(out_dir.path),
+                         profile=training.profile, seed=seed, episodes=lerobot_dataset["split"]["train"],
+                         val_episodes=lerobot_dataset["split"].get("val") or None, config_overrides=overrides,
+                         device=training.torch_device(), progress=False)
+    result = train_policy(config, log_fn=context.log.info)
     context.add_output_metadata({
         "checkpoint": dg.MetadataValue.path(str(result.checkpoint_dir)),
         "loss_curve": dg.MetadataValue.path(str(result.loss_curve_png)),
         "steps": result.steps,
         "final_loss": round(result.final_loss, 5),
+        "final_val_loss": round(result.final_val_loss, 5) if result.val_losses else -1.0,
+        "losses_csv": dg.MetadataValue.path(str(result.losses_csv)),
         "train_seconds": round(result.seconds, 1),
         "steps_per_s": round(result.steps_per_s, 2),
         "resumed_from": result.resumed_from if result.resumed_from is not None else -1,
         "profile": training.profile,
     })
     return {"policy": policy, "seed": seed, "checkpoint": str(result.checkpoint_dir), "steps": result.steps,
-            "final_loss": result.final_loss}
+            "final_loss": result.final_loss, "val_losses": [[int(s), float(v)] for s, v in result.val_losses]}

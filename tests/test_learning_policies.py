@@ -127,11 +127,15 @@ def test_loss_matches_reference_and_mask(data, policy_type):
     from lerobot.policies.common.vla_utils import pad_vector
 
     images, img_masks = policy.prepare_images(batch)
-    actions = pad_vector(batch["action"][..., : cfg.flow_action_dim], cfg.max_action_dim)
-    v, u, feats = policy.model.train_outputs(
+    prefix = policy.model.embed_prefix(
         images, img_masks, batch["observation.language.tokens"], batch["observation.language.attention_mask"],
-        policy.prepare_state(batch), actions, noise, time, policy.force_token(batch, train=False),
+        state=policy.prepare_state(batch),
     )
+    actions = batch["action"][..., : cfg.flow_action_dim].clone()
+    if cfg.flow_action_dim == 12:  # masked log K targets are the normalised masked mean, 0
+        actions[..., 6:12] = actions[..., 6:12].masked_fill(~batch["action.log_k_mask"], 0.0)
+    actions = pad_vector(actions, cfg.max_action_dim)
+    v, u, feats = policy.model.train_outputs(prefix, actions, noise, time, policy.force_token(batch, train=False))
     valid = ~batch["action_is_pad"]
     l1 = (v[..., :6] - u[..., :6]).abs()[valid].mean()
     mask = batch["action.log_k_mask"] & valid[..., None]

@@ -7,10 +7,14 @@ import torch
 from compliance.learning.dataset import export_lerobot_dataset, open_dataset
 from compliance.learning.episode import synthetic_episode
 from compliance.learning.inference import ChunkPredictor
-from compliance.learning.training import TrainProfile, resolve_policy_name, train_policy
+from compliance.learning.training import TrainConfig, TrainProfile, resolve_policy_name, train_policy
 
 REPO = "local/compliance_training"
 TINY = TrainProfile(steps=6, batch_size=4, save_every=3, log_every=2, config_overrides={"num_steps": 2})
+
+
+def train(policy, root, out, profile, log_fn=None, **kwargs):
+    return train_policy(TrainConfig(policy, root, REPO, out, profile, progress=False, **kwargs), log_fn=log_fn)
 
 
 @pytest.fixture(scope="module")
@@ -36,22 +40,24 @@ def test_policy_names():
 def test_train_checkpoint_resume_and_predict(dataset, tmp_path):
     eps, root = dataset
     lines = []
-    full = train_policy("ours", root, REPO, tmp_path / "full", TINY, seed=0, log_fn=lines.append, progress=False)
+    full = train("ours", root, tmp_path / "full", TINY, seed=0, log_fn=lines.append)
     assert full.steps == 6 and [s for s, _ in full.losses] == list(range(1, 7))
     assert all(np.isfinite(v) for _, v in full.losses)
-    assert len(lines) == 3 and all("steps/s" in ln and "ETA" in ln and "loss" in ln for ln in lines)
+    step_lines = [ln for ln in lines if " step " in ln]
+    assert len(step_lines) == 3 and all("steps/s" in ln and "ETA" in ln and "loss" in ln for ln in step_lines)
+    assert any(ln.startswith("ours: feature cache of 120 frames") for ln in lines)
     assert full.loss_curve_png.is_file() and full.loss_curve_png.stat().st_size > 1000
     assert (tmp_path / "full" / "checkpoints" / "000003" / "training_state.pt").is_file()
     assert full.checkpoint_dir == tmp_path / "full" / "checkpoints" / "000006" / "pretrained_model"
 
     # Interrupted after 3 steps, then resumed: the same losses as the uninterrupted run.
-    part = train_policy("ours", root, REPO, tmp_path / "resumed", TINY, seed=0, steps=3, progress=False)
+    part = train("ours", root, tmp_path / "resumed", TINY, seed=0, steps=3)
     assert part.steps == 3
-    rest = train_policy("ours", root, REPO, tmp_path / "resumed", TINY, seed=0, progress=False)
+    rest = train("ours", root, tmp_path / "resumed", TINY, seed=0)
     assert rest.resumed_from == 3 and rest.steps == 6
     np.testing.assert_allclose([v for _, v in rest.losses], [v for _, v in full.losses], rtol=1e-5)
     # Nothing left to do: returns the existing final checkpoint.
-    again = train_policy("ours", root, REPO, tmp_path / "resumed", TINY, seed=0, progress=False)
+    again = train("ours", root, tmp_path / "resumed", TINY, seed=0)
     assert again.resumed_from == 6 and again.checkpoint_dir == rest.checkpoint_dir
 
     # Inference from raw observations equals the policy on the same preprocessed batch: feed the
@@ -82,13 +88,12 @@ def test_train_checkpoint_resume_and_predict(dataset, tmp_path):
 def test_pose_only_and_fitted_k_train(dataset, tmp_path):
     _, root = dataset
     prof = TrainProfile(steps=2, batch_size=4, save_every=2, log_every=1, config_overrides={"num_steps": 2})
-    res = train_policy("fixed_k", root, REPO, tmp_path / "fixed", prof, seed=1, progress=False)
+    res = train("fixed_k", root, tmp_path / "fixed", prof, seed=1)
     assert res.policy_type == "compliance_pose_only" and res.steps == 2
     with pytest.raises(ValueError, match="fitted_stiffness"):
-        train_policy("fitted_k", root, REPO, tmp_path / "fitted", prof, progress=False)
+        train("fitted_k", root, tmp_path / "fitted", prof)
     fitted = [141.1, 149.5, 158.4, 5.0, 5.0, 5.0]
-    res = train_policy("fitted_k", root, REPO, tmp_path / "fitted", prof, progress=False,
-                       config_overrides={"fitted_stiffness": fitted})
+    res = train("fitted_k", root, tmp_path / "fitted", prof, config_overrides={"fitted_stiffness": fitted})
     pred = ChunkPredictor(res.checkpoint_dir, device="cpu")
     assert pred.config.stiffness_source == "fitted" and pred.config.fitted_stiffness == fitted
 
@@ -97,7 +102,7 @@ def test_accelerate_path_matches_the_plain_loop(dataset, tmp_path):
     """One process through accelerate.Accelerator trains exactly as the plain loop (the multi-GPU path)."""
     _, root = dataset
     prof = TrainProfile(steps=3, batch_size=4, save_every=3, log_every=1, config_overrides={"num_steps": 2})
-    plain = train_policy("hybrid", root, REPO, tmp_path / "plain", prof, seed=1, progress=False, accelerate=False)
-    accel = train_policy("hybrid", root, REPO, tmp_path / "accel", prof, seed=1, progress=False, accelerate=True)
+    plain = train("hybrid", root, tmp_path / "plain", prof, seed=1, accelerate=False)
+    accel = train("hybrid", root, tmp_path / "accel", prof, seed=1, accelerate=True)
     np.testing.assert_allclose([v for _, v in accel.losses], [v for _, v in plain.losses], rtol=1e-5)
     assert (accel.checkpoint_dir / "model.safetensors").is_file()

@@ -12,7 +12,7 @@ import argparse
 import json
 import sys
 
-from compliance.learning.training import PROFILES, train_policy
+from compliance.learning.training import PROFILES, TrainConfig, train_policy
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -25,15 +25,27 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--profile", default="demo", choices=sorted(PROFILES))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--fitted-stiffness", default=None, help="6 comma-separated constants for fitted_k")
+    p.add_argument("--steps", type=int, default=None, help="override the profile's step count")
+    p.add_argument("--episodes", default=None, help="comma-separated training episode indices (default all)")
+    p.add_argument("--val-episodes", default=None, help="comma-separated held-out episodes for the validation loss")
+    p.add_argument("--no-feature-cache", action="store_true", help="decode and embed the images at every step")
     p.add_argument("--no-resume", action="store_true")
     args = p.parse_args(argv)
     overrides = None
     if args.fitted_stiffness:
         overrides = {"fitted_stiffness": [float(v) for v in args.fitted_stiffness.split(",")]}
-    result = train_policy(args.policy, args.dataset, args.repo_id, args.out, args.profile, seed=args.seed,
-                          log_fn=print, resume=not args.no_resume, config_overrides=overrides)
+
+    def indices(text):
+        return None if not text else tuple(int(v) for v in text.split(","))
+
+    config = TrainConfig(args.policy, args.dataset, args.repo_id, args.out, args.profile, seed=args.seed,
+                         resume=not args.no_resume, config_overrides=overrides, steps=args.steps,
+                         episodes=indices(args.episodes), val_episodes=indices(args.val_episodes),
+                         feature_cache=not args.no_feature_cache)
+    result = train_policy(config, log_fn=print)
     print(json.dumps({"checkpoint": str(result.checkpoint_dir), "steps": result.steps,
-                      "final_loss": result.final_loss, "steps_per_s": result.steps_per_s}))
+                      "final_loss": result.final_loss, "final_val_loss": result.final_val_loss if result.val_losses else None,
+                      "steps_per_s": result.steps_per_s}))
     return 0
 
 

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from .dataset import ACTION_KEY, FORCE_KEY, MASK_KEY, VIDEO_BACKEND, chunk_delta_timestamps, load_log_k_stats
+from .frame_cache import FrameFeatureCache, evenly_spaced_rows
 from .policies import PAPER_POLICIES, POLICY_TYPES
 
 
@@ -50,21 +51,107 @@ class TrainProfile:
     log_every: int = 25
     num_workers: int = 0
     config_overrides: dict = field(default_factory=dict)
+    # Validation loss on held-out episodes every ``val_every`` steps (and at the last step), over at
+    # most ``val_frames`` frames spread evenly over them, with noise and flow time fixed per frame.
+    val_every: int = 50
+    val_frames: int = 256
 
 
 PROFILES: dict[str, TrainProfile] = {
     # The paper's recipe: 2500 steps, batch 64, AdamW 1e-4 constant, betas (0.9, 0.95), wd 1e-10, clip 10.
-    "full": TrainProfile(steps=2500, batch_size=64, backbone="smolvlm2-500m", save_every=500, log_every=25, num_workers=4),
+    "full": TrainProfile(steps=2500, batch_size=64, backbone="smolvlm2-500m", save_every=500, log_every=25, num_workers=4,
+                         val_every=100),
     # A CPU-sized profile: tiny random SmolVLM at 64 px, a few minutes per policy on 2 cores.
     "demo": TrainProfile(
-        steps=200, batch_size=8, backbone="tiny", save_every=50, log_every=10, num_workers=0,
+        steps=200, batch_size=8, backbone="tiny", save_every=50, log_every=10, num_workers=0, val_every=25,
     ),
 }
 
 
+@dataclass(frozen=True)
+class TrainConfig:
+    """What ``train_policy`` trains, on which data, where it writes, and how.
+
+    policy_name: "ours" | "hybrid" | "force_in" | "fixed_k" | "fitted_k" or a registered type;
+      "fitted_k" needs ``config_overrides={"fitted_stiffness": [6 values]}``.
+    dataset_root / repo_id: the exported LeRobot dataset; out_dir: checkpoints, losses.csv, loss curve.
+    profile: "full" | "demo" | a TrainProfile; ``steps`` / ``batch_size`` / ``backbone`` override it.
+    episodes: training episode indices (e.g. ``split_episodes(...)["train"]``), default all;
+      val_episodes: held-out episodes for the validation loss (none: no validation loss).
+    resume: continue from ``out_dir``'s last complete checkpoint (weights, optimizer, step, RNG).
+    device: "cpu" | "cuda" | ..., default CUDA when present.
+    accelerate: run through ``accelerate.Accelerator`` (data parallel over the processes that
+      ``accelerate launch`` starts: each takes its share of every batch, the main process logs and
+      saves). None: on when launched with several processes or when several GPUs are visible.
+    feature_cache: precompute the frozen VLM's image and instruction features once per frame
+      (``FrameFeatureCache``) instead of decoding and embedding at every step; same losses.
+    progress: a tqdm bar on the main process.
+    """
+
+    policy_name: str
+    dataset_root: str | Path
+    repo_id: str
+    out_dir: str | Path
+    profile: str | TrainProfile = "demo"
+    seed: int = 0
+    resume: bool = True
+    episodes: tuple[int, ...] | None = None
+    val_episodes: tuple[int, ...] | None = None
+    backbone: str | None = None
+    config_overrides: dict | None = None
+    steps: int | None = None
+    batch_size: int | None = None
+    device: str | None = None
+    accelerate: bool | None = None
+    feature_cache: bool = True
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("policy_name", "repo_id"):
+            if not isinstance(getattr(self, name), str) or not getattr(self, name):
+                raise ValueError(f"TrainConfig.{name}: expected a non-empty str, found {getattr(self, name)!r}")
+        if isinstance(self.profile, str):
+            if self.profile not in PROFILES:
+                raise ValueError(
+                    f"TrainConfig.profile: expected one of {sorted(PROFILES)} or a TrainProfile, found {self.profile!r}"
+                )
+        elif not isinstance(self.profile, TrainProfile):
+            raise TypeError(f"TrainConfig.profile: expected str or TrainProfile, found {type(self.profile).__name__}")
+        for name in ("episodes", "val_episodes"):
+            value = getattr(self, name)
+            if value is not None:
+                value = tuple(int(i) for i in value)
+                object.__setattr__(self, name, value)
+        if self.episodes is not None and not self.episodes:
+            raise ValueError("TrainConfig.episodes: expected at least one training episode (or None for all), found none")
+        if self.episodes and self.val_episodes and set(self.episodes) & set(self.val_episodes):
+            raise ValueError(
+                "TrainConfig.val_episodes: expected episodes disjoint from the training ones, found "
+                f"{sorted(set(self.episodes) & set(self.val_episodes))} in both"
+            )
+        for name in ("steps", "batch_size"):
+            value = getattr(self, name)
+            if value is not None and int(value) < 1:
+                raise ValueError(f"TrainConfig.{name}: expected >= 1, found {value}")
+
+    def resolved_profile(self) -> TrainProfile:
+        """The profile with ``steps`` / ``batch_size`` overrides applied."""
+        prof = PROFILES[self.profile] if isinstance(self.profile, str) else self.profile
+        if self.steps is not None:
+            prof = replace(prof, steps=int(self.steps))
+        if self.batch_size is not None:
+            prof = replace(prof, batch_size=int(self.batch_size))
+        if prof.steps < 1 or prof.batch_size < 1 or prof.val_every < 1 or prof.val_frames < 1:
+            raise ValueError(
+                "TrainConfig.profile: expected steps, batch_size, val_every and val_frames >= 1, found "
+                f"{prof.steps}, {prof.batch_size}, {prof.val_every}, {prof.val_frames}"
+            )
+        return prof
+
+
 @dataclass
 class TrainResult:
-    """Outcome of ``train_policy``: final checkpoint, loss history (step, loss) and timing."""
+    """Outcome of ``train_policy``: final checkpoint, loss histories (step, loss) and timing."""
 
     policy_name: str
     policy_type: str
@@ -75,10 +162,16 @@ class TrainResult:
     steps_per_s: float
     loss_curve_png: Path
     resumed_from: int | None = None
+    val_losses: list[tuple[int, float]] = field(default_factory=list)
+    losses_csv: Path | None = None
 
     @property
     def final_loss(self) -> float:
         return self.losses[-1][1] if self.losses else float("nan")
+
+    @property
+    def final_val_loss(self) -> float:
+        return self.val_losses[-1][1] if self.val_losses else float("nan")
 
 
 def resolve_policy_name(policy_name: str) -> tuple[str, dict]:
@@ -93,8 +186,21 @@ def resolve_policy_name(policy_name: str) -> tuple[str, dict]:
     )
 
 
+# Std floor of the log K dims, in ln units (0.1 = 10 % in K). A constant label axis (rotations
+# saturated at a bound) has std 0, and a floor of 1e-3 turned a 3 ln-unit gap into 3000 normalised
+# units. With 0.1, a valid label lies within ln(1500 / 50) / 0.1 = 34 units of the mean on any axis,
+# while the manner effect in ln K_x (about 0.26 in the demonstrations) still spans 2.6 units.
+LOG_K_STD_FLOOR = 0.1
+# Std floor of the x_eq dims (m | rad): a constant pose axis must not divide by 0.
+X_EQ_STD_FLOOR = 1e-3
+
+
 def training_stats(ds_meta, dataset_root: str | Path) -> dict[str, dict[str, np.ndarray]]:
-    """lerobot's dataset stats with the log K dims of ``action`` replaced by masked-label statistics."""
+    """lerobot's dataset stats with the log K dims of ``action`` replaced by masked-label statistics.
+
+    An axis without any valid label keeps mean 0 and std 1 (its labels are never used). Std floors:
+    ``X_EQ_STD_FLOOR`` on the x_eq dims, ``LOG_K_STD_FLOOR`` on the log K dims.
+    """
     stats = {k: {s: np.asarray(v) for s, v in d.items()} for k, d in ds_meta.stats.items()}
     log_k = load_log_k_stats(dataset_root)
     action = stats[ACTION_KEY]
@@ -102,7 +208,8 @@ def training_stats(ds_meta, dataset_root: str | Path) -> dict[str, dict[str, np.
         arr = np.array(action[name], dtype=np.float64).reshape(-1)
         arr[6:12] = log_k[name]
         action[name] = arr
-    action["std"] = np.maximum(action["std"], 1e-3)  # a constant label axis must not divide by 0
+    floor = np.r_[np.full(6, X_EQ_STD_FLOOR), np.full(6, LOG_K_STD_FLOOR)]
+    action["std"] = np.maximum(action["std"], floor)
     return stats
 
 
@@ -143,7 +250,8 @@ def prepare_batch(batch: dict, preprocessor, device: torch.device | str) -> dict
     return out
 
 
-def _save_loss_curve(losses: list[tuple[int, float]], path: Path, title: str) -> None:
+def _save_loss_curve(losses: list[tuple[int, float]], val_losses: list[tuple[int, float]], path: Path,
+                     title: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -152,19 +260,32 @@ def _save_loss_curve(losses: list[tuple[int, float]], path: Path, title: str) ->
     fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
     if losses:
         steps, values = zip(*losses, strict=True)
-        ax.plot(steps, values, lw=1.0, color="0.6", label="per step")
+        ax.plot(steps, values, lw=1.0, color="0.6", label="training, per step")
         k = max(1, len(values) // 20)
         if len(values) >= k:
             smooth = np.convolve(values, np.ones(k) / k, mode="valid")
-            ax.plot(steps[k - 1 :], smooth, lw=2.0, color="C0", label=f"mean of {k}")
+            ax.plot(steps[k - 1 :], smooth, lw=2.0, color="C0", label=f"training, mean of {k}")
+    if val_losses:
+        steps, values = zip(*val_losses, strict=True)
+        ax.plot(steps, values, "o-", lw=1.5, ms=3, color="C3", label="validation (held-out episodes)")
     ax.set_xlabel("step")
-    ax.set_ylabel("training loss")
+    ax.set_ylabel("loss")
     ax.set_yscale("log")
     ax.set_title(title)
     ax.legend(loc="upper right")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def _write_losses_csv(losses: list[tuple[int, float]], val_losses: list[tuple[int, float]], path: Path) -> None:
+    """step, loss, val_loss (blank where the validation loss was not evaluated)."""
+    val = dict(val_losses)
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["step", "loss", "val_loss"])
+        for step, loss in losses:
+            w.writerow([step, loss, val.get(step, "")])
 
 
 def _last_checkpoint(out_dir: Path) -> Path | None:
@@ -175,7 +296,7 @@ def _last_checkpoint(out_dir: Path) -> Path | None:
     return ckpt if (ckpt / "training_state.pt").is_file() else None
 
 
-def _save_checkpoint(out_dir, step, policy, pre, post, optimizer, losses) -> Path:
+def _save_checkpoint(out_dir, step, policy, pre, post, optimizer, losses, val_losses) -> Path:
     ckpt_root = out_dir / "checkpoints"
     ckpt_root.mkdir(parents=True, exist_ok=True)
     name = f"{step:06d}"
@@ -190,6 +311,7 @@ def _save_checkpoint(out_dir, step, policy, pre, post, optimizer, losses) -> Pat
             "step": step,
             "optimizer": optimizer.state_dict(),
             "losses": losses,
+            "val_losses": val_losses,
             "torch_rng": torch.get_rng_state(),
             "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
             "numpy_rng": np.random.get_state(),
@@ -213,69 +335,98 @@ def _format_eta(seconds: float) -> str:
     return f"{seconds // 3600:d}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
 
 
-def train_policy(
-    policy_name: str,
-    dataset_root: str | Path,
-    repo_id: str,
-    out_dir: str | Path,
-    profile: str | TrainProfile = "demo",
-    seed: int = 0,
-    log_fn: Callable[[str], None] | None = None,
-    resume: bool = True,
-    *,
-    episodes: list[int] | None = None,
-    backbone: str | None = None,
-    config_overrides: dict | None = None,
-    steps: int | None = None,
-    batch_size: int | None = None,
-    device: str | None = None,
-    progress: bool = True,
-    accelerate: bool | None = None,
-) -> TrainResult:
-    """Train ``policy_name`` on the dataset at ``dataset_root`` and checkpoint into ``out_dir``.
+def _validation_draws(n: int, chunk_size: int, max_action_dim: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Fixed flow-matching noise (n, H, max_action_dim) and time (n,) for the validation frames.
 
-    policy_name: "ours" | "hybrid" | "force_in" | "fixed_k" | "fitted_k" or a registered type;
-    "fitted_k" needs ``config_overrides={"fitted_stiffness": [6 values]}``.
-    profile: "full" | "demo" | a TrainProfile; ``steps`` / ``batch_size`` / ``backbone`` override it.
-    episodes: training episode indices (e.g. ``split_episodes(...)["train"]``), default all.
-    log_fn receives one line per ``log_every`` steps: step, loss, steps/s and ETA.
-    resume: continue from ``out_dir``'s last complete checkpoint (weights, optimizer, step, RNG).
-    accelerate: run through ``accelerate.Accelerator`` (data parallel over the processes that
-    ``accelerate launch`` starts: each takes its share of every batch, the main process logs and
-    saves). None: on when launched with several processes or when several GPUs are visible.
+    Time follows SmolVLA's training distribution, Beta(1.5, 1) * 0.999 + 0.001, drawn by inverting
+    its CDF t^1.5 with a private generator (the global RNG of the training is left alone).
+    """
+    gen = torch.Generator().manual_seed(seed * 1_000_003 + 7919)
+    noise = torch.randn(n, chunk_size, max_action_dim, generator=gen)
+    u = torch.rand(n, generator=gen, dtype=torch.float64)
+    time = (u ** (1.0 / 1.5) * 0.999 + 0.001).to(torch.float32)
+    return noise, time
+
+
+class _Batches:
+    """Preprocessed batches of dataset rows, from the frame cache or from decoding the dataset."""
+
+    def __init__(self, dataset, cache: FrameFeatureCache | None, preprocessor, device: str, num_workers: int):
+        self.dataset, self.cache, self.pre, self.device, self.num_workers = dataset, cache, preprocessor, device, num_workers
+
+    def __len__(self) -> int:
+        return len(self.cache) if self.cache is not None else len(self.dataset)
+
+    def iterate(self, batch_rows: list[list[int]], seed: int):
+        if self.cache is not None:
+            for rows in batch_rows:
+                yield self.cache.batch(rows)
+            return
+        loader = torch.utils.data.DataLoader(
+            self.dataset,
+            batch_sampler=batch_rows,
+            # Own generator: the loader's worker base seed must not consume the global torch RNG.
+            generator=torch.Generator().manual_seed(seed),
+            num_workers=self.num_workers,
+            pin_memory=self.device.startswith("cuda"),
+        )
+        for raw in loader:
+            yield prepare_batch(raw, self.pre, self.device)
+
+
+@torch.no_grad()
+def _validation_loss(policy, batches: _Batches, rows: np.ndarray, noise: torch.Tensor, time: torch.Tensor,
+                     batch_size: int) -> float:
+    """Mean per-frame loss over ``rows`` with fixed noise and time, in eval mode (no force augmentation)."""
+    was_training = policy.training
+    policy.eval()
+    total, count = 0.0, 0
+    try:
+        chunks = [rows[i : i + batch_size].tolist() for i in range(0, len(rows), batch_size)]
+        start = 0
+        for batch in batches.iterate(chunks, seed=0):
+            b = batch["observation.state"].shape[0]
+            dev = batch["observation.state"].device
+            per, _ = policy.forward(batch, noise=noise[start : start + b].to(dev), time=time[start : start + b].to(dev),
+                                    reduction="none")
+            total += float(per.sum())
+            count += b
+            start += b
+    finally:
+        policy.train(was_training)
+    return total / max(count, 1)
+
+
+def train_policy(config: TrainConfig, log_fn: Callable[[str], None] | None = None) -> TrainResult:
+    """Train ``config.policy_name`` on ``config.dataset_root`` and checkpoint into ``config.out_dir``.
+
+    log_fn receives one line per ``log_every`` steps (step, loss, steps/s, ETA) and one per
+    validation (the validation loss). Writes ``losses.csv`` (step, loss, val_loss) and
+    ``loss_curve.png`` into ``out_dir``.
     """
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm.auto import tqdm
 
-    if isinstance(profile, str):
-        if profile not in PROFILES:
-            raise ValueError(f"profile: expected one of {sorted(PROFILES)} or a TrainProfile, found {profile!r}")
-        prof = PROFILES[profile]
-    elif isinstance(profile, TrainProfile):
-        prof = profile
-    else:
-        raise TypeError(f"profile: expected str or TrainProfile, found {type(profile).__name__}")
-    if steps is not None:
-        prof = replace(prof, steps=int(steps))
-    if batch_size is not None:
-        prof = replace(prof, batch_size=int(batch_size))
-    if prof.steps < 1 or prof.batch_size < 1:
-        raise ValueError(f"profile: expected steps >= 1 and batch_size >= 1, found {prof.steps}, {prof.batch_size}")
+    if not isinstance(config, TrainConfig):
+        raise TypeError(f"config: expected a TrainConfig, found {type(config).__name__}")
+    prof = config.resolved_profile()
+    policy_name, seed = config.policy_name, int(config.seed)
     policy_type, overrides = resolve_policy_name(policy_name)
     overrides = {
         **prof.config_overrides,
         **overrides,
-        "backbone": backbone or prof.backbone,
+        "backbone": config.backbone or prof.backbone,
         "optimizer_lr": prof.lr,
         "optimizer_betas": tuple(prof.betas),
         "optimizer_weight_decay": prof.weight_decay,
         "optimizer_grad_clip_norm": prof.grad_clip_norm,
-        **(config_overrides or {}),
+        **(config.config_overrides or {}),
     }
     if policy_name == "fitted_k" and not overrides.get("fitted_stiffness"):
         raise ValueError("config_overrides['fitted_stiffness']: Fitted-K needs the 6 fitted constants (N/m x3, N m/rad x3)")
-    dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    dev = config.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    accelerate = config.accelerate
     if accelerate is None:
         accelerate = int(os.environ.get("WORLD_SIZE", "1")) > 1 or torch.cuda.device_count() > 1
     acc = None
@@ -287,9 +438,10 @@ def train_policy(
     rank, world = (acc.process_index, acc.num_processes) if acc is not None else (0, 1)
     main = rank == 0
     log = (log_fn or (lambda _line: None)) if main else (lambda _line: None)
-    out_dir = Path(out_dir)
+    out_dir = Path(config.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    dataset_root = Path(dataset_root)
+    dataset_root = Path(config.dataset_root)
+    repo_id = config.repo_id
 
     random.seed(seed)
     np.random.seed(seed)
@@ -297,14 +449,18 @@ def train_policy(
     ds_meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
     stats = training_stats(ds_meta, dataset_root)
     cfg, policy, pre, post = build_policy(policy_type, ds_meta, stats, dev, overrides)
-    dataset = LeRobotDataset(
-        repo_id, root=dataset_root, episodes=episodes,
-        delta_timestamps=chunk_delta_timestamps(cfg.chunk_size), video_backend=VIDEO_BACKEND,
-    )
+
+    def open_split(episodes):
+        return LeRobotDataset(
+            repo_id, root=dataset_root, episodes=None if episodes is None else list(episodes),
+            delta_timestamps=chunk_delta_timestamps(cfg.chunk_size), video_backend=VIDEO_BACKEND,
+        )
+
+    dataset = open_split(config.episodes)
     optimizer = cfg.get_optimizer_preset().build(policy.get_optim_params())
 
-    start_step, losses, resumed_from = 0, [], None
-    last = _last_checkpoint(out_dir) if resume else None
+    start_step, losses, val_losses, resumed_from = 0, [], [], None
+    last = _last_checkpoint(out_dir) if config.resume else None
     if last is not None:
         from safetensors.torch import load_model
 
@@ -312,6 +468,7 @@ def train_policy(
         state = torch.load(last / "training_state.pt", map_location="cpu", weights_only=False)
         optimizer.load_state_dict(state["optimizer"])
         start_step, losses = int(state["step"]), list(state["losses"])
+        val_losses = list(state.get("val_losses", []))
         torch.set_rng_state(state["torch_rng"])
         if state["cuda_rng"] is not None and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(state["cuda_rng"])
@@ -320,42 +477,61 @@ def train_policy(
         resumed_from = start_step
         log(f"resumed {policy_name} from step {start_step} ({last})")
 
+    # Built after a resume has loaded the (frozen) weights the features come from.
+    t_cache = time.perf_counter()
+    cache = FrameFeatureCache(dataset, policy, pre, cfg.chunk_size, dev) if config.feature_cache else None
+    train_batches = _Batches(dataset, cache, pre, dev, prof.num_workers)
+    val = None
+    if config.val_episodes and main:
+        val_ds = open_split(config.val_episodes)
+        val_cache = FrameFeatureCache(val_ds, policy, pre, cfg.chunk_size, dev) if config.feature_cache else None
+        val_rows = evenly_spaced_rows(len(val_ds), prof.val_frames)
+        noise, vtime = _validation_draws(len(val_rows), cfg.chunk_size, cfg.max_action_dim, seed)
+        val = (_Batches(val_ds, val_cache, pre, dev, prof.num_workers), val_rows, noise, vtime)
+    cache_seconds = time.perf_counter() - t_cache
+    if cache is not None:
+        log(f"{policy_name}: feature cache of {len(cache)} frames ({cache.nbytes / 1e6:.1f} MB) in {cache_seconds:.1f} s")
+
+    def validate(at_step: int) -> None:
+        if val is None:
+            return
+        v = _validation_loss(policy, val[0], val[1], val[2], val[3], prof.batch_size)
+        val_losses[:] = [(s, x) for s, x in val_losses if s != at_step] + [(at_step, v)]
+        log(f"{policy_name} step {at_step}/{prof.steps} validation loss {v:.4f} ({len(val[1])} held-out frames)")
+
     model = policy
     if acc is not None:
         model, optimizer = acc.prepare(policy, optimizer)
         policy = acc.unwrap_model(model)
-    n = len(dataset)
+    n = len(train_batches)
     bs = min(prof.batch_size, n)
     if bs < world:
         raise ValueError(f"batch_size: expected >= the {world} processes, found {bs}")
     per_epoch = n // bs
 
-    def epoch_loader(epoch: int, skip: int):
+    def epoch_batches(epoch: int, skip: int):
         # The permutation depends only on (seed, epoch), so a resumed run sees the same batches.
         gen = torch.Generator().manual_seed(seed * 1_000_003 + epoch)
         perm = torch.randperm(n, generator=gen)[: per_epoch * bs].view(per_epoch, bs)
-        return torch.utils.data.DataLoader(
-            dataset,
-            batch_sampler=[b[rank::world] for b in perm[skip:].tolist()],  # this process's share
-            # Own generator: the loader's worker base seed must not consume the global torch RNG.
-            generator=torch.Generator().manual_seed(seed * 1_000_003 + epoch),
-            num_workers=prof.num_workers,
-            pin_memory=dev.startswith("cuda"),
-        )
+        rows = [b[rank::world] for b in perm[skip:].tolist()]  # this process's share
+        return train_batches.iterate(rows, seed * 1_000_003 + epoch)
 
     policy.train()
     ckpt = last
     t0 = time.perf_counter()
+    train_seconds = 0.0
     done_here = 0
-    bar = tqdm(total=prof.steps, initial=start_step, desc=f"train {policy_name}", disable=not (progress and main),
-               leave=False)
+    bar = tqdm(total=prof.steps, initial=start_step, desc=f"train {policy_name}",
+               disable=not (config.progress and main), leave=False)
     step = start_step
+    if step == 0 and step < prof.steps:
+        validate(0)
     try:
         while step < prof.steps:
-            for raw in epoch_loader(step // per_epoch, step % per_epoch):
+            t_step = time.perf_counter()
+            for batch in epoch_batches(step // per_epoch, step % per_epoch):
                 if step >= prof.steps:
                     break
-                batch = prepare_batch(raw, pre, dev)
                 loss, info = model(batch) if acc is not None else policy.forward(batch)
                 optimizer.zero_grad(set_to_none=True)
                 if acc is not None:
@@ -367,32 +543,36 @@ def train_policy(
                 optimizer.step()
                 step += 1
                 done_here += 1
-                losses.append((step, float(loss.detach())))
+                losses.append((step, info["loss"]))
+                now = time.perf_counter()
+                train_seconds += now - t_step
                 bar.update(1)
-                rate = done_here / max(time.perf_counter() - t0, 1e-9)
-                bar.set_postfix(loss=f"{losses[-1][1]:.4f}")
+                rate = done_here / max(train_seconds, 1e-9)
                 if step % prof.log_every == 0 or step == prof.steps:
+                    bar.set_postfix(loss=f"{losses[-1][1]:.4f}")
                     log(
                         f"{policy_name} step {step}/{prof.steps} loss {losses[-1][1]:.4f} "
                         f"(x_eq {info['loss_x_eq']:.4f}, log_k {info['loss_log_k']:.4f}) "
                         f"grad {float(grad_norm):.3f} {rate:.2f} steps/s ETA {_format_eta((prof.steps - step) / rate)}"
                     )
+                if step % prof.val_every == 0 or step == prof.steps:
+                    validate(step)
                 if step % prof.save_every == 0 or step == prof.steps:
                     if main:
-                        ckpt = _save_checkpoint(out_dir, step, policy, pre, post, optimizer, losses)
+                        ckpt = _save_checkpoint(out_dir, step, policy, pre, post, optimizer, losses, val_losses)
                     if acc is not None:
                         acc.wait_for_everyone()
+                t_step = time.perf_counter()
     finally:
         bar.close()
-    seconds = time.perf_counter() - t0
+    seconds = time.perf_counter() - t0 + cache_seconds
     if ckpt is None:  # resumed at or past the final step with nothing left to do
         ckpt = _last_checkpoint(out_dir)
     png = out_dir / "loss_curve.png"
-    _save_loss_curve(losses, png, f"{policy_name} ({policy_type}), seed {seed}")
-    with open(out_dir / "losses.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["step", "loss"])
-        w.writerows(losses)
+    csv_path = out_dir / "losses.csv"
+    if main:
+        _save_loss_curve(losses, val_losses, png, f"{policy_name} ({policy_type}), seed {seed}")
+        _write_losses_csv(losses, val_losses, csv_path)
     return TrainResult(
         policy_name=policy_name,
         policy_type=policy_type,
@@ -400,7 +580,9 @@ def train_policy(
         steps=step,
         losses=losses,
         seconds=seconds,
-        steps_per_s=done_here / seconds if seconds > 0 else float("nan"),
+        steps_per_s=done_here / train_seconds if train_seconds > 0 else float("nan"),
         loss_curve_png=png,
         resumed_from=resumed_from,
+        val_losses=val_losses,
+        losses_csv=csv_path,
     )

@@ -15,6 +15,8 @@ bool and ``action_is_pad`` (B, H).
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
@@ -22,7 +24,7 @@ from torch import Tensor, nn
 from lerobot.policies.common.flow_matching import euler_integrate
 from lerobot.policies.common.vla_utils import make_att_2d_masks, pad_vector
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy, VLAFlowMatching
+from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy, VLAFlowMatching, pad_tensor
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
 from ..force_encoder import ForceHistoryEncoder, augment_force_history
@@ -30,6 +32,13 @@ from .configuration_compliance_smolvla import ComplianceSmolVLAConfig
 
 FORCE_KEY = "observation.force_history"
 MASK_KEY = "action.log_k_mask"
+# Frozen prefix features precomputed once per frame (see ``compliance.learning.frame_cache``):
+# image tokens (B, L_img, D) with pad mask (B, L_img), instruction tokens (B, L_lang, D) with (B, L_lang).
+IMAGE_EMBS_KEY = "observation.prefix.image_embs"
+IMAGE_PAD_KEY = "observation.prefix.image_pad"
+LANG_EMBS_KEY = "observation.prefix.lang_embs"
+LANG_PAD_KEY = "observation.prefix.lang_pad"
+PREFIX_KEYS = (IMAGE_EMBS_KEY, IMAGE_PAD_KEY, LANG_EMBS_KEY, LANG_PAD_KEY)
 X_EQ = slice(0, 6)
 LOG_K = slice(6, 12)
 
@@ -62,11 +71,71 @@ class ComplianceFlowMatching(VLAFlowMatching):
         att_masks = torch.cat([torch.ones(b, 1, dtype=att_masks.dtype, device=embs.device), att_masks], dim=1)
         return embs, pad_masks, att_masks
 
-    def prefix_cache(self, images, img_masks, lang_tokens, lang_masks, state):
-        """Run the VLM over the prefix once; returns (prefix_pad_masks, key/value cache)."""
-        prefix_embs, prefix_pad_masks, prefix_att_masks = self.embed_prefix(
-            images, img_masks, lang_tokens, lang_masks, state=state
+    # ----- prefix: a frozen part (images, instruction) and the state token ------------------------
+    def embed_images(self, images, img_masks) -> tuple[Tensor, Tensor]:
+        """Image tokens of all cameras (B, L_img, D) and their pad mask (B, L_img), as in ``embed_prefix``.
+
+        No trained weight is involved when the VLM is frozen, so the result is a per-frame constant.
+        """
+        embs, pads = [], []
+        for img, img_mask in zip(images, img_masks, strict=True):
+            bsize = img.shape[0]
+            if self.add_image_special_tokens:
+                start = self.vlm_with_expert.embed_language_tokens(
+                    self.global_image_start_token.to(device=self.vlm_with_expert.vlm.device)
+                ).unsqueeze(0).expand(bsize, -1, -1)
+                embs.append(start)
+                pads.append(torch.ones_like(start[:, :, 0], dtype=torch.bool, device=start.device))
+            img_emb = self.vlm_with_expert.embed_image(img)
+            dim = img_emb.shape[-1]
+            img_emb = img_emb * torch.tensor(dim**0.5, dtype=img_emb.dtype, device=img_emb.device)
+            embs.append(img_emb)
+            pads.append(img_mask[:, None].expand(bsize, img_emb.shape[1]))
+            if self.add_image_special_tokens:
+                end = self.vlm_with_expert.embed_language_tokens(
+                    self.image_end_token.to(device=self.vlm_with_expert.vlm.device)
+                ).unsqueeze(0).expand(bsize, -1, -1)
+                embs.append(end)
+                pads.append(torch.ones_like(end[:, :, 0], dtype=torch.bool, device=end.device))
+        return torch.cat(embs, dim=1), torch.cat(pads, dim=1)
+
+    def embed_language(self, lang_tokens, lang_masks) -> tuple[Tensor, Tensor]:
+        """Instruction tokens (B, L_lang, D) (embedding scaled by sqrt(D)) and their mask (B, L_lang)."""
+        lang_emb = self.vlm_with_expert.embed_language_tokens(lang_tokens)
+        return lang_emb * math.sqrt(lang_emb.shape[-1]), lang_masks
+
+    def prefix_from_parts(self, image_embs, image_pad, lang_embs, lang_pad, state):
+        """[image tokens, instruction tokens, state token] -> (embs, pad_masks, att_masks) of ``embed_prefix``.
+
+        Image and instruction tokens form one bidirectional block that does not attend to the state
+        token (att mask 0, then 1 for the state), so their VLM features never see trained weights.
+        """
+        state_emb = self.state_proj(state)
+        state_emb = state_emb[:, None, :] if state_emb.ndim == 2 else state_emb
+        bsize, n_state = state_emb.shape[:2]
+        device = state_emb.device
+        embs = torch.cat([image_embs.to(state_emb.dtype), lang_embs.to(state_emb.dtype), state_emb], dim=1)
+        pad_masks = torch.cat(
+            [image_pad.to(torch.bool), lang_pad.to(torch.bool), torch.ones(bsize, n_state, dtype=torch.bool, device=device)],
+            dim=1,
         )
+        att_masks = torch.zeros(1, pad_masks.shape[1], dtype=torch.bool, device=device)
+        att_masks[:, -n_state:] = True
+        if pad_masks.shape[1] < self.prefix_length:
+            embs = pad_tensor(embs, self.prefix_length, pad_value=0)
+            pad_masks = pad_tensor(pad_masks, self.prefix_length, pad_value=0)
+            att_masks = pad_tensor(att_masks, self.prefix_length, pad_value=0)
+        return embs, pad_masks, att_masks.expand(bsize, -1)
+
+    def embed_prefix(self, images, img_masks, lang_tokens, lang_masks, state=None):
+        """lerobot's ``embed_prefix``, composed of the frozen parts and the state token."""
+        return self.prefix_from_parts(
+            *self.embed_images(images, img_masks), *self.embed_language(lang_tokens, lang_masks), state
+        )
+
+    def prefix_cache(self, prefix):
+        """Run the VLM over the prefix (embs, pad_masks, att_masks) once; returns (prefix_pad_masks, K/V cache)."""
+        prefix_embs, prefix_pad_masks, prefix_att_masks = prefix
         att_2d = make_att_2d_masks(prefix_pad_masks, prefix_att_masks)
         position_ids = torch.cumsum(prefix_pad_masks, dim=1) - 1
         _, past_key_values = self.vlm_with_expert.forward(
@@ -97,12 +166,16 @@ class ComplianceFlowMatching(VLAFlowMatching):
         past_key_values.crop(prefix_len)
         return outputs[1][:, -self.config.chunk_size :].to(torch.float32)
 
-    def train_outputs(self, images, img_masks, lang_tokens, lang_masks, state, actions, noise, time, force_token):
-        """One training pass: returns (v_t, u_t, suffix features); actions padded (B, H, max_action_dim)."""
+    def train_outputs(self, prefix, actions, noise, time, force_token):
+        """One training pass: returns (v_t, u_t, suffix features).
+
+        prefix: (embs, pad_masks, att_masks) from ``embed_prefix`` / ``prefix_from_parts``;
+        actions, noise (B, H, max_action_dim); time (B,) in (0, 1].
+        """
         t = time[:, None, None]
         x_t = t * noise + (1 - t) * actions
         u_t = noise - actions
-        prefix_embs, prefix_pad, prefix_att = self.embed_prefix(images, img_masks, lang_tokens, lang_masks, state=state)
+        prefix_embs, prefix_pad, prefix_att = prefix
         suffix_embs, suffix_pad, suffix_att = self.embed_suffix(x_t, time, force_token)
         pad_masks = torch.cat([prefix_pad, suffix_pad], dim=1)
         att_masks = torch.cat([prefix_att, suffix_att], dim=1)
@@ -116,9 +189,9 @@ class ComplianceFlowMatching(VLAFlowMatching):
         feats = suffix_out[:, -self.config.chunk_size :].to(torch.float32)
         return self.action_out_proj(feats), u_t, feats
 
-    def sample(self, images, img_masks, lang_tokens, lang_masks, state, noise, force_token):
+    def sample(self, prefix, noise, force_token):
         """Euler-integrate the flow from ``noise`` (B, H, max_action_dim); returns (actions, last-step features)."""
-        prefix_pad, cache = self.prefix_cache(images, img_masks, lang_tokens, lang_masks, state)
+        prefix_pad, cache = self.prefix_cache(prefix)
 
         def velocity(x_t, timestep):
             return self.action_out_proj(self.suffix_features(prefix_pad, cache, x_t, timestep, force_token))
@@ -192,15 +265,35 @@ class _CompliancePolicyBase(SmolVLAPolicy):
             token = token * keep[:, None].to(token.dtype)
         return token
 
+    def frozen_prefix_parts(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """(image_embs, image_pad, lang_embs, lang_pad): from the batch's per-frame cache when present,
+        else computed from its images and tokenised instruction."""
+        if all(k in batch for k in PREFIX_KEYS):
+            return tuple(batch[k] for k in PREFIX_KEYS)
+        images, img_masks = self.prepare_images(batch)
+        return (*self.model.embed_images(images, img_masks),
+                *self.model.embed_language(batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]))
+
+    def embed_prefix(self, batch: dict[str, Tensor]):
+        """(embs, pad_masks, att_masks) of the prefix [images, instruction, state] for a preprocessed batch."""
+        return self.model.prefix_from_parts(*self.frozen_prefix_parts(batch), self.prepare_state(batch))
+
     def _flow_targets(self, batch: dict[str, Tensor]) -> Tensor:
+        """Flow-matching targets (B, H, max_action_dim): normalised [x_eq, log K] (or x_eq only), padded.
+
+        Masked-out log K entries carry no label; they are set to 0, the normalised masked mean, so
+        that whatever filler the dataset holds never enters the noisy input x_t.
+        """
         actions = batch[ACTION][..., : self.config.flow_action_dim]
+        if self.config.flow_action_dim == 12 and MASK_KEY in batch:
+            mask = batch[MASK_KEY].to(torch.bool)
+            actions = torch.cat([actions[..., X_EQ], actions[..., LOG_K].masked_fill(~mask, 0.0)], dim=-1)
         return pad_vector(actions, self.config.max_action_dim)
 
     # ----- training -----------------------------------------------------------------------------
     def forward(self, batch: dict[str, Tensor], noise=None, time=None, reduction: str = "mean"):
         """Loss on a preprocessed batch; returns (loss, logging dict) (per-sample (B,) if reduction="none")."""
-        images, img_masks = self.prepare_images(batch)
-        state = self.prepare_state(batch)
+        prefix = self.embed_prefix(batch)
         actions = self._flow_targets(batch)
         b, h = actions.shape[:2]
         if noise is None:
@@ -208,8 +301,7 @@ class _CompliancePolicyBase(SmolVLAPolicy):
         if time is None:
             time = self.model.sample_time(b, actions.device)
         v_t, u_t, feats = self.model.train_outputs(
-            images, img_masks, batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], state,
-            actions, noise, time, self.force_token(batch, train=self.training),
+            prefix, actions, noise, time, self.force_token(batch, train=self.training),
         )
         valid = ~batch["action_is_pad"] if "action_is_pad" in batch else torch.ones(b, h, dtype=torch.bool, device=v_t.device)
         valid_f = valid.to(v_t.dtype)
@@ -226,7 +318,7 @@ class _CompliancePolicyBase(SmolVLAPolicy):
             if self.config.log_k_output == "flow":
                 pred, target = v_t[..., LOG_K], u_t[..., LOG_K]
             else:
-                pred, target = self.model.log_k_head(feats), batch[ACTION][..., LOG_K]
+                pred, target = self.model.log_k_head(feats), batch[ACTION][..., LOG_K].masked_fill(~mask, 0.0)
             loss_k = masked_huber(pred, target, mask, self.config.huber_delta)
             per = F.huber_loss(pred, target, reduction="none", delta=self.config.huber_delta) * mask
             per_sample_k = per.sum((1, 2)) / mask.sum((1, 2)).clamp_min(1)
@@ -243,15 +335,12 @@ class _CompliancePolicyBase(SmolVLAPolicy):
     # ----- inference ----------------------------------------------------------------------------
     def _get_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
         """Normalised 12-dim chunk (B, H, 12); pose-only policies fill log K from their constant K."""
-        images, img_masks = self.prepare_images(batch)
+        prefix = self.embed_prefix(batch)
         state = self.prepare_state(batch)
         b = state.shape[0]
         if noise is None:
             noise = self.model.sample_noise((b, self.config.chunk_size, self.config.max_action_dim), state.device)
-        sampled, feats = self.model.sample(
-            images, img_masks, batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], state,
-            noise, self.force_token(batch, train=False),
-        )
+        sampled, feats = self.model.sample(prefix, noise, self.force_token(batch, train=False))
         out = torch.empty(b, self.config.chunk_size, 12, dtype=torch.float32, device=state.device)
         out[..., X_EQ] = sampled[..., X_EQ]
         if self.config.log_k_output == "flow":
