@@ -90,7 +90,7 @@ def policy_rollouts(context: dg.AssetExecutionContext, trained_policies: dict, f
     profile = PROFILES[evaluation.profile]
     predictor = ChunkPredictor(trained_policies["checkpoint"], device="cpu")
     constant_k = np.asarray(fitted_stiffness, float) if policy == "fitted_k" else FIXED_K
-    R_cb = _contact_frame(contact_frames)
+    contact_R_base = _contact_frame(contact_frames)
     cfg = RolloutConfig(duration_s=profile.duration_s, bias_hold_s=profile.bias_hold_s,
                         image_size=(profile.camera_size, profile.camera_size))
     cells = list(evaluation_cells(profile, [policy], [seed]))
@@ -105,7 +105,7 @@ def policy_rollouts(context: dg.AssetExecutionContext, trained_policies: dict, f
             tmp_path = Path(tmp) / f"{tag}.mcap"
             result = run_rollout(sim, predictor_policy(predictor, seed=cell["seed"]), referent=cell["referent"],
                                  manner=cell["manner"], seed=cell["seed"], config=cfg, estimator=estimator,
-                                 constant_k=constant_k, R_contact_from_base=R_cb, frozen_force=cell["frozen"],
+                                 constant_k=constant_k, contact_R_base=contact_R_base, frozen_force=cell["frozen"],
                                  record_sink=mcap_sink_factory(tmp_path), policy_name=policy, scorer=scorer)
             publish_file(tmp_path, dest)
             row = {**result.row(), "train_seed": seed, "rollout_seed": cell["seed"], "mcap": str(dest),

@@ -175,8 +175,8 @@ def predictor_policy(predictor, *, seed: int = 0) -> Callable[[Mapping], dict]:
 
 
 def scripted_press_policy(rig, mark: str, *, depth: float = 0.01, k: np.ndarray | None = None, horizon: int = 32,
-                          stroke_hz: float = 0.4, approach_s: float = 2.0, amplitude: float | None = None,
-                          R_contact_from_base: np.ndarray | None = None) -> Callable[[Mapping], dict]:
+                          stroke_hz: float = 0.4, approach_s: float = 2.0,
+                          amplitude: float | None = None) -> Callable[[Mapping], dict]:
     """A scripted chunking policy for tests and benchmarks: approach ``mark`` and wipe it.
 
     x_eq moves (min-jerk over ``approach_s``) from the current TCP pose to ``depth`` below the
@@ -252,32 +252,6 @@ def rollout_metrics(traces: Mapping[str, np.ndarray], contact_force: float = 2.0
 
 
 # -- the rollout ------------------------------------------------------------------------------------
-class _Recorder:
-    def __init__(self, n: int) -> None:
-        self.t = np.zeros(n)
-        self.cols = {k: np.zeros(n) for k in ("f_est_norm", "f_est_normal", "f_true_norm", "f_true_normal", "tank",
-                                               "dropped")}
-        self.k_applied = np.zeros((n, 6))
-        self.n = 0
-
-    def add(self, t, fe_n, fe_z, ft_n, ft_z, tank, dropped, k) -> None:
-        i = self.n
-        if i >= self.t.shape[0]:
-            return
-        self.t[i] = t
-        c = self.cols
-        c["f_est_norm"][i], c["f_est_normal"][i], c["f_true_norm"][i], c["f_true_normal"][i] = fe_n, fe_z, ft_n, ft_z
-        c["tank"][i], c["dropped"][i] = tank, dropped
-        self.k_applied[i] = k
-        self.n += 1
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        n = self.n
-        out = {"t": self.t[:n].copy(), "k_applied": self.k_applied[:n].copy()}
-        out.update({k: v[:n].copy() for k, v in self.cols.items()})
-        return out
-
-
 class PolicyCameras:
     """Renders the rig's cameras for the policy at ``size`` (H, W) (default each camera's own size),
     without shadows and reflections (4x cheaper on a software GL)."""
@@ -329,6 +303,204 @@ class LazyImages(Mapping):
         return self._frames is not None
 
 
+@dataclass(frozen=True)
+class _Timeline:
+    """Cycle counts of one rollout at control period ``dt`` (s): bias hold, policy phase, stop hold."""
+
+    dt: float
+    n_hold: int
+    n_policy: int
+    n_stop: int
+
+    @classmethod
+    def of(cls, cfg: RolloutConfig, duration: float, dt: float) -> _Timeline:
+        return cls(dt, int(round(cfg.bias_hold_s / dt)), int(round(duration / dt)), int(round(cfg.stop_hold_s / dt)))
+
+    @property
+    def n_max(self) -> int:
+        return self.n_hold + self.n_policy + self.n_stop + 1
+
+    def policy_time(self, k: int) -> float:
+        """Seconds since the policy phase began at cycle ``k`` (negative during the hold)."""
+        return (k - self.n_hold) * self.dt
+
+
+class ObservationBuilder:
+    """The policy's observation at a query cycle (module docstring): images, state, force history, task.
+
+    ``f_est`` (n_max, 6) is the 1 kHz estimated wrench the loop fills; the history reads its trailing
+    500 ms. With ``frozen_force`` the first query's history is returned for every later query.
+    ``on_frames(t, frames)`` receives the policy frames when a policy looks at them.
+    """
+
+    def __init__(self, cameras: PolicyCameras, f_est: np.ndarray, timeline: _Timeline, task: str, *,
+                 frozen_force: bool = False, on_frames: Callable[[float, dict], None] | None = None) -> None:
+        self.cameras = cameras
+        self.f_est = f_est
+        self.timeline = timeline
+        self.task = task
+        self.frozen_force = bool(frozen_force)
+        self.on_frames = on_frames
+        self.n_queries = 0
+        self._frozen: np.ndarray | None = None
+
+    def force_history(self, k: int) -> np.ndarray:
+        """(FORCE_HISTORY_LEN, 6) estimated wrench at the training episodes' sample offsets before cycle ``k``."""
+        idx = force_history_indices(np.array([k]), 1.0 / self.timeline.dt)[0]
+        hist = self.f_est[np.minimum(idx, k)].copy()
+        if self.frozen_force:
+            if self._frozen is None:
+                self._frozen = hist
+            hist = self._frozen.copy()
+        if hist.shape != (FORCE_HISTORY_LEN, 6):
+            raise RuntimeError(f"force history: expected ({FORCE_HISTORY_LEN}, 6), found {hist.shape}")
+        return hist
+
+    def build(self, k: int, s) -> dict:
+        """Observation dict at cycle ``k`` from the rig state ``s`` read this cycle."""
+        t = k * self.timeline.dt
+        on_render = None if self.on_frames is None else (lambda frames: self.on_frames(t, frames))
+        state = np.concatenate([s.follower.q, s.follower.dq, pose6_from_pose7_one(s.follower.pose)])
+        q_i = self.n_queries
+        self.n_queries += 1
+        return {"images": LazyImages(self.cameras, on_render), "state": state, "force_history": self.force_history(k),
+                "task": self.task, "t": self.timeline.policy_time(k), "query": q_i}
+
+
+class ChunkSource:
+    """Calls the policy and returns its chunk as ``[x_eq (6), log K (6)]`` rows (H, 12), validated;
+    a policy without ``log_k`` gets ``log_k_const`` (6,)."""
+
+    def __init__(self, policy_fn: Callable[[Mapping], Mapping], log_k_const: np.ndarray) -> None:
+        self.policy_fn = policy_fn
+        self.log_k_const = log_k_const
+        self.has_log_k: bool | None = None
+
+    def __call__(self, obs: Mapping) -> np.ndarray:
+        out = self.policy_fn(obs)
+        x = np.asarray(out["x_eq"], float)
+        if x.ndim != 2 or x.shape[1] != 6:
+            raise ValueError(f"policy output x_eq: expected shape (H, 6), found {x.shape}")
+        lk = out.get("log_k") if isinstance(out, Mapping) else None
+        self.has_log_k = lk is not None
+        lk = np.tile(self.log_k_const, (x.shape[0], 1)) if lk is None else np.asarray(lk, float)
+        if lk.shape != x.shape:
+            raise ValueError(f"policy output log_k: expected shape {x.shape}, found {lk.shape}")
+        return np.hstack([x, lk])
+
+
+class RolloutRecorder:
+    """Everything a rollout keeps: 1 kHz estimated wrench, ``record_hz`` traces, commanded log K,
+    video-strip frames, and (with a sink) the rig state, truth channels, policy frames and events.
+
+    Trace rows at ``record_hz``: the latest estimated wrench and the true contact wrench averaged
+    over the period, each as norm and contact-frame normal (``z_c`` (3,), the contact frame's z in
+    the base frame), tank energy, dropped off-diagonal fraction, applied K (6,).
+    """
+
+    _COLS = ("f_est_norm", "f_est_normal", "f_true_norm", "f_true_normal", "tank", "dropped")
+
+    def __init__(self, rig, timeline: _Timeline, record_hz: float, z_c: np.ndarray, sink=None, layout=None) -> None:
+        self.rig = rig
+        self.timeline = timeline
+        n_max = timeline.n_max
+        self.f_est = np.zeros((n_max, 6))
+        self.every = max(1, int(round(1.0 / (record_hz * timeline.dt))))
+        n = n_max // self.every + 2
+        self.t = np.zeros(n)
+        self.cols = {k: np.zeros(n) for k in self._COLS}
+        self.k_applied = np.zeros((n, 6))
+        self.n = 0
+        self.z_c = z_c
+        self._w_true_acc = np.zeros(6)
+        self.cmd_t: list[float] = []
+        self.cmd_log_k: list[np.ndarray] = []
+        self.strip_frames: list[np.ndarray] = []
+        self.strip_t: list[float] = []
+        self.sink = sink
+        if sink is not None:
+            self._sl = layout.slices()
+            self._sample = np.zeros(layout.width)
+
+    # -- sink ------------------------------------------------------------------------------------
+    def event(self, t: float, name: str, payload: dict) -> None:
+        if self.sink is not None:
+            self.sink.write_event(t, name, payload)
+
+    def frames(self, t: float, frames: Mapping[str, np.ndarray]) -> None:
+        if self.sink is not None:
+            for name, img in frames.items():
+                self.sink.write_frame(name, t, img)
+
+    def state(self, k: int, s, tau_f, tau_l, w_true, x_eq, k_app, phase) -> None:
+        """One control cycle into the sink: the state read at cycle ``k``, the commands, truth."""
+        if self.sink is None:
+            return
+        sample, sl = self._sample, self._sl
+        sample[sl["leader.q"]], sample[sl["leader.dq"]] = s.leader.q, s.leader.dq
+        sample[sl["leader.tau_J"]], sample[sl["leader.tau_cmd"]], sample[sl["leader.pose"]] = s.leader.tau_J, tau_l, s.leader.pose
+        sample[sl["follower.q"]], sample[sl["follower.dq"]] = s.follower.q, s.follower.dq
+        sample[sl["follower.tau_J"]], sample[sl["follower.tau_cmd"]], sample[sl["follower.pose"]] = s.follower.tau_J, tau_f, s.follower.pose
+        sample[sl["phase"]] = phase
+        sample[sl["calibration_pose"]] = -1
+        if "truth.contact_wrench" in sl:
+            sample[sl["truth.contact_wrench"]] = w_true
+            sample[sl["truth.intent_pose"]] = pose7_from_pose6_one(x_eq)
+            sample[sl["truth.hand_stiffness"]] = k_app
+            sample[sl["truth.hand_damping"]] = 2.0 * np.sqrt(k_app)
+            sample[sl["truth.intended_force"]] = 0.0
+            sample[sl["truth.ink_remaining"]] = self.rig.ink_remaining()
+        self.sink.write_state(k * self.timeline.dt, sample)
+
+    def close(self) -> None:
+        if self.sink is not None:
+            self.sink.close(complete=True)
+
+    # -- traces ----------------------------------------------------------------------------------
+    def command(self, k: int, log_k: np.ndarray) -> None:
+        """The log K (6,) of an action step executed from cycle ``k``."""
+        self.cmd_t.append(self.timeline.policy_time(k))
+        self.cmd_log_k.append(log_k.copy())
+
+    def strip(self, k: int, image: np.ndarray) -> None:
+        self.strip_frames.append(image)
+        self.strip_t.append(self.timeline.policy_time(k))
+
+    def cycle(self, k: int, w_est: np.ndarray, w_true: np.ndarray, tank: float, dropped: float, k_app: np.ndarray) -> None:
+        """After the step of cycle ``k``: accumulate the true wrench, add a trace row every period."""
+        self._w_true_acc += w_true
+        if (k + 1) % self.every:
+            return
+        wt = self._w_true_acc / self.every
+        self._w_true_acc[:] = 0.0
+        i = self.n
+        if i >= self.t.shape[0]:
+            return
+        z = self.z_c
+        c = self.cols
+        self.t[i] = self.timeline.policy_time(k)
+        c["f_est_norm"][i] = math.sqrt(float(w_est[:3] @ w_est[:3]))
+        c["f_est_normal"][i] = float(w_est[:3] @ z)
+        c["f_true_norm"][i] = math.sqrt(float(wt[:3] @ wt[:3]))
+        c["f_true_normal"][i] = float(wt[:3] @ z)
+        c["tank"][i], c["dropped"][i] = tank, dropped
+        self.k_applied[i] = k_app
+        self.n += 1
+
+    def traces(self, k_end: int) -> dict[str, np.ndarray]:
+        """Trace arrays (see :class:`RolloutResult`), the 1 kHz estimate up to cycle ``k_end``."""
+        n = self.n
+        out = {"t": self.t[:n].copy(), "k_applied": self.k_applied[:n].copy()}
+        out.update({k: v[:n].copy() for k, v in self.cols.items()})
+        out["f_est_1khz"] = self.f_est[:k_end].copy()
+        out["cmd_t"] = np.asarray(self.cmd_t)
+        out["cmd_log_k"] = np.asarray(self.cmd_log_k).reshape(-1, 6)
+        pol = out["t"] >= 0.0
+        for key in ("f_est_norm", "f_est_normal", "f_true_norm", "f_true_normal"):
+            out[key + "_policy"] = out[key][pol]
+        return out
+
+
 def _open_sink(rig, record_sink, policy: str, seed: int, referent: str, manner: str, duration: float):
     spec = SessionSpec(session_id=f"rollout-{policy}-{referent}-{manner}-s{seed}", kind=SessionKind.DEMONSTRATION,
                        seed=int(seed), duration_s=duration, operator=f"policy:{policy}", referent=referent,
@@ -343,6 +515,80 @@ def _open_sink(rig, record_sink, policy: str, seed: int, referent: str, manner: 
     return record_sink(meta, layout), layout
 
 
+@dataclass
+class _LoopEnd:
+    k_end: int
+    """Cycles run."""
+    stop_at: int | None
+    """Cycle of the protective stop (None: none)."""
+    bias: np.ndarray
+    """Session bias (6,) subtracted from the estimate after the hold."""
+
+
+def _control_loop(rig, est: WrenchEstimator, loop: VariableImpedanceLoop, hold: LeaderHold, runner: PolicyRunner,
+                  obs: ObservationBuilder, rec: RolloutRecorder, scorer: SceneScorer, wiper: InkWiper,
+                  cfg: RolloutConfig, tl: _Timeline, x_start: np.ndarray, k_const: np.ndarray) -> _LoopEnd:
+    """The 1 kHz loop: bias hold, policy phase, protective stop (module docstring, steps 2-4)."""
+    dt, n_hold = tl.dt, tl.n_hold
+    strip_cycles = sorted({n_hold + min(int(round(f * tl.n_policy)), tl.n_policy - 1) for f in cfg.strip_fractions})
+    bias = np.zeros(6)
+    bias_acc = np.zeros(6)
+    w_est = np.zeros(6)
+    stop_at: int | None = None
+    x_stop = None
+    k_end = tl.n_max - 1
+    phase_val = int(Phase.HOLD)
+    rec.event(0.0, "phase", {"phase": "hold", "value": phase_val})
+    for k in range(tl.n_max - 1):
+        s = rig.read_state()
+        fq, fdq = s.follower.q, s.follower.dq
+        # wrench estimate from the torques measured last cycle
+        if k % cfg.estimate_every == 0:
+            st = est.estimate(fq[None], fdq[None], s.follower.tau_J[None], bias=bias)
+            if k < n_hold:
+                bias_acc += st.payload[0]
+                w_est = st.session_bias[0]
+            else:
+                w_est = st.final[0]
+        if k == n_hold:  # session bias from the hold, then the estimate is corrected
+            bias = bias_acc / max(1, math.ceil(n_hold / cfg.estimate_every))
+            w_est = w_est - bias
+            phase_val = int(Phase.MOVING)
+            rec.event(k * dt, "phase", {"phase": "policy", "value": phase_val, "bias": bias.tolist()})
+        rec.f_est[k] = w_est
+        if k < n_hold:
+            x_eq, k_cmd = x_start, k_const
+        elif stop_at is None:
+            out = runner.tick(lambda: obs.build(k, s))
+            sp = out.setpoint
+            x_eq, k_cmd = sp[:6], np.exp(sp[6:])
+            if not out.starved and runner.scheduler.is_step_start(out.cycle):
+                rec.command(k, sp[6:])
+            if k in strip_cycles:
+                rec.strip(k, scorer.render(show_arm=True))
+        else:
+            x_eq, k_cmd = x_stop, loop.last.k_applied
+        tau = loop.step(fq, fdq, x_eq, k_cmd, f_est=w_est if k >= n_hold else None)
+        tau_l = hold.torque(s.leader.q, s.leader.dq)
+        rig.send_torques(tau_l, tau)
+        rig.step()
+        w_true = rig.true_contact_wrench()
+        wiper.add(w_true)
+        rec.state(k, s, tau, tau_l, w_true, x_eq, loop.last.k_applied, phase_val)
+        rec.cycle(k, w_est, w_true, loop.shaper.energy, loop.last.dropped_fraction, loop.last.k_applied)
+        if stop_at is None and k >= n_hold and loop.last.stopped:
+            stop_at = k
+            x_stop = pose6_from_pose7_one(rig.read_state().follower.pose)
+            rec.event(k * dt, "protective_stop", {"reason": loop.gate.stop_reason or ""})
+        if stop_at is not None and k >= stop_at + tl.n_stop:
+            k_end = k + 1
+            break
+        if stop_at is None and k + 1 >= n_hold + tl.n_policy:
+            k_end = k + 1
+            break
+    return _LoopEnd(k_end, stop_at, bias)
+
+
 def run_rollout(
     rig,
     policy_fn: Callable[[Mapping], Mapping],
@@ -354,7 +600,7 @@ def run_rollout(
     config: RolloutConfig | None = None,
     estimator: WrenchEstimator | None = None,
     constant_k: np.ndarray | None = None,
-    R_contact_from_base: np.ndarray | None = None,
+    contact_R_base: np.ndarray | None = None,
     frozen_force: bool = False,
     record_sink=None,
     policy_name: str = "policy",
@@ -372,10 +618,10 @@ def run_rollout(
         estimator: the wrench estimator with the identified payload and RFF bias model (None: the
             nominal model only, the session bias still removes the static offset).
         constant_k: stiffness (6,) for policies without log K output (default :data:`FIXED_K`).
-        R_contact_from_base: the contact frame of the policy's log K (default the board frame).
+        contact_R_base: (3, 3) the contact frame of the policy's log K (default the board frame).
         record_sink: a :class:`hardware.rig.SinkFactory` (e.g. ``mcap_sink_factory(path)``) to stream
             the rollout (rig state and truth channels, policy frames, events) for Foxglove.
-        scorer: reuse a :class:`SceneScorer` (its renderer) across rollouts.
+        scorer: reuse a :class:`SceneScorer` across rollouts.
     """
     cfg = config or RolloutConfig()
     cfg.validate()
@@ -387,9 +633,8 @@ def run_rollout(
     if k_const.shape != (6,) or np.any(k_const <= 0):
         raise ValueError(f"constant_k: expected (6,) positive stiffnesses, found {constant_k!r}")
     log_k_const = np.log(k_const)
-    R_cb = board_contact_frame(rig.scene) if R_contact_from_base is None else np.asarray(R_contact_from_base, float)
-    z_c = R_cb[2].copy()
-    dt = rig.dt
+    c_R_b = board_contact_frame(rig.scene) if contact_R_base is None else np.asarray(contact_R_base, float)
+    tl = _Timeline.of(cfg, duration, rig.dt)
     est = estimator if estimator is not None else WrenchEstimator(rig.fr3)
     rng = np.random.default_rng([int(seed), 0x4011])
 
@@ -397,208 +642,72 @@ def run_rollout(
     q0 = rig.postures.start + rng.normal(0.0, cfg.start_jitter_rad, 7) if cfg.start_jitter_rad > 0 else rig.postures.start.copy()
     rig.reset_posture(rig.postures.start, q0, seed=int(seed))
     cams = PolicyCameras(rig, cfg.image_size)
-    own_scorer = scorer is None
     sc = scorer if scorer is not None else SceneScorer(rig, width=cfg.score_size[1], height=cfg.score_size[0])
     score_start = sc.render()
-    wiper = InkWiper(rig)
-    hold = LeaderHold(rig.postures.start)
-    imp = impedance if impedance is not None else ImpedanceConfig(q_null=rig.postures.null.copy())
-    shp = shaping if shaping is not None else ShapingConfig(record=False)
-    loop = VariableImpedanceLoop(rig.fr3, imp, shp, SafetyConfig(force_limit=cfg.force_limit),
-                                 stiffness_mode=cfg.stiffness_mode)
+    loop = VariableImpedanceLoop(rig.fr3, impedance if impedance is not None else ImpedanceConfig(q_null=rig.postures.null.copy()),
+                                 shaping if shaping is not None else ShapingConfig(record=False),
+                                 SafetyConfig(force_limit=cfg.force_limit), stiffness_mode=cfg.stiffness_mode)
     s0 = rig.read_state()
     x_start = pose6_from_pose7_one(s0.follower.pose)
-    loop.reset(s0.follower.q, k0=k_const, R_base_from_contact=R_cb.T, x_eq=x_start)
-
-    n_hold = int(round(cfg.bias_hold_s / dt))
-    n_policy = int(round(duration / dt))
-    n_stop = int(round(cfg.stop_hold_s / dt))
-    n_max = n_hold + n_policy + n_stop + 1
-    f_est = np.zeros((n_max, 6))
-    rec_every = max(1, int(round(1.0 / (cfg.record_hz * dt))))
-    recorder = _Recorder(n_max // rec_every + 2)
-    cmd_t: list[float] = []
-    cmd_log_k: list[np.ndarray] = []
+    loop.reset(s0.follower.q, k0=k_const, R_base_from_contact=c_R_b.T, x_eq=x_start)
 
     sink = layout = None
     if record_sink is not None:
         sink, layout = _open_sink(rig, record_sink, policy_name, seed, referent, manner, cfg.bias_hold_s + duration)
-        sl = layout.slices()
-        sample = np.zeros(layout.width)
-
-    def write_sample(k: int, s, tau_f, tau_l, w_true, x_eq, k_app, phase):
-        sample[sl["leader.q"]], sample[sl["leader.dq"]] = s.leader.q, s.leader.dq
-        sample[sl["leader.tau_J"]], sample[sl["leader.tau_cmd"]], sample[sl["leader.pose"]] = s.leader.tau_J, tau_l, s.leader.pose
-        sample[sl["follower.q"]], sample[sl["follower.dq"]] = s.follower.q, s.follower.dq
-        sample[sl["follower.tau_J"]], sample[sl["follower.tau_cmd"]], sample[sl["follower.pose"]] = s.follower.tau_J, tau_f, s.follower.pose
-        sample[sl["phase"]] = phase
-        sample[sl["calibration_pose"]] = -1
-        if "truth.contact_wrench" in sl:
-            sample[sl["truth.contact_wrench"]] = w_true
-            sample[sl["truth.intent_pose"]] = pose7_from_pose6_one(x_eq)
-            sample[sl["truth.hand_stiffness"]] = k_app
-            sample[sl["truth.hand_damping"]] = 2.0 * np.sqrt(k_app)
-            sample[sl["truth.intended_force"]] = 0.0
-            sample[sl["truth.ink_remaining"]] = rig.ink_remaining()
-        sink.write_state(k * dt, sample)
-
-    # observation state shared with the policy wrapper
-    obs_state: dict[str, Any] = {"frozen": None, "n_queries": 0, "cycle": 0, "t_policy0": 0.0}
-    strip_frames: list[np.ndarray] = []
-    strip_t: list[float] = []
-    has_log_k = {"value": None}
-
-    def observe() -> dict:
-        k = obs_state["cycle"]
-        s = obs_state["s"]
-
-        def on_render(frames, t=k * dt):
-            if sink is not None:
-                for name, img in frames.items():
-                    sink.write_frame(name, t, img)
-
-        images = LazyImages(cams, on_render)
-        idx = force_history_indices(np.array([k]), 1.0 / dt)[0]
-        hist = f_est[np.minimum(idx, k)].copy()
-        if frozen_force:
-            if obs_state["frozen"] is None:
-                obs_state["frozen"] = hist
-            hist = obs_state["frozen"].copy()
-        assert hist.shape == (FORCE_HISTORY_LEN, 6)
-        state = np.concatenate([s.follower.q, s.follower.dq, pose6_from_pose7_one(s.follower.pose)])
-        q_i = obs_state["n_queries"]
-        obs_state["n_queries"] += 1
-        return {"images": images, "state": state, "force_history": hist, "task": task,
-                "t": (k - n_hold) * dt, "query": q_i}
-
-    def chunk_of(obs) -> np.ndarray:
-        out = policy_fn(obs)
-        x = np.asarray(out["x_eq"], float)
-        if x.ndim != 2 or x.shape[1] != 6:
-            raise ValueError(f"policy output x_eq: expected shape (H, 6), found {x.shape}")
-        lk = out.get("log_k") if isinstance(out, Mapping) else None
-        has_log_k["value"] = lk is not None
-        lk = np.tile(log_k_const, (x.shape[0], 1)) if lk is None else np.asarray(lk, float)
-        if lk.shape != x.shape:
-            raise ValueError(f"policy output log_k: expected shape {x.shape}, found {lk.shape}")
-        return np.hstack([x, lk])
-
+    rec = RolloutRecorder(rig, tl, cfg.record_hz, c_R_b[2].copy(), sink, layout)
+    obs = ObservationBuilder(cams, rec.f_est, tl, task, frozen_force=frozen_force, on_frames=rec.frames)
+    chunks = ChunkSource(policy_fn, log_k_const)
     runner = PolicyRunner(
-        chunk_of,
+        chunks,
         SchedulerConfig(action_rate_hz=cfg.action_rate_hz, replan_every=cfg.replan_every, latency_cycles=cfg.latency_cycles),
         TemporalEnsembler(m=cfg.ensemble_m, weighting=cfg.ensemble_weighting),
     )
     runner.reset(np.concatenate([x_start, log_k_const]))
-    strip_cycles = sorted({n_hold + min(int(round(f * n_policy)), n_policy - 1) for f in cfg.strip_fractions})
 
     wall0 = time.perf_counter()
-    bias = np.zeros(6)
-    bias_acc = np.zeros(6)
-    w_true_acc = np.zeros(6)
-    w_est = np.zeros(6)
-    stop_at: int | None = None
-    x_stop = None
-    k_end = n_max - 1
-    phase_val = int(Phase.HOLD)
-    if sink is not None:
-        sink.write_event(0.0, "phase", {"phase": "hold", "value": phase_val})
-    w_true = np.zeros(6)
-    for k in range(n_max - 1):
-        s = rig.read_state()
-        fq, fdq = s.follower.q, s.follower.dq
-        # wrench estimate from the torques measured last cycle
-        if k % cfg.estimate_every == 0:
-            st = est.estimate(fq[None], fdq[None], s.follower.tau_J[None], bias=bias)
-            if k < n_hold:
-                bias_acc += st.payload[0]
-                w_est = st.session_bias[0]
-            else:
-                w_est = st.final[0]
-        if k == n_hold:  # session bias from the hold, then the estimate is corrected
-            bias = bias_acc / max(1, math.ceil(n_hold / cfg.estimate_every))
-            w_est = w_est - bias
-            phase_val = int(Phase.MOVING)
-            if sink is not None:
-                sink.write_event(k * dt, "phase", {"phase": "policy", "value": phase_val, "bias": bias.tolist()})
-        f_est[k] = w_est
-        if k < n_hold:
-            x_eq, k_cmd = x_start, k_const
-        elif stop_at is None:
-            obs_state["cycle"], obs_state["s"] = k, s
-            out = runner.tick(observe)
-            sp = out.setpoint
-            x_eq, k_cmd = sp[:6], np.exp(sp[6:])
-            if not out.starved and runner.scheduler.is_step_start(out.cycle):
-                cmd_t.append((k - n_hold) * dt)
-                cmd_log_k.append(sp[6:].copy())
-            if k in strip_cycles:
-                strip_frames.append(sc.render(show_arm=True))
-                strip_t.append((k - n_hold) * dt)
-        else:
-            x_eq, k_cmd = x_stop, loop.last.k_applied
-        tau = loop.step(fq, fdq, x_eq, k_cmd, f_est=w_est if k >= n_hold else None)
-        tau_l = hold.torque(s.leader.q, s.leader.dq)
-        rig.send_torques(tau_l, tau)
-        rig.step()
-        w_true = rig.true_contact_wrench()
-        wiper.add(w_true)
-        w_true_acc += w_true
-        if sink is not None:
-            write_sample(k, s, tau, tau_l, w_true, x_eq, loop.last.k_applied, phase_val)
-        if (k + 1) % rec_every == 0:
-            wt = w_true_acc / rec_every
-            w_true_acc[:] = 0.0
-            recorder.add((k - n_hold) * dt, math.sqrt(float(w_est[:3] @ w_est[:3])), float(w_est[:3] @ z_c),
-                          math.sqrt(float(wt[:3] @ wt[:3])), float(wt[:3] @ z_c), loop.shaper.energy,
-                          loop.last.dropped_fraction, loop.last.k_applied)
-        if stop_at is None and k >= n_hold and loop.last.stopped:
-            stop_at = k
-            x_stop = pose6_from_pose7_one(rig.read_state().follower.pose)
-            if sink is not None:
-                sink.write_event(k * dt, "protective_stop", {"reason": loop.gate.stop_reason or ""})
-        if stop_at is not None and k >= stop_at + n_stop:
-            k_end = k + 1
-            break
-        if stop_at is None and k + 1 >= n_hold + n_policy:
-            k_end = k + 1
-            break
+    end = _control_loop(rig, est, loop, LeaderHold(rig.postures.start), runner, obs, rec, sc, InkWiper(rig), cfg, tl,
+                        x_start, k_const)
     wall = time.perf_counter() - wall0
+    # 5. the final frame and the scores
     score_end = sc.render()
     ink = sc.score(score_start, score_end, referent)
-    if own_scorer:
+    if scorer is None:
         sc.close()
     cams.close()
-    if sink is not None:
-        sink.close(complete=True)
+    rec.close()
 
-    traces = recorder.arrays()
-    traces["f_est_1khz"] = f_est[:k_end].copy()
-    traces["cmd_t"] = np.asarray(cmd_t)
-    traces["cmd_log_k"] = np.asarray(cmd_log_k).reshape(-1, 6)
-    pol = traces["t"] >= 0.0
-    for key in ("f_est_norm", "f_est_normal", "f_true_norm", "f_true_normal"):
-        traces[key + "_policy"] = traces[key][pol]
+    traces = rec.traces(end.k_end)
+    metrics = _rollout_summary(traces, end, tl, cfg, ink, {
+        "n_queries": runner.n_queries, "n_starved": runner.n_starved, "n_renders": cams.n_renders,
+        "policy_log_k": bool(chunks.has_log_k),
+    }, realtime_factor=end.k_end * tl.dt / wall if wall > 0 else float("inf"))
+    frames = {"score_start": score_start, "score_end": score_end,
+              "strip": np.stack(rec.strip_frames) if rec.strip_frames else np.zeros((0, *score_start.shape), np.uint8),
+              "strip_t": np.asarray(rec.strip_t)}
+    return RolloutResult(policy=policy_name, seed=int(seed), referent=referent, manner=manner,
+                         frozen_force=bool(frozen_force), metrics=metrics, traces=traces, ink=ink,
+                         stop_reason=loop.gate.stop_reason, frames=frames, wall_s=wall)
+
+
+def _rollout_summary(traces: Mapping[str, np.ndarray], end: _LoopEnd, tl: _Timeline, cfg: RolloutConfig,
+                     ink: InkScore, counts: Mapping[str, Any], realtime_factor: float) -> dict[str, Any]:
+    """Metrics of the policy phase (:func:`rollout_metrics`, the 1 kHz peak of the estimate), the
+    stop, the ink scores, the policy ``counts`` and the controller's tank and off-diagonal figures."""
     metrics = rollout_metrics({k.replace("_policy", ""): v for k, v in traces.items() if k.endswith("_policy")}
                               | {"cmd_log_k": traces["cmd_log_k"]}, cfg.contact_force)
     # the peak of the estimate at 1 kHz (the protective stop watches every cycle)
-    f1 = f_est[n_hold:k_end, :3]
+    f1 = traces["f_est_1khz"][tl.n_hold:end.k_end, :3]
     if f1.shape[0]:
         metrics["peak_est"] = max(metrics["peak_est"], float(np.sqrt((f1 * f1).sum(1)).max()))
+    stop_at = end.stop_at
     metrics.update({
         "success": bool(ink.success), "removal": ink.removal, "removal_other": ink.removal_other,
         "grid_removal": ink.grid_removal, "grid_removal_other": ink.grid_removal_other,
         "grid_mean_removal": ink.grid_mean_removal, "stopped": stop_at is not None,
-        "t_stop": (stop_at - n_hold) * dt if stop_at is not None else float("nan"),
-        "duration_s": (k_end - n_hold) * dt, "n_queries": runner.n_queries, "n_starved": runner.n_starved,
-        "n_renders": cams.n_renders,
-        "policy_log_k": bool(has_log_k["value"]), "bias_norm": float(np.linalg.norm(bias[:3])),
-        "realtime_factor": k_end * dt / wall if wall > 0 else float("inf"),
+        "t_stop": tl.policy_time(stop_at) if stop_at is not None else float("nan"),
+        "duration_s": tl.policy_time(end.k_end), **counts, "bias_norm": float(np.linalg.norm(end.bias[:3])),
+        "realtime_factor": realtime_factor,
         "tank_min": float(traces["tank"].min()) if traces["tank"].size else float("nan"),
         "dropped_fraction_mean": float(traces["dropped"].mean()) if traces["dropped"].size else 0.0,
     })
-    frames = {"score_start": score_start, "score_end": score_end,
-              "strip": np.stack(strip_frames) if strip_frames else np.zeros((0, *score_start.shape), np.uint8),
-              "strip_t": np.asarray(strip_t)}
-    return RolloutResult(policy=policy_name, seed=int(seed), referent=referent, manner=manner,
-                         frozen_force=bool(frozen_force), metrics=metrics, traces=traces, ink=ink,
-                         stop_reason=loop.gate.stop_reason, frames=frames, wall_s=wall)
+    return metrics
