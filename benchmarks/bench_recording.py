@@ -3,6 +3,9 @@
 Prints the speed as a multiple of real time and the ratio to bare ``mj_step`` of the same model
 (the cost of the coupling, operator, sensing, ink and sample assembly on top of the physics).
 Writes with ``hardware.recording``'s MCAP writer when it is importable, otherwise to a null sink.
+The writer's own cost per 1 kHz cycle is then measured apart: the demonstration's samples are captured
+once and replayed through the writer (chunk compression lz4, the default, and zstd as the reference
+in the same run), so the figure does not depend on the load of the machine during the rig runs.
 
     MUJOCO_GL=egl python benchmarks/bench_recording.py [--duration 20] [--camera-hz 30]
 """
@@ -43,6 +46,35 @@ def sink_factory(directory: Path, name: str):
     return mcap_sink_factory(directory / f"{name}.mcap"), "hardware.recording MCAP writer"
 
 
+class CaptureSink(NullSink):
+    """Keeps the samples (and the metadata and layout) of one session in memory."""
+
+    def __init__(self, metadata, layout) -> None:
+        self.metadata, self.layout, self.t, self.rows = metadata, layout, [], []
+
+    def write_state(self, t, sample) -> None:
+        self.t.append(t)
+        self.rows.append(np.array(sample, dtype=np.float64))
+
+
+def writer_us_per_cycle(capture: CaptureSink, directory: Path, compression: str, repeats: int = 3) -> float:
+    """Best-of-``repeats`` CPU time (us) of this thread per ``write_state`` of the captured samples,
+    close included (CPU time: a shared machine's preemptions and the final fsync do not count)."""
+    from hardware.recording import McapSessionWriter
+
+    best = np.inf
+    for i in range(repeats):
+        path = directory / f"replay-{compression}-{i}.mcap"
+        t0 = time.thread_time()
+        w = McapSessionWriter.open(path, capture.metadata, capture.layout, compression=compression)
+        for t, row in zip(capture.t, capture.rows):
+            w.write_state(t, row)
+        w.close()
+        best = min(best, time.thread_time() - t0)
+        path.unlink()
+    return best / len(capture.t) * 1e6
+
+
 def bare_step_us(rig: MujocoRig, n: int = 5000) -> float:
     m, d = rig.model, rig.data
     rig.reset_posture(rig.postures.start, rig.postures.start)
@@ -77,16 +109,33 @@ def main() -> None:
                 open_sink, kind = (lambda metadata, layout: NullSink()), "null sink (reference)"
             else:
                 open_sink, kind = sink_factory(Path(tmp), spec.session_id)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             summary = rig.record_session(spec, open_sink)
-            wall = time.perf_counter() - t0
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             per_step = wall / summary["n_samples"] * 1e6
             label = f"cameras on ({args.camera_hz:g} Hz, {len(rig.config.cameras)} x 224x224)" if cams else "cameras off"
             print(
                 f"{label:34s} [{kind}] {summary['duration_s']:.0f} s recorded in {wall:.2f} s wall "
-                f"= {summary['duration_s'] / wall:.1f}x real time; {per_step:.1f} us/step "
+                f"= {summary['duration_s'] / wall:.1f}x real time ({summary['duration_s'] / cpu:.1f}x per CPU second); {per_step:.1f} us/step "
                 f"= {per_step / step_us:.1f}x bare mj_step; frames {summary['frames']}"
             )
+        try:
+            import hardware.recording  # noqa: F401
+        except ImportError:
+            return
+        captured: list[CaptureSink] = []
+        spec = SessionSpec(
+            "bench-capture", "demonstration", seed=0, duration_s=args.duration,
+            operator="op0", referent="left", manner="normally", cameras=False,
+        )
+        rig.record_session(spec, lambda metadata, layout: captured.append(CaptureSink(metadata, layout)) or captured[-1])
+        cap = captured[0]
+        costs = {c: writer_us_per_cycle(cap, Path(tmp), c) for c in ("lz4", "zstd")}
+        print(
+            f"MCAP writer alone, {len(cap.t)} captured cycles (width {cap.layout.width}): "
+            f"{costs['lz4']:.1f} us/cycle with lz4 chunks (default), {costs['zstd']:.1f} us/cycle with zstd "
+            f"(lz4/zstd {costs['lz4'] / costs['zstd']:.2f}); goal < 10 us/cycle"
+        )
 
 
 if __name__ == "__main__":

@@ -71,7 +71,9 @@ class McapSessionWriter:
             the cost of 100 Hz per cycle; the 1 kHz data are in the state blocks).
         flush_interval_s: session time between flushes of a finished chunk to the OS (s).
         chunk_size: MCAP chunk size bound (bytes) between flushes.
-        compression: ``"zstd"``, ``"lz4"`` or ``"none"`` (chunk compression).
+        compression: ``"lz4"`` (default), ``"zstd"`` or ``"none"`` (chunk compression). The 1 kHz float
+            blocks compress poorly (zstd 1.29x, lz4 1.15x on a demonstration) and zstd costs about
+            7 us per cycle on the control thread against lz4's 0.8 us.
         jpeg_quality: JPEG quality (1..100) of camera frames.
     """
 
@@ -89,7 +91,7 @@ class McapSessionWriter:
         viz_hz: float = 50.0,
         flush_interval_s: float = 0.25,
         chunk_size: int = 256 * 1024,
-        compression: str = "zstd",
+        compression: str = "lz4",
         jpeg_quality: int = 90,
     ) -> McapSessionWriter:
         """Start ``<path>.partial`` and write the header and the session/layout metadata."""
@@ -183,24 +185,36 @@ class McapSessionWriter:
         return cid
 
     def _setup_viz(self) -> None:
+        # One message object per view channel, built once and refilled every view cycle: protobuf
+        # construction and the frame-id strings cost more than the field writes.
         sl = self.layout.slices()
         widths = dict(self.layout.channels)
-        self._viz: list[tuple[str, int, Any]] = []  # (kind, channel id, slices/args)
+        self._viz: list[tuple[int, Any, Any]] = []  # (channel id, message, fill(values, sec, nanos))
         for name, w in self.layout.channels:
             frame = "leader_base" if name.startswith("leader.") else "follower_base"
             if name.endswith("pose") and w == 7:
-                self._viz.append(("pose", self._channel(channel_topic(name), m.PoseInFrame), (sl[name], frame)))
+                msg = m.PoseInFrame(frame_id=frame)
+                self._viz.append((self._channel(channel_topic(name), m.PoseInFrame), msg, _pose_filler(msg, sl[name])))
             elif name.endswith("wrench") and w == 6:
-                self._viz.append(("wrench", self._channel(channel_topic(name), m.Wrench), (sl[name], frame)))
+                msg = m.Wrench(frame_id=frame)
+                self._viz.append((self._channel(channel_topic(name), m.Wrench), msg, _wrench_filler(msg, sl[name])))
         for arm in _ARMS:
             keys = [f"{arm}.{k}" for k in ("q", "dq", "tau_J", "tau_cmd")]
             if all(widths.get(k) == 7 for k in keys):
                 cid = self._channel(f"/{arm}/joint_states", m.JointState)
-                self._viz.append(("joints", cid, tuple(sl[k] for k in keys)))
+                msg = m.JointState(name=JOINT_NAMES)
+                self._viz.append((cid, msg, _joints_filler(msg, tuple(sl[k] for k in keys))))
         tf_arms = [arm for arm in _ARMS if widths.get(f"{arm}.pose") == 7]
-        self._tf = None
         if tf_arms:
-            self._tf = (self._channel(TF_TOPIC, m.FrameTransforms), [(arm, sl[f"{arm}.pose"]) for arm in tf_arms])
+            msg = m.FrameTransforms()
+            trs = [msg.transforms.add(parent_frame_id=f"{arm}_base", child_frame_id=f"{arm}_tcp") for arm in tf_arms]
+            fills = [_transform_filler(tr, sl[f"{arm}.pose"]) for tr, arm in zip(trs, tf_arms)]
+
+            def fill_tf(values: list, sec: int, nanos: int, fills=fills) -> None:
+                for f in fills:
+                    f(values, sec, nanos)
+
+            self._viz.append((self._channel(TF_TOPIC, m.FrameTransforms), msg, fill_tf))
         self._phase_slice = sl["phase"].start if widths.get("phase") == 1 else None
         self._phase_ch = self._channel(PHASE_TOPIC, m.PhaseChange) if self._phase_slice is not None else None
         self._last_phase: float | None = None
@@ -302,44 +316,11 @@ class McapSessionWriter:
 
     def _write_viz(self, t: float, row: np.ndarray) -> None:
         ns = self._ns(t)
+        sec, nanos = divmod(ns, 1_000_000_000)
         add = self._mcap.add_message
         values = row.tolist()
-        for kind, cid, args in self._viz:
-            if kind == "pose":
-                s, frame = args
-                x, y, z, qx, qy, qz, qw = values[s]
-                msg = m.PoseInFrame(frame_id=frame)
-                p = msg.pose
-                p.position.x, p.position.y, p.position.z = x, y, z
-                o = p.orientation
-                o.x, o.y, o.z, o.w = qx, qy, qz, qw
-            elif kind == "wrench":
-                s, frame = args
-                fx, fy, fz, tx, ty, tz = values[s]
-                msg = m.Wrench(frame_id=frame)
-                msg.force.x, msg.force.y, msg.force.z = fx, fy, fz
-                msg.torque.x, msg.torque.y, msg.torque.z = tx, ty, tz
-            else:
-                sq, sdq, stau, scmd = args
-                msg = m.JointState(
-                    name=JOINT_NAMES,
-                    position=values[sq],
-                    velocity=values[sdq],
-                    effort=values[stau],
-                    effort_command=values[scmd],
-                )
-            _stamp(msg.timestamp, ns)
-            add(cid, ns, msg.SerializeToString(), ns, 0)
-        if self._tf is not None:
-            cid, arms = self._tf
-            msg = m.FrameTransforms()
-            for arm, s in arms:
-                x, y, z, qx, qy, qz, qw = values[s]
-                tr = msg.transforms.add(parent_frame_id=f"{arm}_base", child_frame_id=f"{arm}_tcp")
-                _stamp(tr.timestamp, ns)
-                tr.translation.x, tr.translation.y, tr.translation.z = x, y, z
-                r = tr.rotation
-                r.x, r.y, r.z, r.w = qx, qy, qz, qw
+        for cid, msg, fill in self._viz:
+            fill(values, sec, nanos)
             add(cid, ns, msg.SerializeToString(), ns, 0)
 
     # -- lifecycle ------------------------------------------------------------------------------
@@ -394,6 +375,51 @@ class McapSessionWriter:
 
 def _stamp(ts: Any, ns: int) -> None:
     ts.seconds, ts.nanos = divmod(ns, 1_000_000_000)
+
+
+# Fillers: closures over the message's sub-messages (fetched once) that copy one row's values in.
+def _pose_filler(msg: Any, s: slice):
+    stamp, pos, rot = msg.timestamp, msg.pose.position, msg.pose.orientation
+
+    def fill(values: list, sec: int, nanos: int) -> None:
+        stamp.seconds, stamp.nanos = sec, nanos
+        pos.x, pos.y, pos.z, rot.x, rot.y, rot.z, rot.w = values[s]
+
+    return fill
+
+
+def _wrench_filler(msg: Any, s: slice):
+    stamp, force, torque = msg.timestamp, msg.force, msg.torque
+
+    def fill(values: list, sec: int, nanos: int) -> None:
+        stamp.seconds, stamp.nanos = sec, nanos
+        force.x, force.y, force.z, torque.x, torque.y, torque.z = values[s]
+
+    return fill
+
+
+def _joints_filler(msg: Any, slices: tuple[slice, slice, slice, slice]):
+    sq, sdq, stau, scmd = slices
+    stamp, position, velocity, effort, command = msg.timestamp, msg.position, msg.velocity, msg.effort, msg.effort_command
+
+    def fill(values: list, sec: int, nanos: int) -> None:
+        stamp.seconds, stamp.nanos = sec, nanos
+        position[:] = values[sq]
+        velocity[:] = values[sdq]
+        effort[:] = values[stau]
+        command[:] = values[scmd]
+
+    return fill
+
+
+def _transform_filler(tr: Any, s: slice):
+    stamp, trans, rot = tr.timestamp, tr.translation, tr.rotation
+
+    def fill(values: list, sec: int, nanos: int) -> None:
+        stamp.seconds, stamp.nanos = sec, nanos
+        trans.x, trans.y, trans.z, rot.x, rot.y, rot.z, rot.w = values[s]
+
+    return fill
 
 
 def mcap_sink_factory(path: str | os.PathLike, **options: Any):
