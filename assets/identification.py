@@ -112,32 +112,89 @@ def payload_error(payload_calibration: ident.PayloadEstimate, recorded_session: 
     )
 
 
-def _sweep_stages(ref: SessionRef, payload, rff):
+WRENCH_ESTIMATOR_ENV = "FREE_COMPLIANCE_WRENCH"
+WRENCH_ESTIMATORS = ("dynamic", "paper")
+
+
+def _sweep_inputs(ref: SessionRef):
     rec = load_recording(ref)
-    stages = ident.estimate_wrench_from_recording(rec, _estimator(rec, payload, rff), still_phases=STILL,
-                                                  require_hold=False)
-    return rec, stages
+    try:
+        hold = ident.initial_hold_mask(rec["phase"], rec.t, still_phases=STILL)
+    except ValueError:
+        hold = None
+    return rec, (rec["follower.q"], rec["follower.dq"], rec["follower.tau_J"], hold)
+
+
+def _sweep_stages(ref: SessionRef, payload, rff, dynamics: ident.WrenchDynamicsModel, rff_axes=None):
+    rec, (q, dq, tau, hold) = _sweep_inputs(ref)
+    est = dynamics.estimator(Fr3Model(tcp_offset=_tcp_offset(rec)), payload, rff, rff_axes)
+    return rec, est.estimate(q, dq, tau, hold=hold)
+
+
+def _axes_row(axes) -> str:
+    return " ".join(a if on else "-" for a, on in zip(figures.FORCE_AXES, np.asarray(axes, bool)))
+
+
+@dg.asset(group_name="identification", ins={"recorded_session": ALL_SESSIONS})
+def wrench_dynamics(context: dg.AssetExecutionContext, recorded_session: dict[str, SessionRef],
+                    payload_calibration: ident.PayloadEstimate) -> ident.WrenchDynamicsModel:
+    """Rigid-body dynamics (momentum observer) and joint friction stages of the wrench estimate, fitted on
+    free-space sweeps and applied per axis where they lower the held-out RMS."""
+    import os
+
+    choice = os.environ.get(WRENCH_ESTIMATOR_ENV, "dynamic")
+    if choice not in WRENCH_ESTIMATORS:
+        raise dg.Failure(f"{WRENCH_ESTIMATOR_ENV}: expected one of {WRENCH_ESTIMATORS}, found {choice!r}")
+    if choice == "paper":
+        context.add_output_metadata({"variant": "paper", "note": "the paper's static estimator (no dynamics, no friction)"})
+        return ident.WrenchDynamicsModel(config=None)
+    train = _of_kind(recorded_session, SessionKind.FREE_SPACE_SWEEP, held_out=False)
+    held = _of_kind(recorded_session, SessionKind.FREE_SPACE_SWEEP, held_out=True)
+    if not train or not held:
+        raise dg.Failure(f"wrench_dynamics: expected training and held-out free_space_sweep sessions, found "
+                         f"{len(train)} and {len(held)}")
+    rec0, _ = _sweep_inputs(train[0])
+    model = Fr3Model(tcp_offset=_tcp_offset(rec0))
+    dyn = ident.identify_wrench_dynamics(model, payload_calibration, [_sweep_inputs(r)[1] for r in train],
+                                         [_sweep_inputs(r)[1] for r in held])
+    rows = [[s, *[f"{v:.3f}" for v in dyn.heldout_rms[s]]] for s in ("session_bias", "dynamics", "friction")]
+    rows += [[f"{k} + friction, every axis", *[f"{v:.3f}" for v in r]] for k, r in dyn.alternatives.items()]
+    context.add_output_metadata({
+        "variant": dyn.variant,
+        "config": _json(dyn.config.to_dict()),
+        "friction_viscous_Nms": _json(dyn.friction.viscous.round(4)),
+        "friction_coulomb_Nm": _json(dyn.friction.coulomb.round(4)),
+        "friction_fit_rms_before_after_Nm": _json([dyn.friction.rms_before.round(4), dyn.friction.rms_after.round(4)]),
+        "dynamics_axes": _axes_row(dyn.stage_axes["dynamics"]),
+        "friction_axes": _axes_row(dyn.stage_axes["friction"]),
+        "heldout_rms": dg.MetadataValue.md(_md_table(["stage (held-out sweeps)", *figures.FORCE_AXES], rows)),
+        "train_sessions": [r.session_id for r in train], "heldout_sessions": [r.session_id for r in held],
+    })
+    return dyn
 
 
 @dg.asset(group_name="identification", ins={"recorded_session": ALL_SESSIONS})
 def rff_bias_model(context: dg.AssetExecutionContext, recorded_session: dict[str, SessionRef],
-                   payload_calibration: ident.PayloadEstimate) -> ident.RffRidge:
-    """Random-Fourier-feature ridge model of the residual wrench bias on (q, dq), fitted on free-space sweeps."""
+                   payload_calibration: ident.PayloadEstimate, wrench_dynamics: ident.WrenchDynamicsModel
+                   ) -> ident.RffRidge:
+    """Random-Fourier-feature ridge model of the residual wrench bias on (q, dq), fitted on free-space sweeps
+    after the dynamics and friction stages."""
     train = _of_kind(recorded_session, SessionKind.FREE_SPACE_SWEEP, held_out=False)
     if not train:
         raise dg.Failure("rff_bias_model: no free_space_sweep session that is not held out")
     q, dq, w = [], [], []
     for ref in train:
-        rec, stages = _sweep_stages(ref, payload_calibration, None)
+        rec, stages = _sweep_stages(ref, payload_calibration, None, wrench_dynamics)
         q.append(rec["follower.q"])
         dq.append(rec["follower.dq"])
-        w.append(stages.session_bias)
+        w.append(stages.friction)
     model = ident.fit_bias_model(q, dq, w)
     W = np.concatenate(w)
     resid = W - model.predict(np.hstack([np.concatenate(q), np.concatenate(dq)]))
     context.add_output_metadata({
         "sessions": [r.session_id for r in train],
         "samples": int(W.shape[0]),
+        "fitted_on_stage": "friction" if wrench_dynamics.config is not None else "session_bias",
         "train_rms_before": _json(np.sqrt(np.mean(W**2, 0)).round(4)),
         "train_rms_after": _json(np.sqrt(np.mean(resid**2, 0)).round(4)),
         "params": _json(model.get_params()),
@@ -148,28 +205,38 @@ def rff_bias_model(context: dg.AssetExecutionContext, recorded_session: dict[str
 @dg.asset(group_name="identification", ins={"recorded_session": ALL_SESSIONS})
 def free_space_noise_floor(context: dg.AssetExecutionContext, recorded_session: dict[str, SessionRef],
                            payload_calibration: ident.PayloadEstimate, rff_bias_model: ident.RffRidge,
-                           storage: ProjectStorage) -> ident.NoiseFloor:
-    """Per-axis noise floor sigma_f = min(RMS raw, RMS bias-corrected) on held-out free-space sweeps."""
+                           wrench_dynamics: ident.WrenchDynamicsModel, storage: ProjectStorage) -> ident.NoiseFloor:
+    """Per-axis noise floor sigma_f = min(RMS before, RMS after the RFF correction) on held-out free-space sweeps."""
     held = _of_kind(recorded_session, SessionKind.FREE_SPACE_SWEEP, held_out=True)
     if not held:
         raise dg.Failure("free_space_noise_floor: no held-out free_space_sweep session")
-    raw, corr = [], []
+    raw, corr, paper = [], [], []
     for ref in held:
-        _, stages = _sweep_stages(ref, payload_calibration, rff_bias_model)
-        raw.append(stages.session_bias)
+        _, stages = _sweep_stages(ref, payload_calibration, rff_bias_model, wrench_dynamics,
+                                  rff_axes=np.ones(6, bool))
+        raw.append(stages.friction)
         corr.append(stages.rff)
+        paper.append(stages.session_bias)
     nf = ident.noise_floor(raw, corr)
+    if not np.all(np.isfinite(nf.sigma)):
+        raise dg.Failure(f"free_space_noise_floor: non-finite noise floor on axes "
+                         f"{[a for a, v in zip(figures.FORCE_AXES, nf.sigma) if not np.isfinite(v)]}")
+    rms_static = np.sqrt(np.mean(np.concatenate(paper) ** 2, 0))
     png = figures.noise_floor_bars(nf.rms_raw, nf.rms_corrected, nf.used_corrected)
     context.add_output_metadata({
         "sigma_f": _json(nf.sigma.round(4)),
         "rms_raw": _json(nf.rms_raw.round(4)),
         "rms_corrected": _json(nf.rms_corrected.round(4)),
+        "rms_static_estimator": _json(rms_static.round(4)),
+        "estimator": wrench_dynamics.variant,
         "bias_model_helped": _json(nf.used_corrected),
         "sessions": [r.session_id for r in held],
         "figure": _png(context, storage, "free_space_noise_floor", "noise_floor.png", png),
-        "preview": dg.MetadataValue.md(_md_table(["axis", "raw", "corrected", "sigma_f"],
-                                                 [[a, f"{r:.3f}", f"{c:.3f}", f"{s:.3f}"] for a, r, c, s in
-                                                  zip(figures.FORCE_AXES, nf.rms_raw, nf.rms_corrected, nf.sigma)])),
+        "preview": dg.MetadataValue.md(_md_table(["axis", "static (paper, before RFF)", "before RFF", "after RFF",
+                                                  "sigma_f"],
+                                                 [[a, f"{p:.3f}", f"{r:.3f}", f"{c:.3f}", f"{s:.3f}"]
+                                                  for a, p, r, c, s in zip(figures.FORCE_AXES, rms_static, nf.rms_raw,
+                                                                           nf.rms_corrected, nf.sigma)])),
     })
     return nf
 
@@ -197,21 +264,22 @@ def session_wrench_bias(context: dg.AssetExecutionContext, recorded_session: Ses
 def estimated_wrench(context: dg.AssetExecutionContext, recorded_session: SessionRef,
                      payload_calibration: ident.PayloadEstimate, rff_bias_model: ident.RffRidge,
                      session_wrench_bias: np.ndarray, free_space_noise_floor: ident.NoiseFloor,
-                     storage: ProjectStorage) -> ident.WrenchStages:
+                     wrench_dynamics: ident.WrenchDynamicsModel, storage: ProjectStorage) -> ident.WrenchStages:
     """Contact wrench (N, 6) of one demonstration from joint torques, with every correction stage kept.
 
     The RFF correction is applied only on axes where it beat the raw estimate on held-out sweeps."""
     rec = load_recording(recorded_session)
-    stages = _estimator(rec, payload_calibration, rff_bias_model).estimate(
-        rec["follower.q"], rec["follower.dq"], rec["follower.tau_J"], bias=session_wrench_bias,
-        rff_axes=free_space_noise_floor.used_corrected)
+    est = wrench_dynamics.estimator(Fr3Model(tcp_offset=_tcp_offset(rec)), payload_calibration, rff_bias_model,
+                                    free_space_noise_floor.used_corrected)
+    stages = est.estimate(rec["follower.q"], rec["follower.dq"], rec["follower.tau_J"], bias=session_wrench_bias)
     meta = {"samples": int(rec.n_samples)}
     truth = rec.channels.get("truth.contact_wrench")
     if truth is not None:
         rmse = ident.stage_rmse(stages, truth)
         meta["rmse_vs_truth"] = dg.MetadataValue.md(_md_table(
             ["stage", *figures.FORCE_AXES], [[s, *[f"{v:.3f}" for v in rmse[s]]] for s in ident.STAGES]))
-    png = figures.estimated_vs_true_force(rec.t, {"raw": stages.raw, "final": stages.final}, truth,
+    meta["estimator"] = est.variant
+    png = figures.estimated_vs_true_force(rec.t, {"static (paper)": stages.session_bias, "final": stages.final}, truth,
                                           phase=rec["phase"][:, 0], title=recorded_session.session_id)
     meta["figure"] = _png(context, storage, "estimated_wrench", f"{recorded_session.session_id}.png", png)
     context.add_output_metadata(meta)

@@ -14,7 +14,7 @@ from resources.storage import ProjectStorage
 
 pytestmark = pytest.mark.slow
 
-UP_TO_LABELS = ["payload_calibration", "rff_bias_model", "free_space_noise_floor", "session_wrench_bias",
+UP_TO_LABELS = ["payload_calibration", "wrench_dynamics", "rff_bias_model", "free_space_noise_floor", "session_wrench_bias",
                 "estimated_wrench", "contact_frames", "compliance_labels"]
 
 
@@ -31,7 +31,7 @@ def materialized(tmp_path_factory):
             assert job.execute_in_process(instance=instance, partition_key=sid, run_config=QUIET,
                                           asset_selection=[dg.AssetKey("recorded_session")]).success, sid
         demos = [i for i in ids if i.startswith("demo-")]
-        stages = [(["payload_calibration", "rff_bias_model", "free_space_noise_floor"], [None]),
+        stages = [(["payload_calibration", "wrench_dynamics", "rff_bias_model", "free_space_noise_floor"], [None]),
                   (["session_wrench_bias", "estimated_wrench"], demos), (["contact_frames"], [None]),
                   (["compliance_labels"], demos), (["label_validation"], [None])]
         checks = {}
@@ -70,6 +70,17 @@ def test_labels_are_in_bounds_and_the_estimate_beats_the_raw_wrench(materialized
     assert cov[0] > 0.2 and cov[2] > 0.5  # stroke axis and board normal are identifiable
     rmse = pd.read_parquet(f"{data}/artifacts/label_validation/wrench_rmse_in_contact.parquet").set_index("stage")
     assert rmse.loc["payload", "fz"] < 0.5 * rmse.loc["raw", "fz"]  # removing the eraser's weight fixes fz
+    # beyond the paper: dynamics and friction bring the in-contact error well below the static estimate's
+    assert rmse.loc["friction", "fx"] < 0.7 * rmse.loc["session_bias", "fx"]
+    assert rmse.loc["friction", "fy"] < 0.7 * rmse.loc["session_bias", "fy"]
+
+
+def test_dynamics_and_friction_lower_the_noise_floor(materialized):
+    meta, _, _ = materialized
+    static = np.asarray(meta["free_space_noise_floor"]["rms_static_estimator"])
+    sigma = np.asarray(meta["free_space_noise_floor"]["sigma_f"])
+    assert np.all(sigma[:3] < 0.7 * static[:3])  # at least 30 % lower on fx, fy, fz
+    assert meta["wrench_dynamics"]["variant"] == "dynamic:observer"
 
 
 def test_firmly_is_stiffer_in_plane(materialized):

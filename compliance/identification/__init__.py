@@ -54,9 +54,19 @@ from compliance.identification.stiffness import (
     fit_stiffness_reference,
     window_condition_number,
 )
+from compliance.identification.dynamics import (
+    DynamicsConfig,
+    JointFriction,
+    ObserverFilter,
+    fit_joint_friction,
+)
 from compliance.identification.wrench import (
+    PAPER_STAGES,
     STAGES,
     NoiseFloor,
+    OnlineWrenchEstimator,
+    WrenchDynamicsModel,
+    identify_wrench_dynamics,
     RffRidge,
     WrenchEstimator,
     WrenchStages,
@@ -64,6 +74,7 @@ from compliance.identification.wrench import (
     fit_bias_model,
     initial_hold_mask,
     noise_floor,
+    select_stage_axes,
     session_bias,
     stage_rmse,
 )
@@ -97,6 +108,9 @@ __all__ = [
     "payload_torque", "static_pose_means", "static_pose_means_from_recording",
     "cohens_d", "contrast", "geometric_mean", "mann_whitney",
     "StiffnessFit", "fit_stiffness", "fit_stiffness_reference", "window_condition_number",
+    "DynamicsConfig", "JointFriction", "ObserverFilter", "fit_joint_friction",
+    "PAPER_STAGES", "OnlineWrenchEstimator", "select_stage_axes", "WrenchDynamicsModel",
+    "identify_wrench_dynamics",
     "STAGES", "NoiseFloor", "RffRidge", "WrenchEstimator", "WrenchStages", "estimate_wrench_from_recording",
     "fit_bias_model", "initial_hold_mask", "noise_floor", "session_bias", "stage_rmse",
     "CONTACT_PHASES", "SOURCES", "EpisodeSources", "compare_sources", "contact_coverage", "coupling_stiffness",

@@ -7,20 +7,34 @@ the wrench BY the tool ON the environment):
   pseudo-inverse ``(J J^T + mu^2 I)^-1 J``;
 * ``payload``: the identified payload's gravity torque also removed from ``tau_J``;
 * ``session_bias``: minus the mean of the ``payload`` stage over the session's initial still hold;
+* ``dynamics``: the nominal rigid-body dynamics ``M qdd + C dq`` (with the payload) removed by a
+  generalized-momentum observer (or filtered RNEA), :mod:`compliance.identification.dynamics`;
+* ``friction``: minus the identified joint friction (viscous + smooth Coulomb);
 * ``rff``: minus the random-Fourier-feature ridge model of the remaining bias on ``(q, dq)``.
 
-Dynamics (``M qdd + C dq``) are not subtracted: the task is quasi-static, and the velocity
-dependent remainder is what the RFF model learns from free-space sweeps.
+The paper's estimator is ``raw -> payload -> session_bias -> rff`` (``dynamics=None``): the
+dynamics and friction stages then repeat the session-bias stage. Beyond the paper, each stage is
+applied on an axis only where it lowers the held-out free-space RMS (:func:`select_stage_axes`),
+the rule the paper uses for the RFF model.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
+from scipy.signal import lfilter
 
+from compliance.identification.dynamics import (
+    DynamicsConfig,
+    JointFriction,
+    ObserverFilter,
+    fit_joint_friction,
+    payload_model,
+    rnea_acceleration,
+)
 from compliance.identification.payload import PayloadEstimate
 from compliance.robot_model import N_JOINTS, Fr3Model
 
@@ -29,6 +43,11 @@ __all__ = [
     "RffRidge",
     "WrenchStages",
     "WrenchEstimator",
+    "OnlineWrenchEstimator",
+    "PAPER_STAGES",
+    "WrenchDynamicsModel",
+    "identify_wrench_dynamics",
+    "select_stage_axes",
     "NoiseFloor",
     "noise_floor",
     "initial_hold_mask",
@@ -38,7 +57,9 @@ __all__ = [
     "fit_bias_model",
 ]
 
-STAGES = ("raw", "payload", "session_bias", "rff")
+STAGES = ("raw", "payload", "session_bias", "dynamics", "friction", "rff")
+#: The stages of the paper's static estimator.
+PAPER_STAGES = ("raw", "payload", "session_bias", "rff")
 
 
 # -- random Fourier feature ridge ----------------------------------------------------------------
@@ -185,7 +206,8 @@ def _cho_solve(c, low, B):
 @dataclass
 class WrenchStages:
     """Every stage of the estimate, each (N, 6). ``bias`` (6,) the session bias subtracted;
-    ``applied`` which corrections were available (a missing one repeats the previous stage)."""
+    ``applied`` which corrections were available and on which axes (a stage not applied on an
+    axis repeats the previous stage there)."""
 
     raw: np.ndarray
     payload: np.ndarray
@@ -193,6 +215,15 @@ class WrenchStages:
     rff: np.ndarray
     bias: np.ndarray
     applied: dict
+    dynamics: np.ndarray | None = None
+    friction: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        # estimates without the dynamics stages (the paper's) repeat the session-bias stage
+        if self.dynamics is None:
+            self.dynamics = self.session_bias
+        if self.friction is None:
+            self.friction = self.dynamics
 
     @property
     def final(self) -> np.ndarray:
@@ -215,26 +246,75 @@ def _check_joint(name: str, a: np.ndarray, n: int | None = None) -> np.ndarray:
     return a
 
 
+def _axes(name: str, axes, default: bool = True) -> np.ndarray:
+    if axes is None:
+        return np.full(6, default)
+    a = np.asarray(axes, bool).reshape(-1)
+    if a.shape != (6,):
+        raise ValueError(f"stage_axes[{name!r}]: expected 6 booleans, found shape {a.shape}")
+    return a
+
+
+@dataclass
+class _Terms:
+    """Per-sample model terms of a recording: ``g0`` (N, 7) nominal gravity, ``pinv`` (N, 6, 7)
+    damped pseudo-inverse of the TCP Jacobian transpose, ``Jf`` (N, 6, 7) flange Jacobian, ``R``
+    (N, 3, 3) ``base_R_flange``; with dynamics ``p`` (N, 7) momentum ``M dq`` and ``ctdq`` (N, 7)
+    ``C^T dq`` (observer) or ``tau_inertial`` (N, 7) ``M qdd_f + C dq`` (rnea)."""
+
+    g0: np.ndarray
+    pinv: np.ndarray
+    Jf: np.ndarray
+    R: np.ndarray
+    p: np.ndarray | None = None
+    ctdq: np.ndarray | None = None
+    tau_inertial: np.ndarray | None = None
+
+
 class WrenchEstimator:
     """Estimate the tool-on-environment wrench at the TCP from measured joint torques.
 
     ``model`` the nominal arm (its ``tcp_offset`` sets the TCP); ``payload`` the identified tool
     (None: not removed); ``rff`` a fitted :class:`RffRidge` on ``[q, dq]`` (14,) -> wrench bias (6,)
     (None: not removed); ``damping`` ``mu`` of the pseudo-inverse (m-scaled, 1e-3 keeps the
-    error below 1e-4 relative away from singularities).
+    error below 1e-4 relative away from singularities). ``dynamics`` a
+    :class:`~compliance.identification.dynamics.DynamicsConfig` (None: the paper's static estimator)
+    and ``friction`` a fitted :class:`~compliance.identification.dynamics.JointFriction` (None: not
+    removed; needs ``dynamics``). ``stage_axes`` {"dynamics", "friction", "rff"} -> (6,) bool, the
+    axes on which each stage is applied (selected on held-out sweeps); missing: every axis.
     """
 
     def __init__(self, model: Fr3Model, payload: PayloadEstimate | None = None, rff: RffRidge | None = None,
-                 damping: float = 1e-3):
+                 damping: float = 1e-3, *, dynamics: DynamicsConfig | None = None,
+                 friction: JointFriction | None = None, stage_axes: dict | None = None):
         if rff is not None and (getattr(rff, "n_features_in_", None) != 2 * N_JOINTS
                                 or getattr(rff, "n_outputs_", None) != 6):
             raise ValueError("rff: expected a fitted RffRidge mapping (q, dq) (14,) to a wrench (6,)")
         if not damping >= 0:
             raise ValueError(f"damping: expected >= 0, found {damping!r}")
+        if friction is not None and dynamics is None:
+            raise ValueError("friction: the friction stage needs a dynamics stage (dynamics=DynamicsConfig())")
+        unknown = set(stage_axes or {}) - {"dynamics", "friction", "rff"}
+        if unknown:
+            raise ValueError(f"stage_axes: expected keys among dynamics, friction, rff, found {sorted(unknown)}")
         self.model = model
         self.payload = payload
         self.rff = rff
         self.damping = float(damping)
+        self.dynamics = dynamics
+        self.friction = friction
+        self.stage_axes = {k: _axes(k, v) for k, v in (stage_axes or {}).items()}
+        self._pm = self._pd = None
+        if dynamics is not None:
+            self._pm, self._pd = payload_model(model, payload)
+
+    @property
+    def variant(self) -> str:
+        """``"paper"`` (static: gravity, payload, bias, RFF) or ``"dynamic:<method>"``."""
+        return "paper" if self.dynamics is None else f"dynamic:{self.dynamics.method}"
+
+    def axes_of(self, stage: str) -> np.ndarray:
+        return self.stage_axes.get(stage, np.ones(6, bool))
 
     def kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Per-sample ``g_0`` (N, 7), TCP Jacobian (N, 6, 7), flange Jacobian (N, 6, 7), ``base_R_flange`` (N, 3, 3)."""
@@ -257,6 +337,31 @@ class WrenchEstimator:
             R[i] = D.oMf[fl].rotation
         return g, Jt, Jf, R
 
+    def _terms(self, q: np.ndarray, dq: np.ndarray) -> _Terms:
+        g0, Jt, Jf, R = self.kinematics(q)
+        terms = _Terms(g0=g0, pinv=self.pseudo_inverse(Jt), Jf=Jf, R=R)
+        if self.dynamics is None:
+            return terms
+        n = q.shape[0]
+        pm, pd = self._pm, self._pd
+        if self.dynamics.method == "observer":
+            p = np.empty((n, N_JOINTS))
+            ctdq = np.empty((n, N_JOINTS))
+            zero = np.zeros(N_JOINTS)
+            for i in range(n):
+                qi, vi = q[i], dq[i]
+                ctdq[i] = pin.computeCoriolisMatrix(pm, pd, qi, vi).T @ vi
+                p[i] = pin.rnea(pm, pd, qi, zero, vi)  # M dq + g
+                p[i] -= pin.computeGeneralizedGravity(pm, pd, qi)
+            terms.p, terms.ctdq = p, ctdq
+        else:
+            qdd = rnea_acceleration(dq, self.dynamics.cutoff_hz, self.dynamics.dt)
+            tau = np.empty((n, N_JOINTS))
+            for i in range(n):
+                tau[i] = pin.rnea(pm, pd, q[i], dq[i], qdd[i]) - pin.computeGeneralizedGravity(pm, pd, q[i])
+            terms.tau_inertial = tau
+        return terms
+
     def _payload_torque(self, Jf: np.ndarray, R: np.ndarray) -> np.ndarray:
         th = self.payload.theta
         g_d = -np.asarray(self.model.model.gravity.linear, dtype=float)
@@ -266,32 +371,54 @@ class WrenchEstimator:
         ang = -np.einsum("nkj,nk->nj", Jf[:, 3:], np.cross(g_d, rc))
         return lin + ang
 
-    def wrench_from_torque(self, J: np.ndarray, tau_ext: np.ndarray) -> np.ndarray:
-        """Damped least-squares wrench (N, 6) with ``J^T w ~ tau_ext``; J (N, 6, 7), tau_ext (N, 7)."""
+    def pseudo_inverse(self, J: np.ndarray) -> np.ndarray:
+        """``(J J^T + mu^2 I)^-1 J`` (N, 6, 7) of TCP Jacobians J (N, 6, 7)."""
         JJt = J @ np.swapaxes(J, 1, 2)
         JJt[:, np.arange(6), np.arange(6)] += self.damping**2
-        return np.linalg.solve(JJt, (J @ tau_ext[:, :, None]))[:, :, 0]
+        return np.linalg.solve(JJt, J)
+
+    def wrench_from_torque(self, J: np.ndarray, tau_ext: np.ndarray) -> np.ndarray:
+        """Damped least-squares wrench (N, 6) with ``J^T w ~ tau_ext``; J (N, 6, 7), tau_ext (N, 7)."""
+        return np.einsum("nij,nj->ni", self.pseudo_inverse(J), tau_ext)
+
+    def observer_torque(self, tau_payload: np.ndarray, terms: _Terms) -> np.ndarray:
+        """Momentum-observer residual (N, 7) from the payload-stage joint torque residual (N, 7)."""
+        cfg = self.dynamics
+        K, dt = cfg.observer_gain, cfg.dt
+        u = tau_payload + terms.ctdq
+        x = np.empty_like(u)
+        x[0] = dt * u[0]
+        x[1:] = dt * u[:-1] - np.diff(terms.p, axis=0)
+        a = 1.0 - K * dt
+        r, _ = lfilter([K], [1.0, -a], x, axis=0, zi=(a * u[0])[None, :])
+        return r
 
     def estimate(self, q: np.ndarray, dq: np.ndarray, tau_J: np.ndarray, *, hold: np.ndarray | None = None,
                  bias: np.ndarray | None = None, rff_axes: np.ndarray | None = None) -> WrenchStages:
-        """All stages for a recording: ``q``, ``dq``, ``tau_J`` (N, 7).
+        """All stages for a recording: ``q``, ``dq``, ``tau_J`` (N, 7), consecutive 1 kHz samples.
 
         The session bias is ``bias`` (6,) when given, else the mean ``payload`` stage over the
         samples selected by ``hold`` (bool (N,) or indices), else zero. ``rff_axes`` (6,) bool
-        limits the RFF correction to the axes where it measurably helped on held-out sweeps
-        (``NoiseFloor.used_corrected``, the paper's Eq. 7 rule); None corrects every axis.
+        overrides ``stage_axes["rff"]``: the axes where the RFF correction measurably helped on
+        held-out sweeps (the paper's Eq. 7 rule). The dynamics stages are causal filters over the
+        samples in order (the observer starts at rest).
         """
         q = _check_joint("q", q)
         n = q.shape[0]
         dq = _check_joint("dq", dq, n)
         tau_J = _check_joint("tau_J", tau_J, n)
-        g, Jt, Jf, R = self.kinematics(q)
-        raw = self.wrench_from_torque(Jt, tau_J - g)
+        terms = self._terms(q, dq)
+        P = terms.pinv
+        raw = np.einsum("nij,nj->ni", P, tau_J - terms.g0)
+        tau_pay = tau_J - terms.g0
         if self.payload is not None:
-            pay = self.wrench_from_torque(Jt, tau_J - g - self._payload_torque(Jf, R))
+            tau_pay = tau_pay - self._payload_torque(terms.Jf, terms.R)
+            pay = np.einsum("nij,nj->ni", P, tau_pay)
         else:
             pay = raw
-        applied = {"payload": self.payload is not None, "session_bias": True, "rff": self.rff is not None}
+        applied = {"variant": self.variant, "payload": self.payload is not None, "session_bias": True,
+                   "dynamics": self.dynamics is not None, "friction": self.friction is not None,
+                   "rff": self.rff is not None}
         if bias is not None:
             b = np.asarray(bias, dtype=float)
             if b.shape != (6,):
@@ -302,13 +429,129 @@ class WrenchEstimator:
             b = np.zeros(6)
             applied["session_bias"] = False
         sb = pay - b
+        dyn = fric = None
+        prev = sb
+        if self.dynamics is not None:
+            if self.dynamics.method == "observer":
+                tau_dyn = self.observer_torque(tau_pay, terms)
+            else:
+                tau_dyn = tau_pay - terms.tau_inertial
+            ax = self.axes_of("dynamics")
+            dyn = np.where(ax, np.einsum("nij,nj->ni", P, tau_dyn) - b, sb)
+            applied["dynamics_axes"] = ax.tolist()
+            prev = dyn
+            if self.friction is not None:
+                tf = self.friction.torque(dq)
+                if self.dynamics.method == "observer":
+                    tf = ObserverFilter(self.dynamics.observer_gain, self.dynamics.dt).filter(tf)
+                ax = self.axes_of("friction")
+                fric = dyn - np.einsum("nij,nj->ni", P, tf) * ax
+                applied["friction_axes"] = ax.tolist()
+                prev = fric
         if self.rff is not None:
-            axes = np.ones(6, bool) if rff_axes is None else np.asarray(rff_axes, bool).reshape(6)
-            rff = sb - self.rff.predict(np.hstack([q, dq])) * axes
+            axes = self.axes_of("rff") if rff_axes is None else np.asarray(rff_axes, bool).reshape(6)
+            rff = prev - self.rff.predict(np.hstack([q, dq])) * axes
             applied["rff_axes"] = axes.tolist()
         else:
-            rff = sb
-        return WrenchStages(raw=raw, payload=pay, session_bias=sb, rff=rff, bias=b, applied=applied)
+            rff = prev
+        return WrenchStages(raw=raw, payload=pay, session_bias=sb, rff=rff, bias=b, applied=applied,
+                            dynamics=dyn, friction=fric)
+
+    def online(self, bias: np.ndarray | None = None) -> OnlineWrenchEstimator:
+        """The same estimator, causal, one 1 kHz sample at a time (see :class:`OnlineWrenchEstimator`)."""
+        return OnlineWrenchEstimator(self, bias)
+
+
+class OnlineWrenchEstimator:
+    """:class:`WrenchEstimator` run causally, sample by sample, for control loops at 1 kHz.
+
+    ``update(q, dq, tau_J)`` returns the final stage (6,) for that sample: the same numbers as the
+    offline :meth:`WrenchEstimator.estimate` over the same sequence (tested). The session bias is
+    ``bias`` or, when None, set later with :meth:`set_bias` (e.g. the mean of :attr:`payload_stage`
+    over an initial hold). Only the ``"observer"`` dynamics run online (``"rnea"``'s acceleration
+    filter is the rejected alternative).
+    """
+
+    def __init__(self, estimator: WrenchEstimator, bias: np.ndarray | None = None) -> None:
+        dyn = estimator.dynamics
+        if dyn is not None and dyn.method != "observer":
+            raise ValueError(f"OnlineWrenchEstimator: dynamics method {dyn.method!r} does not run online; use 'observer'")
+        self.est = estimator
+        self.bias = np.zeros(6) if bias is None else np.asarray(bias, float).reshape(6).copy()
+        self._ax = {k: estimator.axes_of(k).astype(float) for k in ("dynamics", "friction", "rff")}
+        self._lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        self._zero = np.zeros(N_JOINTS)
+        self._g_d = -np.asarray(estimator.model.model.gravity.linear, dtype=float)
+        if dyn is not None:
+            self._k, self._k_dt, self._a = dyn.observer_gain, dyn.observer_gain * dyn.dt, 1.0 - dyn.observer_gain * dyn.dt
+        self.reset()
+
+    def reset(self) -> None:
+        """Start again at rest (the next sample initialises the observer)."""
+        self._r = self._u_prev = self._p_prev = self._tf = self._tf_prev = None
+        self.payload_stage = np.zeros(6)
+        self.n = 0
+
+    def set_bias(self, bias: np.ndarray) -> None:
+        self.bias = np.asarray(bias, float).reshape(6).copy()
+
+    def update(self, q: np.ndarray, dq: np.ndarray, tau_J: np.ndarray) -> np.ndarray:
+        """Final-stage wrench (6,) N, N m for one sample; :attr:`payload_stage` (6,) is kept too."""
+        est = self.est
+        q = np.asarray(q, float)
+        dq = np.asarray(dq, float)
+        tau_J = np.asarray(tau_J, float)
+        M, D = est.model.model, est.model.data
+        g0 = pin.computeGeneralizedGravity(M, D, q)
+        pin.computeJointJacobians(M, D, q)
+        pin.updateFramePlacements(M, D)
+        Jt = pin.getFrameJacobian(M, D, est.model.tcp_frame_id, self._lwa)
+        tau_pay = tau_J - g0
+        if est.payload is not None:
+            Jf = pin.getFrameJacobian(M, D, est.model.flange_frame_id, self._lwa)
+            tau_pay -= self._payload_torque(Jf, D.oMf[est.model.flange_frame_id].rotation)
+        cfg = est.dynamics
+        cols = [tau_pay]
+        if cfg is not None:
+            pm, pd = est._pm, est._pd
+            u = tau_pay + pin.computeCoriolisMatrix(pm, pd, q, dq).T @ dq
+            p = pin.rnea(pm, pd, q, self._zero, dq) - pin.computeGeneralizedGravity(pm, pd, q)
+            if self._r is None:
+                self._r = u.copy()  # at rest: r_0 = u_0
+            else:
+                self._r = self._a * self._r + self._k * (cfg.dt * self._u_prev - (p - self._p_prev))
+            self._u_prev, self._p_prev = u, p
+            cols.append(self._r)
+            if est.friction is not None:
+                tf = est.friction.torque(dq)
+                self._tf = tf if self._tf is None else self._a * self._tf + self._k_dt * self._tf_prev
+                self._tf_prev = tf
+                cols.append(self._tf)
+        # one solve for every torque: the damped pseudo-inverse applied to each column
+        JJt = Jt @ Jt.T
+        JJt.flat[::7] += est.damping**2
+        W = np.linalg.solve(JJt, Jt @ np.column_stack(cols))
+        self.payload_stage = W[:, 0]
+        w = W[:, 0] - self.bias
+        if cfg is not None:
+            w += self._ax["dynamics"] * (W[:, 1] - self.bias - w)
+            if est.friction is not None:
+                w -= self._ax["friction"] * W[:, 2]
+        if est.rff is not None:
+            rff = est.rff
+            z = (np.concatenate([q, dq]) - rff.mean_) / rff.scale_
+            w -= self._ax["rff"] * (np.sqrt(2.0 / rff.n_features) * np.cos(z @ rff.omega_ + rff.phase_) @ rff.coef_
+                                    + rff.intercept_)
+        self.n += 1
+        return w
+
+    def _payload_torque(self, Jf: np.ndarray, base_R_flange: np.ndarray) -> np.ndarray:
+        th = self.est.payload.theta
+        g_d = self._g_d
+        rc = base_R_flange @ th[1:]
+        gxrc = np.array([g_d[1] * rc[2] - g_d[2] * rc[1], g_d[2] * rc[0] - g_d[0] * rc[2],
+                         g_d[0] * rc[1] - g_d[1] * rc[0]])
+        return Jf[:3].T @ (th[0] * g_d) - Jf[3:].T @ gxrc
 
 
 # -- session bias, RFF fit, noise floor --------------------------------------------------------
@@ -398,6 +641,115 @@ def noise_floor(raw: np.ndarray | list[np.ndarray], corrected: np.ndarray | list
     used = rc < rr
     return NoiseFloor(sigma=np.where(used, rc, rr), rms_raw=rr, rms_corrected=rc, used_corrected=used,
                       n_samples=int(R.shape[0]))
+
+
+def select_stage_axes(held_out: list[WrenchStages], stages: tuple[str, ...] = ("dynamics", "friction", "rff"),
+                      base: str = "session_bias") -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Greedy per-axis stage selection on held-out free-space estimates (any wrench there is error).
+
+    ``held_out`` estimates with every stage applied on every axis. Walking ``stages`` in order, a
+    stage's correction (its difference to the previous stage) is kept on an axis only if it lowers
+    the RMS there. Returns ``(axes, rms)``: per stage (6,) bool, and per stage the (6,) RMS of the
+    selected chain up to it (``rms[base]`` for the starting stage).
+    """
+    if not held_out:
+        raise ValueError("held_out: expected at least one estimate, found none")
+    chain = [base, *stages]
+    cat = {s: np.concatenate([h.stage(s) for h in held_out], 0) for s in chain}
+    cur = cat[base]
+    rms = {base: np.sqrt(np.mean(cur**2, 0))}
+    axes = {}
+    for prev, s in zip(chain[:-1], chain[1:]):
+        cand = cur + (cat[s] - cat[prev])
+        r_cand, r_cur = np.sqrt(np.mean(cand**2, 0)), np.sqrt(np.mean(cur**2, 0))
+        axes[s] = r_cand < r_cur
+        cur = np.where(axes[s], cand, cur)
+        rms[s] = np.sqrt(np.mean(cur**2, 0))
+    return axes, rms
+
+
+@dataclass
+class WrenchDynamicsModel:
+    """The identified dynamics and friction stages of the estimator, and where they apply.
+
+    ``config`` None is the paper's static estimator (no dynamics, no friction). ``stage_axes``
+    {"dynamics", "friction"} -> (6,) bool selected on held-out sweeps; ``heldout_rms`` per stage
+    (6,) RMS of the selected chain on the held-out sweeps; ``alternatives`` per rejected variant
+    its held-out RMS of the friction stage on every axis (``"observer"``, ``"rnea"``).
+    """
+
+    config: DynamicsConfig | None
+    friction: JointFriction | None = None
+    stage_axes: dict = field(default_factory=dict)
+    heldout_rms: dict = field(default_factory=dict)
+    alternatives: dict = field(default_factory=dict)
+
+    @property
+    def variant(self) -> str:
+        return "paper" if self.config is None else f"dynamic:{self.config.method}"
+
+    def estimator(self, model: Fr3Model, payload: PayloadEstimate | None, rff: RffRidge | None = None,
+                  rff_axes: np.ndarray | None = None) -> WrenchEstimator:
+        """The estimator with these stages (``rff_axes`` from :class:`NoiseFloor.used_corrected`)."""
+        axes = dict(self.stage_axes)
+        if rff_axes is not None:
+            axes["rff"] = np.asarray(rff_axes, bool)
+        return WrenchEstimator(model, payload, rff, dynamics=self.config, friction=self.friction, stage_axes=axes)
+
+    def to_dict(self) -> dict:
+        return {"variant": self.variant, "config": None if self.config is None else self.config.to_dict(),
+                "friction": None if self.friction is None else self.friction.to_dict(),
+                "stage_axes": {k: np.asarray(v).tolist() for k, v in self.stage_axes.items()},
+                "heldout_rms": {k: np.asarray(v).tolist() for k, v in self.heldout_rms.items()},
+                "alternatives": {k: np.asarray(v).tolist() for k, v in self.alternatives.items()}}
+
+
+def _fit_friction(model, payload, config, train, v_smooth) -> JointFriction:
+    est = WrenchEstimator(model, payload, dynamics=config)
+    dqs, residuals = [], []
+    for q, dq, tau, _ in train:
+        terms = est._terms(_check_joint("q", q), _check_joint("dq", dq))
+        tau_pay = _check_joint("tau_J", tau) - terms.g0
+        if payload is not None:
+            tau_pay = tau_pay - est._payload_torque(terms.Jf, terms.R)
+        if config.method == "observer":
+            residuals.append(est.observer_torque(tau_pay, terms))
+        else:
+            residuals.append(tau_pay - terms.tau_inertial)
+        dqs.append(dq)
+    lowpass = ObserverFilter(config.observer_gain, config.dt) if config.method == "observer" else None
+    return fit_joint_friction(dqs, residuals, v_smooth=v_smooth, lowpass=lowpass)
+
+
+def identify_wrench_dynamics(model: Fr3Model, payload: PayloadEstimate | None, train: list, held_out: list,
+                             config: DynamicsConfig | None = None, *, v_smooth: float = 0.02) -> WrenchDynamicsModel:
+    """Fit joint friction on free-space ``train`` sessions and select the dynamics and friction
+    stages per axis on ``held_out`` ones.
+
+    Sessions are ``(q, dq, tau_J, hold)`` tuples ((N, 7) arrays and the initial-hold mask or None).
+    ``config`` the dynamics (default the observer). The other variant (``"rnea"`` beside the
+    observer) is fitted the same way and its held-out RMS of the friction stage on every axis is
+    reported beside the chosen one's in ``alternatives``.
+    """
+    config = config or DynamicsConfig()
+    if not train or not held_out:
+        raise ValueError(f"identify_wrench_dynamics: expected training and held-out free-space sessions, "
+                         f"found {len(train)} and {len(held_out)}")
+    alternatives = {}
+    chosen = None
+    other = "rnea" if config.method == "observer" else "observer"
+    for cfg in (config, DynamicsConfig(method=other, observer_gain=config.observer_gain, cutoff_hz=config.cutoff_hz,
+                                       dt=config.dt)):
+        friction = _fit_friction(model, payload, cfg, train, v_smooth)
+        full = WrenchEstimator(model, payload, dynamics=cfg, friction=friction)
+        held = [full.estimate(q, dq, tau, hold=hold) for q, dq, tau, hold in held_out]
+        alternatives[cfg.method] = np.sqrt(np.mean(np.concatenate([h.friction for h in held]) ** 2, 0))
+        if chosen is None:
+            chosen = friction, held
+    friction, held = chosen
+    axes, rms = select_stage_axes(held, stages=("dynamics", "friction"))
+    return WrenchDynamicsModel(config=config, friction=friction, stage_axes=axes, heldout_rms=rms,
+                               alternatives=alternatives)
 
 
 def stage_rmse(stages: WrenchStages, truth: np.ndarray, mask: np.ndarray | None = None) -> dict[str, np.ndarray]:

@@ -1,0 +1,194 @@
+"""Rigid-body dynamics and joint friction for the sensorless wrench (beyond the paper).
+
+The FR3's link-side torque sensors read
+
+    tau_J = g(q) + M(q) qdd + C(q, dq) dq + tau_fric(dq) + J^T w
+
+(``w`` the wrench by the tool on the environment). The paper's static estimator removes only
+``g``; wiping excites the inertial and friction terms, which it reads as contact. Two ways to
+remove the dynamics from the nominal model (with the identified payload added to link 7):
+
+* ``"observer"`` (default): the generalized-momentum observer of sensorless collision detection.
+  With ``p = M dq`` and ``dp/dt = M qdd + (C + C^T) dq``, the residual
+  ``r_k = a r_{k-1} + K (dt u_{k-1} - (p_k - p_{k-1}))``, ``u = tau_J - g + C^T dq``,
+  ``a = 1 - K dt``, is a first-order low-pass (gain ``K`` rad/s) of ``J^T w + tau_fric``. It needs no
+  joint acceleration, and its one gain sets the bandwidth.
+* ``"rnea"``: ``tau_J - g - M qdd_f - C dq`` with ``qdd_f`` the causal second-order Butterworth
+  low-pass (``cutoff_hz``) of the backward difference of ``dq``. The filter lag of ``qdd_f`` against
+  the instantaneous torque shows as error in fast motion; it is kept as the alternative measured
+  against the observer (``benchmarks/bench_wrench.py``).
+
+Joint friction ``tau_fric,j = f_v,j dq_j + f_c,j tanh(dq_j / v_s)`` (viscous, smooth Coulomb) is
+identified by linear least squares on free-space sweeps, where ``w = 0``: the dynamics residual is
+friction plus a per-session constant offset (the torque sensors' drift), both fitted together.
+Under the observer the friction regressors pass through the same low-pass as the residual.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+from scipy.signal import butter, lfilter
+
+from compliance.identification.payload import PayloadEstimate
+from compliance.robot_model import N_JOINTS, Fr3Model
+
+__all__ = [
+    "DYNAMICS_METHODS",
+    "DynamicsConfig",
+    "JointFriction",
+    "fit_joint_friction",
+    "payload_model",
+    "ObserverFilter",
+]
+
+DYNAMICS_METHODS = ("observer", "rnea")
+
+
+@dataclass(frozen=True)
+class DynamicsConfig:
+    """How the rigid-body dynamics are removed.
+
+    ``method`` ``"observer"`` or ``"rnea"``; ``observer_gain`` K (1/s) of the momentum observer
+    (50 /s: an 8 Hz bandwidth, above the wiping strokes' 0.5-2 Hz and below the 1 kHz sensor
+    noise); ``cutoff_hz`` of the ``"rnea"`` acceleration filter; ``dt`` the sample period (s).
+    """
+
+    method: str = "observer"
+    observer_gain: float = 50.0
+    cutoff_hz: float = 10.0
+    dt: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if self.method not in DYNAMICS_METHODS:
+            raise ValueError(f"DynamicsConfig.method: expected one of {DYNAMICS_METHODS}, found {self.method!r}")
+        if not 0 < self.observer_gain * self.dt < 1:
+            raise ValueError(f"DynamicsConfig.observer_gain: expected 0 < K dt < 1, found K = {self.observer_gain} "
+                             f"1/s at dt = {self.dt} s")
+        if not 0 < self.cutoff_hz < 0.5 / self.dt:
+            raise ValueError(f"DynamicsConfig.cutoff_hz: expected in (0, {0.5 / self.dt}) Hz, found {self.cutoff_hz}")
+
+    def to_dict(self) -> dict:
+        return {"method": self.method, "observer_gain": self.observer_gain, "cutoff_hz": self.cutoff_hz, "dt": self.dt}
+
+
+def payload_model(model: Fr3Model, payload: PayloadEstimate | None) -> tuple[pin.Model, pin.Data]:
+    """A copy of the nominal pinocchio model with the identified payload added to link 7.
+
+    The payload is a point mass at its identified CoM (its own rotational inertia is unknown from
+    static poses and negligible against the arm's at wiping speeds).
+    """
+    pm = model.model.copy()
+    if payload is not None:
+        flange = model.model.frames[model.flange_frame_id]
+        c_joint = flange.placement.act(np.asarray(payload.com, float))
+        jid = flange.parentJoint
+        pm.inertias[jid] = pm.inertias[jid] + pin.Inertia(float(payload.mass), c_joint, np.zeros((3, 3)))
+    return pm, pm.createData()
+
+
+class ObserverFilter:
+    """The observer's low-pass ``y_k = a y_{k-1} + K dt x_{k-1}`` (one-sample delay, unit DC gain),
+    started at rest (``y_{-1} = x_{-1} = x_0``). Offline on (N, d) arrays; the online form is
+    :meth:`step`."""
+
+    def __init__(self, gain: float, dt: float) -> None:
+        self.k_dt = float(gain) * float(dt)
+        self.a = 1.0 - self.k_dt
+
+    def filter(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, float)
+        if x.shape[0] == 0:
+            return x.copy()
+        prev = np.empty_like(x)
+        prev[0] = x[0]
+        prev[1:] = x[:-1]
+        y, _ = lfilter([self.k_dt], [1.0, -self.a], prev, axis=0, zi=(self.a * x[0])[None, ...])
+        return y
+
+    def step(self, y_prev: np.ndarray, x_prev: np.ndarray) -> np.ndarray:
+        return self.a * y_prev + self.k_dt * x_prev
+
+
+def rnea_acceleration(dq: np.ndarray, cutoff_hz: float, dt: float) -> np.ndarray:
+    """Causal filtered joint acceleration (N, 7): Butterworth(2) low-pass of the backward difference."""
+    d = np.zeros_like(dq)
+    d[1:] = np.diff(dq, axis=0) / dt
+    b, a = butter(2, cutoff_hz * 2.0 * dt)
+    return lfilter(b, a, d, axis=0)
+
+
+@dataclass
+class JointFriction:
+    """Per-joint viscous and smooth Coulomb friction (link side), fitted on free-space sweeps.
+
+    ``viscous`` (7,) N m s/rad, ``coulomb`` (7,) N m, ``v_smooth`` rad/s (tanh width);
+    ``rms_before``/``rms_after`` (7,) N m the fit's training residual; ``n_samples``.
+    """
+
+    viscous: np.ndarray
+    coulomb: np.ndarray
+    v_smooth: float
+    rms_before: np.ndarray
+    rms_after: np.ndarray
+    n_samples: int
+
+    def regressors(self, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        dq = np.asarray(dq, float)
+        return dq, np.tanh(dq / self.v_smooth)
+
+    def torque(self, dq: np.ndarray) -> np.ndarray:
+        """Friction torque (..., 7) N m at joint velocities ``dq`` (..., 7) rad/s."""
+        v, s = self.regressors(dq)
+        return self.viscous * v + self.coulomb * s
+
+    def to_dict(self) -> dict:
+        return {"viscous": self.viscous.tolist(), "coulomb": self.coulomb.tolist(), "v_smooth": self.v_smooth,
+                "rms_before": self.rms_before.tolist(), "rms_after": self.rms_after.tolist(),
+                "n_samples": self.n_samples}
+
+
+def fit_joint_friction(dq: list[np.ndarray], residual: list[np.ndarray], *, v_smooth: float = 0.02,
+                       lowpass: ObserverFilter | None = None) -> JointFriction:
+    """Least-squares friction from free-space sessions.
+
+    ``dq`` and ``residual`` lists of per-session (N_s, 7) arrays: joint velocities (rad/s) and the
+    dynamics-stage joint torque residual (N m), where friction and a constant offset per session
+    are all that is left. ``lowpass`` the filter the residual went through (the observer's), applied
+    to the regressors too; None for an unfiltered residual.
+    """
+    if len(dq) != len(residual) or not dq:
+        raise ValueError(f"dq, residual: expected equal non-empty lists of sessions, found {len(dq)} and {len(residual)}")
+    if not v_smooth > 0:
+        raise ValueError(f"v_smooth: expected > 0 rad/s, found {v_smooth}")
+    n_s = len(dq)
+    regs, ys = [], []
+    for i, (v, r) in enumerate(zip(dq, residual)):
+        v, r = np.asarray(v, float), np.asarray(r, float)
+        if v.ndim != 2 or v.shape[1] != N_JOINTS or r.shape != v.shape:
+            raise ValueError(f"session {i}: expected dq and residual of shape (N, {N_JOINTS}), found {v.shape} and {r.shape}")
+        a_v, a_c = v, np.tanh(v / v_smooth)
+        if lowpass is not None:
+            a_v, a_c = lowpass.filter(a_v), lowpass.filter(a_c)
+        regs.append((a_v, a_c, i))
+        ys.append(r)
+    n = sum(y.shape[0] for y in ys)
+    viscous, coulomb = np.zeros(N_JOINTS), np.zeros(N_JOINTS)
+    before, after = np.zeros(N_JOINTS), np.zeros(N_JOINTS)
+    for j in range(N_JOINTS):
+        A = np.zeros((n, 2 + n_s))
+        y = np.empty(n)
+        s = 0
+        for (a_v, a_c, i), r in zip(regs, ys):
+            e = s + r.shape[0]
+            A[s:e, 0], A[s:e, 1], A[s:e, 2 + i], y[s:e] = a_v[:, j], a_c[:, j], 1.0, r[:, j]
+            s = e
+        x = np.linalg.lstsq(A, y, rcond=None)[0]
+        viscous[j], coulomb[j] = x[0], x[1]
+        offsets = A[:, 2:] @ x[2:]
+        before[j] = np.sqrt(np.mean((y - offsets) ** 2))
+        after[j] = np.sqrt(np.mean((y - A @ x) ** 2))
+    return JointFriction(viscous=viscous, coulomb=coulomb, v_smooth=float(v_smooth), rms_before=before,
+                         rms_after=after, n_samples=int(n))

@@ -1,0 +1,216 @@
+"""Dynamics (momentum observer, filtered RNEA) and joint friction stages of the wrench estimate."""
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from compliance.identification.dynamics import (
+    DynamicsConfig,
+    JointFriction,
+    ObserverFilter,
+    fit_joint_friction,
+    payload_model,
+)
+from compliance.identification.payload import PayloadEstimate
+from compliance.identification.wrench import (
+    WrenchEstimator,
+    WrenchStages,
+    identify_wrench_dynamics,
+    initial_hold_mask,
+    select_stage_axes,
+)
+from compliance.robot_model import Q_HOME, Fr3Model
+
+DT = 1e-3
+
+
+def _payload(mass=0.42, com=(0.012, -0.008, 0.04)):
+    com = np.asarray(com)
+    theta = np.concatenate([[mass], mass * com])
+    return PayloadEstimate(mass=mass, com=com, theta=theta, residuals=np.zeros((1, 7)), rms_residual=0.0,
+                           condition_number=1.0, scaled_condition_number=1.0, singular_values=np.ones(4), n_poses=15)
+
+
+def _trajectory(n, seed=0, amp=0.3):
+    """Smooth joint motion: q, dq, qdd (N, 7), analytic."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * DT
+    w = 2 * np.pi * rng.uniform(0.3, 1.2, 7)
+    ph = rng.uniform(0, 2 * np.pi, 7)
+    q = Q_HOME + amp * np.sin(w * t[:, None] + ph)
+    dq = amp * w * np.cos(w * t[:, None] + ph)
+    qdd = -amp * w**2 * np.sin(w * t[:, None] + ph)
+    return t, q, dq, qdd
+
+
+def _link_torque(model, payload, q, dq, qdd, wrench, friction=None):
+    """What link-side sensors read: rigid-body dynamics with the payload, friction and J^T w."""
+    pm, pd = payload_model(model, payload)
+    tau = np.empty_like(q)
+    for i in range(q.shape[0]):
+        J = pin.computeFrameJacobian(pm, pd, q[i], model.tcp_frame_id, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        tau[i] = pin.rnea(pm, pd, q[i], dq[i], qdd[i]) + J.T @ wrench[i]
+    if friction is not None:
+        tau += friction.torque(dq)
+    return tau
+
+
+@pytest.fixture(scope="module")
+def model():
+    return Fr3Model(tcp_offset=0.065)
+
+
+def test_observer_filter_is_a_unit_gain_lowpass_and_steps_like_the_offline_filter():
+    f = ObserverFilter(gain=50.0, dt=DT)
+    x = np.zeros((400, 2))
+    x[100:] = [1.0, -2.0]
+    y = f.filter(x)
+    assert np.all(y[:101] == 0.0)  # one-sample delay: nothing before the step has passed
+    # first order with time constant 1/K = 20 ms: 63 % after 20 samples, ~1 after 10 time constants
+    np.testing.assert_allclose(y[120], [1 - (1 - 0.05) ** 20, -2 * (1 - (1 - 0.05) ** 20)], rtol=1e-12)
+    np.testing.assert_allclose(y[-1], [1.0, -2.0], atol=1e-6)
+    on = [x[0].copy()]
+    for k in range(1, 400):
+        on.append(f.step(on[-1], x[k - 1]))
+    np.testing.assert_allclose(np.array(on), y, atol=1e-13)
+
+
+def test_friction_fit_recovers_viscous_and_coulomb_coefficients():
+    rng = np.random.default_rng(1)
+    true = JointFriction(viscous=rng.uniform(0.05, 0.3, 7), coulomb=rng.uniform(0.05, 0.2, 7), v_smooth=0.02,
+                         rms_before=np.zeros(7), rms_after=np.zeros(7), n_samples=0)
+    lp = ObserverFilter(50.0, DT)
+    dqs, res = [], []
+    for s in range(2):
+        _, _, dq, _ = _trajectory(3000, seed=s)
+        dqs.append(dq)
+        res.append(lp.filter(true.torque(dq)) + rng.normal(0, 0.1, 7))  # per-session sensor offset
+    fit = fit_joint_friction(dqs, res, v_smooth=0.02, lowpass=lp)
+    np.testing.assert_allclose(fit.viscous, true.viscous, atol=1e-9)
+    np.testing.assert_allclose(fit.coulomb, true.coulomb, atol=1e-9)
+    assert np.all(fit.rms_after < 1e-9) and np.all(fit.rms_before > 1e-3)
+
+
+def test_friction_fit_rejects_mismatched_sessions():
+    with pytest.raises(ValueError, match="session 0"):
+        fit_joint_friction([np.zeros((10, 7))], [np.zeros((10, 6))])
+    with pytest.raises(ValueError, match="non-empty"):
+        fit_joint_friction([], [])
+
+
+@pytest.mark.parametrize("method", ["observer", "rnea"])
+def test_dynamics_stage_recovers_the_external_wrench_during_fast_motion(model, method):
+    """Exact model: the static estimate reads the arm's inertia as contact, the dynamics stage does not."""
+    pay = _payload()
+    n = 3000
+    t, q, dq, qdd = _trajectory(n, seed=3)
+    w = np.zeros((n, 6))
+    w[:, 2] = 5.0 + 3.0 * np.sin(2 * np.pi * 0.7 * t)  # a slow normal force
+    fr = JointFriction(viscous=np.full(7, 0.2), coulomb=np.full(7, 0.15), v_smooth=0.02,
+                       rms_before=np.zeros(7), rms_after=np.zeros(7), n_samples=0)
+    tau = _link_torque(model, pay, q, dq, qdd, w, fr)
+    cfg = DynamicsConfig(method=method)
+    st = WrenchEstimator(model, pay, dynamics=cfg, friction=fr).estimate(q, dq, tau)
+    ref = ObserverFilter(cfg.observer_gain, DT).filter(w) if method == "observer" else w
+    late = slice(500, None)
+    err_static = np.sqrt(np.mean((st.session_bias - w)[late, :3] ** 2))
+    err = np.sqrt(np.mean((st.friction - ref)[late, :3] ** 2))
+    assert err_static > 1.0  # inertia and friction read as newtons of contact
+    if method == "observer":
+        assert err < 0.05 * err_static  # exact up to its Euler step (the torque of a sample acts until the next)
+    else:
+        assert err < 0.15 * err_static  # the acceleration filter's lag remains
+
+
+def test_online_estimator_equals_the_offline_one_sample_for_sample(model):
+    pay = _payload()
+    n = 1500
+    _, q, dq, qdd = _trajectory(n, seed=5)
+    tau = _link_torque(model, pay, q, dq, qdd, np.zeros((n, 6))) + np.random.default_rng(0).normal(0, 0.05, (n, 7))
+    fr = JointFriction(viscous=np.full(7, 0.1), coulomb=np.full(7, 0.1), v_smooth=0.02,
+                       rms_before=np.zeros(7), rms_after=np.zeros(7), n_samples=0)
+    from compliance.identification.wrench import fit_bias_model
+
+    rff = fit_bias_model(q, dq, np.random.default_rng(1).normal(0, 0.2, (n, 6)), n_features=64)
+    axes = {"dynamics": [1, 1, 1, 0, 1, 1], "friction": [1, 0, 1, 1, 1, 1], "rff": [0, 1, 0, 1, 0, 0]}
+    est = WrenchEstimator(model, pay, rff, dynamics=DynamicsConfig(), friction=fr, stage_axes=axes)
+    bias = np.array([0.3, -0.2, 0.1, 0.01, 0.0, -0.02])
+    off = est.estimate(q, dq, tau, bias=bias)
+    on = est.online(bias=bias)
+    out = np.array([on.update(q[i], dq[i], tau[i]) for i in range(n)])
+    np.testing.assert_allclose(out, off.final, atol=1e-9)
+    np.testing.assert_allclose(on.payload_stage, off.payload[-1], atol=1e-9)
+    with pytest.raises(ValueError, match="does not run online"):
+        WrenchEstimator(model, pay, dynamics=DynamicsConfig(method="rnea")).online()
+
+
+def test_paper_estimator_repeats_the_session_bias_stage(model):
+    _, q, dq, qdd = _trajectory(200)
+    tau = _link_torque(model, None, q, dq, qdd, np.zeros((200, 6)))
+    st = WrenchEstimator(model).estimate(q, dq, tau)
+    assert st.dynamics is st.session_bias and st.friction is st.session_bias
+    assert WrenchEstimator(model).variant == "paper"
+    with pytest.raises(ValueError, match="needs a dynamics stage"):
+        WrenchEstimator(model, friction=JointFriction(np.zeros(7), np.zeros(7), 0.02, np.zeros(7), np.zeros(7), 0))
+
+
+def _stages(sb, dyn, fric, rff):
+    z = np.zeros(6)
+    return WrenchStages(raw=sb, payload=sb, session_bias=sb, dynamics=dyn, friction=fric, rff=rff, bias=z, applied={})
+
+
+def test_stage_selection_keeps_a_correction_only_where_it_lowers_the_rms():
+    rng = np.random.default_rng(2)
+    base = rng.normal(0, 1.0, (1000, 6))
+    noise = rng.normal(0, 0.1, (1000, 6))
+    dyn = base * np.array([0.2, 0.2, 0.2, 1.5, 0.2, 0.2])  # helps everywhere but tx
+    fric = dyn + noise * np.array([0, 0, 0, 0, 0, 30])  # hurts tz only
+    rff = fric * np.array([0.5, 1, 1, 1, 1, 1])  # helps fx
+    axes, rms = select_stage_axes([_stages(base, dyn, fric, rff)])
+    np.testing.assert_array_equal(axes["dynamics"], [1, 1, 1, 0, 1, 1])
+    np.testing.assert_array_equal(axes["rff"][0], True)
+    assert not axes["friction"][5]
+    assert np.all(rms["rff"] <= rms["session_bias"] + 1e-12)
+
+
+@pytest.mark.slow
+def test_on_the_simulated_rig_each_stage_lowers_the_held_out_error():
+    """MuJoCo rig: without mismatch the dynamics stage brings free-space motion to the sensor's noise;
+    with the simulator's mismatch and friction, friction identified on one sweep generalises to another."""
+    from hardware.fake import MemorySink
+    from hardware.mujoco_fr3 import MujocoRig, MujocoRigConfig
+    from compliance.session import SessionSpec
+
+    def sweep(rig, seed, held_out=False):
+        sink = MemorySink()
+        rig.record_session(SessionSpec(f"sweep-{seed}", "free_space_sweep", seed=seed, duration_s=6.0, speed="fast",
+                                       cameras=False, held_out=held_out), sink)
+        rec = sink.to_recording()
+        hold = initial_hold_mask(rec["phase"], rec.t, still_phases=(0, 1))
+        return rec["follower.q"], rec["follower.dq"], rec["follower.tau_J"], hold
+
+    exact = MujocoRig(MujocoRigConfig(cameras=[], model_mismatch=False))
+    exact.connect()
+    er = exact.scene.eraser
+    pay = _payload(er.mass, er.com_flange)
+    model = Fr3Model(exact.tcp_offset)
+    q, dq, tau, hold = sweep(exact, 11)
+    st = WrenchEstimator(model, pay, dynamics=DynamicsConfig()).estimate(q, dq, tau, hold=hold)
+    moving = ~hold
+    noise = np.sqrt(np.mean(st.dynamics[hold, :3] ** 2, 0))  # the sensor alone, arm still
+    static = np.sqrt(np.mean(st.session_bias[moving, :3] ** 2, 0))
+    dynamic = np.sqrt(np.mean(st.dynamics[moving, :3] ** 2, 0))
+    assert np.all(static > 3 * dynamic)
+    assert np.all(dynamic < 2.0 * noise + 0.1)  # moving reads like still, up to the drift
+
+    rig = MujocoRig(MujocoRigConfig(cameras=[]))
+    rig.connect()
+    model = Fr3Model(rig.tcp_offset)
+    er = rig.scene.eraser
+    dyn = identify_wrench_dynamics(model, _payload(er.mass, er.com_flange), [sweep(rig, 12)], [sweep(rig, 13, True)])
+    r = dyn.heldout_rms
+    assert np.all(r["dynamics"][:3] < r["session_bias"][:3])
+    assert np.all(r["friction"][:3] < r["dynamics"][:3])
+    assert np.linalg.norm(r["friction"][:3]) < 0.6 * np.linalg.norm(r["dynamics"][:3])  # friction: the larger term
+    alt = dyn.alternatives
+    assert np.linalg.norm(alt["observer"][:3]) < np.linalg.norm(alt["rnea"][:3])
