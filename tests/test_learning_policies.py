@@ -272,3 +272,61 @@ def test_registry_resolves_the_compliance_types():
     for t in POLICY_TYPES:
         assert t in PreTrainedConfig.get_known_choices()
         assert get_policy_class(t).name == t
+
+
+def test_embed_prefix_is_lerobots_composed_of_frozen_parts(data):
+    from lerobot.policies.smolvla.modeling_smolvla import VLAFlowMatching
+
+    _, policy, _, _, batch = make(data, "compliance_smolvla")
+    images, img_masks = policy.prepare_images(batch)
+    args = (images, img_masks, batch["observation.language.tokens"], batch["observation.language.attention_mask"])
+    state = policy.prepare_state(batch)
+    ours = policy.model.embed_prefix(*args, state=state)
+    ref = VLAFlowMatching.embed_prefix(policy.model, *args, state=state)
+    for a, b in zip(ours, ref, strict=True):
+        assert a.dtype == b.dtype and torch.equal(a, b)
+    # The batch-level prefix takes the frozen parts from the batch when they are there.
+    parts = policy.frozen_prefix_parts(batch)
+    cached = dict(batch, **dict(zip(
+        ("observation.prefix.image_embs", "observation.prefix.image_pad",
+         "observation.prefix.lang_embs", "observation.prefix.lang_pad"), parts, strict=True)))
+    del cached["observation.images.scene"], cached["observation.images.wrist"]
+    for a, b in zip(policy.embed_prefix(cached), ref, strict=True):
+        assert torch.equal(a, b)
+
+
+def test_masked_and_constant_log_k_axes_keep_inputs_and_loss_bounded(data):
+    """Synthetic labels: rotations all masked, x and y constant (ln 150) with filler 0 where masked."""
+    from compliance.learning.training import LOG_K_STD_FLOOR
+
+    meta, stats, _, _ = data
+    std = np.asarray(stats["action"]["std"])[6:12]
+    mean = np.asarray(stats["action"]["mean"])[6:12]
+    assert std[0] == pytest.approx(LOG_K_STD_FLOOR) and std[1] == pytest.approx(LOG_K_STD_FLOOR)  # constant axes
+    assert mean[3] == 0.0 and std[3] == 1.0  # no valid label: identity normalisation
+    cfg, policy, _, _, batch = make(data, "compliance_smolvla")
+    mask = batch["action.log_k_mask"]
+    assert (~mask[..., 0]).any() and not mask[..., 3].any()
+    raw = batch["action"][..., 6:12]
+    # The preprocessor still maps the filler 0 of a constant axis far out: (0 - ln 150) / 0.1 = -50.
+    assert raw[..., 0][~mask[..., 0]].min() < -40
+    targets = policy._flow_targets(batch)
+    log_k = targets[..., 6:12]
+    assert torch.isfinite(targets).all()
+    assert torch.equal(log_k[~mask], torch.zeros_like(log_k[~mask]))  # masked -> normalised masked mean
+    assert log_k[..., :2].abs().max() < 1e-4  # constant axes: every valid label sits at the mean
+    assert log_k.abs().max() < 5  # the varying axis (z) stays within a few standard deviations
+    assert targets[..., :6].abs().max() < 10
+    b, h = targets.shape[:2]
+    g = torch.Generator().manual_seed(0)
+    noise = torch.randn(b, h, cfg.max_action_dim, generator=g)
+    for t in (0.05, 0.5, 0.95):
+        time = torch.full((b,), t)
+        x_t = time[:, None, None] * noise + (1 - time[:, None, None]) * targets
+        assert x_t.abs().max() < 10  # the noisy action the expert sees
+        for policy_type in ("compliance_smolvla", "compliance_hybrid"):
+            _, p, _, _, bt = make(data, policy_type)
+            p.eval()
+            loss, info = p.forward(bt, noise=noise, time=time)
+            assert torch.isfinite(loss) and 0 < loss.item() < 10, (policy_type, t, info)
+            assert info["loss_log_k"] < 5

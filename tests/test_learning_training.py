@@ -106,3 +106,78 @@ def test_accelerate_path_matches_the_plain_loop(dataset, tmp_path):
     accel = train("hybrid", root, tmp_path / "accel", prof, seed=1, accelerate=True)
     np.testing.assert_allclose([v for _, v in accel.losses], [v for _, v in plain.losses], rtol=1e-5)
     assert (accel.checkpoint_dir / "model.safetensors").is_file()
+
+
+def test_feature_cache_trains_exactly_like_decoding_every_step(dataset, tmp_path):
+    """Same seed, same batches: the per-frame cache of the frozen VLM features changes no loss."""
+    _, root = dataset
+    prof = TrainProfile(steps=3, batch_size=4, save_every=3, log_every=3, val_every=2, val_frames=12,
+                        config_overrides={"num_steps": 2})
+    runs = {
+        cached: train("ours", root, tmp_path / f"cache{cached}", prof, seed=3, episodes=[0, 1], val_episodes=[2],
+                      feature_cache=cached)
+        for cached in (False, True)
+    }
+    plain, cached = runs[False], runs[True]
+    np.testing.assert_allclose([v for _, v in cached.losses], [v for _, v in plain.losses], rtol=1e-5)
+    assert [s for s, _ in cached.val_losses] == [0, 2, 3] == [s for s, _ in plain.val_losses]
+    np.testing.assert_allclose([v for _, v in cached.val_losses], [v for _, v in plain.val_losses], rtol=1e-5)
+
+
+def test_cache_batch_equals_the_preprocessed_dataset_items(dataset):
+    from compliance.learning.dataset import chunk_delta_timestamps
+    from compliance.learning.frame_cache import FrameFeatureCache
+    from compliance.learning.training import build_policy, prepare_batch, training_stats
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    _, root = dataset
+    meta = LeRobotDatasetMetadata(REPO, root=root)
+    torch.manual_seed(0)
+    _, policy, pre, _ = build_policy("compliance_hybrid", meta, training_stats(meta, root), "cpu", {})
+    ds = LeRobotDataset(REPO, root=root, episodes=[0, 2], delta_timestamps=chunk_delta_timestamps(32))
+    cache = FrameFeatureCache(ds, policy, pre, 32, "cpu", decode_batch=16)
+    rows = [0, 39, 40, 63, 79]  # first, last of episode 0; first, middle, last of episode 2
+    got = cache.batch(rows)
+    ref = prepare_batch(next(iter(torch.utils.data.DataLoader(ds, batch_sampler=[rows]))), pre, "cpu")
+    for key in ("observation.state", "observation.force_history", "action", "action.log_k_mask", "action_is_pad"):
+        assert torch.equal(got[key], ref[key]), key
+    assert got["action_is_pad"][1].sum() == 31 and got["action_is_pad"][4].sum() == 31
+    for a, b in zip(policy.embed_prefix(got), policy.embed_prefix(ref), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)
+    with pytest.raises(IndexError, match=r"rows: expected indices in \[0, 80\)"):
+        cache.batch([80])
+    policy.model.vlm_with_expert.get_vlm_model().connector.requires_grad_(True)
+    with pytest.raises(ValueError, match="feature_cache: the VLM's connector has trainable parameters"):
+        FrameFeatureCache(ds, policy, pre, 32, "cpu")
+
+
+def test_validation_loss_is_logged_written_and_plotted(dataset, tmp_path):
+    import csv
+
+    _, root = dataset
+    prof = TrainProfile(steps=4, batch_size=4, save_every=4, log_every=4, val_every=2, val_frames=8,
+                        config_overrides={"num_steps": 2})
+    lines = []
+    res = train("fixed_k", root, tmp_path / "val", prof, seed=0, episodes=[0, 1], val_episodes=[2], log_fn=lines.append)
+    assert [s for s, _ in res.val_losses] == [0, 2, 4] and all(np.isfinite(v) for _, v in res.val_losses)
+    assert res.final_val_loss == res.val_losses[-1][1]
+    assert sum("validation loss" in ln and "8 held-out frames" in ln for ln in lines) == 3
+    rows = list(csv.DictReader(open(res.losses_csv)))
+    assert [r["step"] for r in rows] == ["1", "2", "3", "4"]
+    assert [r["val_loss"] != "" for r in rows] == [False, True, False, True]
+    assert float(rows[3]["val_loss"]) == pytest.approx(res.final_val_loss)
+    assert res.loss_curve_png.stat().st_size > 1000
+
+
+def test_train_config_rejects_bad_settings(tmp_path):
+    with pytest.raises(ValueError, match=r"TrainConfig.val_episodes: expected episodes disjoint .* \[1\]"):
+        TrainConfig("ours", tmp_path, REPO, tmp_path, episodes=[0, 1], val_episodes=[1, 2])
+    with pytest.raises(ValueError, match="TrainConfig.profile: expected one of"):
+        TrainConfig("ours", tmp_path, REPO, tmp_path, profile="huge")
+    with pytest.raises(ValueError, match="TrainConfig.steps: expected >= 1, found 0"):
+        TrainConfig("ours", tmp_path, REPO, tmp_path, steps=0)
+    with pytest.raises(TypeError, match="config: expected a TrainConfig"):
+        train_policy("ours")
+    cfg = TrainConfig("ours", tmp_path, REPO, tmp_path, episodes=np.array([3, 1]), steps=7)
+    assert cfg.episodes == (3, 1) and cfg.resolved_profile().steps == 7
