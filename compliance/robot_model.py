@@ -99,15 +99,3 @@ class Fr3Model:
         """Nominal joint-space inertia matrix (7, 7)."""
         M = pin.crba(self.model, self.data, q)
         return np.triu(M) + np.triu(M, 1).T
-
-
-def pose_from_transform(T: np.ndarray) -> np.ndarray:
-    """``[p, rotvec]`` (6,) from a homogeneous transform (4, 4)."""
-    return np.concatenate([T[:3, 3], pin.log3(T[:3, :3])])
-
-
-def quaternion_xyzw_from_rotvec(rotvec: np.ndarray) -> np.ndarray:
-    """Unit quaternion ``[x, y, z, w]`` (..., 4) from rotation vectors (..., 3)."""
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_rotvec(np.asarray(rotvec)).as_quat()

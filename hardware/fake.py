@@ -20,8 +20,8 @@ from importlib.metadata import PackageNotFoundError, version
 from typing import Any
 
 import numpy as np
-import pinocchio as pin
 
+from compliance.control.rotations import pose7_from_transform
 from compliance.robot_model import Q_HOME, Fr3Model
 from compliance.session import (
     CameraStream,
@@ -207,9 +207,9 @@ class FakeRig(BilateralRig):
         assert model is not None
         std = self.config.tau_noise_std
         noise = self._rng.normal(0.0, std, (2, N_JOINTS)) if std > 0 else np.zeros((2, N_JOINTS))
-        self._pose_l = _pose7(model.tcp_transform(self._ql))
+        self._pose_l = pose7_from_transform(model.tcp_transform(self._ql))
         self._tau_l = model.gravity(self._ql) + noise[0]
-        self._pose_f = _pose7(model.tcp_transform(self._qf))
+        self._pose_f = pose7_from_transform(model.tcp_transform(self._qf))
         self._wrench_f = np.zeros(6)
         tau_f = model.gravity(self._qf)
         if normal_force > 0:
@@ -472,11 +472,3 @@ class MemorySink:
             complete=self.closed is not None and self.closed[0],
             events=list(self.events),
         )
-
-
-def _pose7(T: np.ndarray) -> np.ndarray:
-    """``[x, y, z, qx, qy, qz, qw]`` (7,) of a homogeneous transform, ``qw >= 0``."""
-    q = pin.Quaternion(T[:3, :3]).coeffs()  # [x, y, z, w]
-    if q[3] < 0:
-        q = -q
-    return np.concatenate([T[:3, 3], q])

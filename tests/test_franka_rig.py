@@ -305,7 +305,7 @@ def test_server_killed_mid_session_leaves_readable_incomplete_file(tmp_path):
 
 
 def test_compliance_controller_rollout_holds_the_target_pose(connected):
-    from hardware.mujoco_fr3.evaluation.simrig import pose6_from_pose7_one
+    from compliance.control.rotations import pose6_from_pose7_one
     from hardware.franka.compliance_rollout import compliance_step_fn
 
     s0 = connected.read_state()

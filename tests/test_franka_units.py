@@ -8,11 +8,12 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from compliance.control.rotations import quat_xyzw_from_matrix as quat_xyzw
 from compliance.robot_model import Q_HOME, Fr3Model, fr3_urdf_path
 from compliance.session import Phase
 from hardware.franka.config import FrankaRigConfig
 from hardware.franka.errors import FrankaConfigError, SameAddressError
-from hardware.franka.loop import CommandMode, DualArmLoop, StateReader, TimingStats, quat_xyzw
+from hardware.franka.loop import CommandMode, DualArmLoop, StateReader, TimingStats
 from hardware.franka.programs import plan_calibration, plan_sweep
 from hardware.franka.safety import (
     ContactMonitor,

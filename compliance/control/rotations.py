@@ -26,6 +26,11 @@ __all__ = [
     "average_quaternions",
     "average_rotvecs",
     "rotate_6d",
+    "pose6_from_pose7",
+    "pose6_from_pose7_one",
+    "pose7_from_pose6_one",
+    "pose7_from_transform",
+    "quat_xyzw_from_matrix",
 ]
 
 
@@ -141,6 +146,54 @@ def rotate_6d(R: np.ndarray, v: np.ndarray) -> np.ndarray:
     out[:3] = R @ v[:3]
     out[3:] = R @ v[3:]
     return out
+
+
+def pose6_from_pose7(poses: np.ndarray) -> np.ndarray:
+    """``[p, rotvec]`` (N, 6) from recorded ``[p, qx, qy, qz, qw]`` (N, 7)."""
+    a = np.asarray(poses, dtype=float)
+    if a.ndim != 2 or a.shape[1] != 7:
+        raise ValueError(f"poses: expected shape (N, 7) [x, y, z, qx, qy, qz, qw], found {a.shape}")
+    qn = np.linalg.norm(a[:, 3:], axis=1)
+    if np.any(np.abs(qn - 1.0) > 1e-3):
+        raise ValueError(f"poses: expected unit quaternions, found norms in [{qn.min():.4g}, {qn.max():.4g}]")
+    return np.hstack([a[:, :3], Rotation.from_quat(a[:, 3:] / qn[:, None]).as_rotvec()])
+
+
+def pose6_from_pose7_one(pose7: np.ndarray) -> np.ndarray:
+    """``[p, rotvec]`` (6,) from ``[p, qx, qy, qz, qw]`` (7,); a few microseconds, for 1 kHz loops."""
+    p = np.asarray(pose7, dtype=float)
+    x, y, z, w = p[3:7] / math.sqrt(float(p[3:7] @ p[3:7]))
+    R = np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+    return np.concatenate([p[:3], pin.log3(R)])
+
+
+def pose7_from_pose6_one(pose6: np.ndarray) -> np.ndarray:
+    """``[p, qx, qy, qz, qw]`` (7,) from ``[p, rotvec]`` (6,)."""
+    p = np.asarray(pose6, dtype=float)
+    r = p[3:6]
+    a = math.sqrt(float(r @ r))
+    if a < 1e-12:
+        q = np.array([0.5 * r[0], 0.5 * r[1], 0.5 * r[2], 1.0])
+    else:
+        s = math.sin(0.5 * a) / a
+        q = np.array([s * r[0], s * r[1], s * r[2], math.cos(0.5 * a)])
+    q /= math.sqrt(float(q @ q))
+    return np.concatenate([p[:3], q])
+
+
+def quat_xyzw_from_matrix(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion ``[x, y, z, w]`` (4,) of a rotation matrix (3, 3), with ``w >= 0``."""
+    q = pin.Quaternion(np.ascontiguousarray(R)).coeffs()
+    return -q if q[3] < 0 else q
+
+
+def pose7_from_transform(T: np.ndarray) -> np.ndarray:
+    """``[x, y, z, qx, qy, qz, qw]`` (7,) of a homogeneous transform (4, 4), ``qw >= 0``."""
+    return np.concatenate([T[:3, 3], quat_xyzw_from_matrix(T[:3, :3])])
 
 
 def check_rotation(R: np.ndarray, name: str = "R", tol: float = 1e-6) -> np.ndarray:

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from compliance.control.rotations import pose6_from_pose7
 from compliance.identification.contact_frame import ContactFrame, fit_contact_frame, rotate_wrench
 from compliance.identification.mask import SIGMA_E_DEFAULT, contact_fraction, identifiability_mask
 from compliance.identification.stiffness import fit_stiffness
@@ -30,24 +31,12 @@ __all__ = [
     "ComplianceLabels",
     "extract_labels",
     "labels_from_recording",
-    "pose6_from_pose7",
     "pose_error",
     "sample_rate",
 ]
 
 #: Controller-realisable stiffness: 50..1500 N/m translational, 5..100 N m/rad rotational.
 K_BOUNDS = (np.array([50.0, 50.0, 50.0, 5.0, 5.0, 5.0]), np.array([1500.0, 1500.0, 1500.0, 100.0, 100.0, 100.0]))
-
-
-def pose6_from_pose7(poses: np.ndarray) -> np.ndarray:
-    """``[p, rotvec]`` (N, 6) from recorded ``[p, qx, qy, qz, qw]`` (N, 7)."""
-    a = np.asarray(poses, dtype=float)
-    if a.ndim != 2 or a.shape[1] != 7:
-        raise ValueError(f"poses: expected shape (N, 7) [x, y, z, qx, qy, qz, qw], found {a.shape}")
-    qn = np.linalg.norm(a[:, 3:], axis=1)
-    if np.any(np.abs(qn - 1.0) > 1e-3):
-        raise ValueError(f"poses: expected unit quaternions, found norms in [{qn.min():.4g}, {qn.max():.4g}]")
-    return np.hstack([a[:, :3], Rotation.from_quat(a[:, 3:] / qn[:, None]).as_rotvec()])
 
 
 def pose_error(x_eq: np.ndarray, x: np.ndarray) -> np.ndarray:

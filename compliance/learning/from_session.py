@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from compliance.identification.labels import ComplianceLabels, pose6_from_pose7
+from compliance.control.rotations import pose6_from_pose7
+from compliance.identification.labels import ComplianceLabels
 from compliance.learning.episode import CAMERAS, FORCE_HISTORY_LEN, EpisodeFrames
 
 FORCE_HISTORY_S = 0.5

@@ -30,6 +30,7 @@ from typing import Any, Callable, Protocol
 import numpy as np
 import pinocchio as pin
 
+from compliance.control.rotations import quat_xyzw_from_matrix
 from compliance.robot_model import Fr3Model
 from compliance.session import Phase
 from hardware.franka.config import FrankaRigConfig
@@ -41,12 +42,6 @@ _SWITCH_INTERVAL_S = 0.0002
 
 
 # -- poses ------------------------------------------------------------------------------------
-def quat_xyzw(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion ``[x, y, z, w]`` (4,) of a rotation matrix (3, 3), with ``w >= 0``."""
-    q = pin.Quaternion(np.ascontiguousarray(R)).coeffs()
-    return -q if q[3] < 0 else q
-
-
 def column_major(values: Any) -> np.ndarray:
     """A libfranka column-major 16-vector as a (4, 4) matrix."""
     return np.asarray(values, dtype=float).reshape(4, 4, order="F")
@@ -108,7 +103,7 @@ class StateReader:
             self._EE_T_F = np.linalg.inv(column_major(key))
             self._ft_key = key
         T = column_major(state.O_T_EE) @ self._EE_T_F @ self._F_T_TCP
-        return np.concatenate([T[:3, 3], quat_xyzw(T[:3, :3])])
+        return np.concatenate([T[:3, 3], quat_xyzw_from_matrix(T[:3, :3])])
 
     def gravity(self, q: np.ndarray, m_total: float, com_flange: np.ndarray) -> np.ndarray:
         """Gravity torque (7,) N m of the arm plus a point mass ``m_total`` at ``com_flange`` (m)."""

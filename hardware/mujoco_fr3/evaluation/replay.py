@@ -30,7 +30,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from compliance.control import ImpedanceConfig, SafetyConfig, ShapingConfig, VariableImpedanceLoop
-from compliance.identification.labels import ComplianceLabels, pose6_from_pose7
+from compliance.control.rotations import pose6_from_pose7
+from compliance.identification.labels import ComplianceLabels
 from compliance.session import Phase
 from hardware.mujoco_fr3.evaluation.simrig import LeaderHold, normal_force
 

@@ -58,18 +58,13 @@ from compliance.control import (
     TemporalEnsembler,
     VariableImpedanceLoop,
 )
+from compliance.control.rotations import pose6_from_pose7_one, pose7_from_pose6_one
 from compliance.identification.wrench import WrenchEstimator
 from compliance.learning.episode import FORCE_HISTORY_LEN, task_string
 from compliance.learning.from_session import force_history_indices
 from compliance.session import Phase, SessionKind, SessionMetadata, SessionSpec
 from hardware.mujoco_fr3.evaluation.scoring import InkScore, SceneScorer
-from hardware.mujoco_fr3.evaluation.simrig import (
-    InkWiper,
-    LeaderHold,
-    board_contact_frame,
-    pose6_from_pose7_one,
-    pose7_from_pose6_one,
-)
+from hardware.mujoco_fr3.evaluation.simrig import InkWiper, LeaderHold, board_contact_frame
 
 __all__ = [
     "FIXED_K",

@@ -7,21 +7,16 @@ not depend on the rig's private session loop:
 * :class:`InkWiper`: the rig's wiping model (``rig.wipe_ink`` every ink period) driven by the
   normal force averaged over each period (the simulated contact force is impulsive at 1 kHz, so a
   single sample per period would be a random pick among spikes);
-* pose conversions for single samples, and the board's contact frame.
+* the board's contact frame and the normal force in it.
 """
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
-import pinocchio as pin
 
 __all__ = [
     "LeaderHold",
     "InkWiper",
-    "pose6_from_pose7_one",
-    "pose7_from_pose6_one",
     "board_contact_frame",
     "normal_force",
 ]
@@ -44,32 +39,6 @@ class LeaderHold:
 
     def torque(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         return self.kp * (self.q_hold - q) - self.kd * dq
-
-
-def pose6_from_pose7_one(pose7: np.ndarray) -> np.ndarray:
-    """``[p, rotvec]`` (6,) from ``[p, qx, qy, qz, qw]`` (7,)."""
-    p = np.asarray(pose7, dtype=float)
-    x, y, z, w = p[3:7] / math.sqrt(float(p[3:7] @ p[3:7]))
-    R = np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-    return np.concatenate([p[:3], pin.log3(R)])
-
-
-def pose7_from_pose6_one(pose6: np.ndarray) -> np.ndarray:
-    """``[p, qx, qy, qz, qw]`` (7,) from ``[p, rotvec]`` (6,)."""
-    p = np.asarray(pose6, dtype=float)
-    r = p[3:6]
-    a = math.sqrt(float(r @ r))
-    if a < 1e-12:
-        q = np.array([0.5 * r[0], 0.5 * r[1], 0.5 * r[2], 1.0])
-    else:
-        s = math.sin(0.5 * a) / a
-        q = np.array([s * r[0], s * r[1], s * r[2], math.cos(0.5 * a)])
-    q /= math.sqrt(float(q @ q))
-    return np.concatenate([p[:3], q])
 
 
 def board_contact_frame(scene) -> np.ndarray:
