@@ -45,7 +45,7 @@ def _simulated_rig(rig_resource, camera_px: int | None):
 
 def _contact_frame(contact_frames: dict[str, ident.ContactFrame]) -> np.ndarray:
     best = max(contact_frames.values(), key=lambda f: f.n_points)
-    return np.asarray(best.R_contact_from_base, float)
+    return np.asarray(best.contact_R_base, float)
 
 
 @dg.asset(group_name="evaluation", kinds={"mujoco"})

@@ -108,7 +108,7 @@ def _operator_sources(rec, lab: ident.ComplianceLabels) -> ident.EpisodeSources 
     rig = rec.metadata.rig
     idx = lab.frame_index
     jac = ident.tcp_jacobians(Fr3Model(tcp_offset=rig.tcp_offset_m), rec["follower.q"][idx])
-    return ident.episode_sources(lab.log_k, lab.mask, lab.R_contact_from_base,
+    return ident.episode_sources(lab.log_k, lab.mask, lab.contact_R_base,
                                  hand_k_board=rec["truth.hand_stiffness"][idx], base_R_board=truth.board_rotation,
                                  jacobian=jac, k_q=rig.coupling.K_q)
 
@@ -196,7 +196,7 @@ def noise_floor_below_working_range(compliance_labels: dict[str, ident.Complianc
     for sid, lab in compliance_labels.items():
         if sid not in estimated_wrench:
             continue
-        f = ident.rotate_wrench(lab.R_contact_from_base, estimated_wrench[sid].final[lab.frame_index])
+        f = ident.rotate_wrench(lab.contact_R_base, estimated_wrench[sid].final[lab.frame_index])
         for i in range(6):
             mags[i].append(np.abs(f[lab.mask[:, i], i]))
     working = np.array([np.median(np.concatenate(m)) if m and np.concatenate(m).size else np.nan for m in mags])

@@ -87,12 +87,12 @@ def main() -> None:
     # Whole array pipeline on one episode: synthetic board-plane poses around the same errors.
     e, ed, f = first
     tt = np.arange(n) / FS
-    R_cb = Rotation.from_euler("xz", [40, 25], degrees=True).as_matrix().T
+    contact_R_base = Rotation.from_euler("xz", [40, 25], degrees=True).as_matrix().T
     p_f = np.array([0.45, -0.1, 0.35]) + np.stack([0.1 * np.sin(np.pi * tt), 0.03 * np.sin(0.8 * tt),
-                                                   np.zeros(n)], 1) @ R_cb
+                                                   np.zeros(n)], 1) @ contact_R_base
     r_f = np.tile([np.pi - 0.1, 0.05, 0.02], (n, 1))
-    e_b = np.hstack([e[:, :3] @ R_cb, e[:, 3:] @ R_cb])
-    f_b = np.hstack([(f[:, :3] + [0, 0, 12.0]) @ R_cb, f[:, 3:] @ R_cb])
+    e_b = np.hstack([e[:, :3] @ contact_R_base, e[:, 3:] @ contact_R_base])
+    f_b = np.hstack([(f[:, :3] + [0, 0, 12.0]) @ contact_R_base, f[:, 3:] @ contact_R_base])
     x_l = np.hstack([p_f + e_b[:, :3], (Rotation.from_rotvec(e_b[:, 3:]) * Rotation.from_rotvec(r_f)).as_rotvec()])
     t0 = time.perf_counter()
     lab = extract_labels(tt, x_l, np.hstack([p_f, r_f]), f_b, sigma_f=np.full(6, 0.3), damping=args.damping)

@@ -83,7 +83,7 @@ def test_loop_realizes_contact_frame_stiffness(fr3, mode):
     T_eq = fr3.tcp_transform(Q_HOME)
     loop = VariableImpedanceLoop(fr3, stiffness_mode=mode)
     arm = AbaArm(fr3, Q_HOME)
-    loop.reset(arm.q, k0=k, R_base_from_contact=R)
+    loop.reset(arm.q, k0=k, base_R_contact=R)
     F = np.array([6.0, -4.0, 5.0, 0.0, 0.0, 0.0])
     for _ in range(5000):
         arm.step(loop.step(arm.q, arm.dq, T_eq, k, f_est=-F), F)
@@ -122,7 +122,7 @@ def test_loop_diagonal_gains_and_dropped_fraction_match_reference(fr3):
     for _ in range(5):
         R = pin.exp3(rng.normal(size=3))
         k = rng.uniform([50] * 3 + [5] * 3, [1500] * 3 + [100] * 3)
-        loop.reset(Q_HOME, k0=k, R_base_from_contact=R)
+        loop.reset(Q_HOME, k0=k, base_R_contact=R)
         loop.step(Q_HOME, np.zeros(7), fr3.tcp_pose(Q_HOME), k)
         d, frac = diagonal_gains(contact_to_base_stiffness(k, R))
         np.testing.assert_allclose(loop.last.K_base, d, rtol=1e-12)

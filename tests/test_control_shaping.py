@@ -229,7 +229,7 @@ def test_dropped_fraction_axis_aligned_zero_and_45_degrees_exact():
 
 
 def test_frame_validation():
-    with pytest.raises(ValueError, match="R_base_from_contact: expected a rotation matrix"):
+    with pytest.raises(ValueError, match="base_R_contact: expected a rotation matrix"):
         contact_to_base_stiffness(np.ones(6), np.diag([1.0, 1.0, -1.0]))
     with pytest.raises(ValueError, match="k_contact: expected shape"):
         contact_to_base_stiffness(np.ones(3), np.eye(3))

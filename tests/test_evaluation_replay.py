@@ -11,7 +11,7 @@ def _labels(log_k, mask, idx):
     m = len(idx)
     z = np.zeros((m, 6))
     return ComplianceLabels(t=np.asarray(idx) * 1e-3, frame_index=np.asarray(idx), log_k=np.asarray(log_k, float), d=z,
-                            cond=z, mask=np.asarray(mask, bool), R_contact_from_base=np.eye(3),
+                            cond=z, mask=np.asarray(mask, bool), contact_R_base=np.eye(3),
                             contact_origin=np.zeros(3), planarity=0.0, sigma_f=np.zeros(6),
                             k_bounds=np.stack(K_BOUNDS), damping="critical")
 

@@ -26,7 +26,7 @@ def test_recovers_known_plane():
     p, f = _strokes()
     f[:300] = 0.2  # approach: not firm contact
     fr = fit_contact_frame(p, f)
-    R = fr.R_contact_from_base
+    R = fr.contact_R_base
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
     assert abs(np.linalg.det(R) - 1) < 1e-12
     assert fr.normal @ N > 1 - 1e-4  # oriented along the mean contact force

@@ -90,7 +90,7 @@ def test_pose6_from_pose7():
 
 
 def test_contact_frame_recovered(labels):
-    R = labels.R_contact_from_base
+    R = labels.contact_R_base
     assert R[2] @ R_CB[2] > 1 - 1e-6
     assert abs(R[0] @ R_CB[0]) > 1 - 1e-3  # stroke statistics, not exact
     assert labels.planarity < 0.01
@@ -108,7 +108,7 @@ def _segments(t, win=0.3):
 
 def test_recovers_known_stiffness_in_contact(labels_true_frame):
     lab = labels_true_frame
-    np.testing.assert_array_equal(lab.R_contact_from_base, R_CB)
+    np.testing.assert_array_equal(lab.contact_R_base, R_CB)
     seg = _segments(lab.t)
     for s, K in ((1, K1), (2, K2)):
         rows = seg == s
@@ -152,7 +152,7 @@ def test_frame_index_aligns_to_samples(demo, labels):
 
 
 def test_sigma_f_carried_into_contact_frame(demo, labels):
-    R = labels.R_contact_from_base
+    R = labels.contact_R_base
     expected = np.concatenate([np.sqrt((R**2) @ SIGMA_F[:3] ** 2), np.sqrt((R**2) @ SIGMA_F[3:] ** 2)])
     np.testing.assert_allclose(labels.sigma_f, expected)
     big = extract_labels(demo["t"], demo["x_l"], demo["x_f"], demo["wrench"], sigma_f=np.full(6, 1e3),
@@ -220,7 +220,7 @@ def test_fake_rig_demonstration_end_to_end():
     rec = sink.to_recording()
     lab = labels_from_recording(rec, sigma_f=SIGMA_F, estimator=WrenchEstimator(Fr3Model(0.0)))
     # The fake pushes straight down on a horizontal plane.
-    assert lab.R_contact_from_base[2] @ np.array([0.0, 0.0, -1.0]) > 1 - 1e-6
+    assert lab.contact_R_base[2] @ np.array([0.0, 0.0, -1.0]) > 1 - 1e-6
     assert lab.frame_index.max() < rec.n_samples and np.all(np.isfinite(lab.log_k))
     wiping = rec["phase"][lab.frame_index, 0] == Phase.WIPING
     assert not lab.mask[rec["phase"][lab.frame_index, 0] <= Phase.PRE_CONTACT].any()

@@ -38,7 +38,7 @@ def _labels(rec, n_drop_end=0):
     m = len(idx)
     rng = np.random.default_rng(0)
     return ComplianceLabels(t=rec.t[idx], frame_index=idx, log_k=rng.normal(5, 0.3, (m, 6)), d=np.zeros((m, 6)),
-                            cond=np.ones((m, 6)), mask=rng.random((m, 6)) > 0.5, R_contact_from_base=np.eye(3),
+                            cond=np.ones((m, 6)), mask=rng.random((m, 6)) > 0.5, contact_R_base=np.eye(3),
                             contact_origin=np.zeros(3), planarity=0.01, sigma_f=np.ones(6),
                             k_bounds=np.array([[50.0] * 3 + [5.0] * 3, [1500.0] * 3 + [100.0] * 3]),
                             damping="critical")

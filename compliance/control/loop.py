@@ -76,28 +76,28 @@ class VariableImpedanceLoop:
         self.last: LoopStep | None = None
         self.set_contact_frame(np.eye(3))
 
-    def set_contact_frame(self, R_base_from_contact: np.ndarray) -> None:
+    def set_contact_frame(self, base_R_contact: np.ndarray) -> None:
         """Set the contact frame (3, 3) (columns: contact x, y, z in base coordinates)."""
-        R = check_rotation(R_base_from_contact, "R_base_from_contact").copy()
+        R = check_rotation(base_R_contact, "base_R_contact").copy()
         self._R = R
         self._R2T = (R * R).T  # diag(R diag(k) R^T) = (R * R) @ k = k @ (R * R)^T
 
     @property
-    def R_base_from_contact(self) -> np.ndarray:
+    def base_R_contact(self) -> np.ndarray:
         return self._R.copy()
 
     def reset(
         self,
         q: np.ndarray,
         k0: np.ndarray | None = None,
-        R_base_from_contact: np.ndarray | None = None,
+        base_R_contact: np.ndarray | None = None,
         x_eq: np.ndarray | None = None,
         tau_prev: np.ndarray | None = None,
     ) -> None:
         """Start a run at ``q`` (7,): shaper at ``k0`` (6,) (default k_min), gate seeded with ``x_eq``
         (default the current TCP pose) and ``k0``, torque rate limiter from ``tau_prev``."""
-        if R_base_from_contact is not None:
-            self.set_contact_frame(R_base_from_contact)
+        if base_R_contact is not None:
+            self.set_contact_frame(base_R_contact)
         self.controller.reset(q, tau_prev)
         self.shaper.reset(k0)
         x0 = self.controller.current_pose(q) if x_eq is None else x_eq

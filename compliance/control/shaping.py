@@ -320,16 +320,16 @@ class StiffnessShaper:
 
 
 # -- frames --------------------------------------------------------------------------------------
-def contact_to_base_stiffness(k_contact: np.ndarray, R_base_from_contact: np.ndarray) -> np.ndarray:
+def contact_to_base_stiffness(k_contact: np.ndarray, base_R_contact: np.ndarray) -> np.ndarray:
     """Base-frame stiffness (6, 6): ``blockdiag(R diag(k_t) R^T, R diag(k_r) R^T)``.
 
-    ``k_contact`` (6,) per-axis stiffness in the contact frame; ``R_base_from_contact`` (3, 3)
+    ``k_contact`` (6,) per-axis stiffness in the contact frame; ``base_R_contact`` (3, 3)
     has the contact axes (x, y in-plane, z normal) as columns in base coordinates.
     """
     k = np.asarray(k_contact, dtype=float)
     if k.shape != (6,):
         raise ValueError(f"k_contact: expected shape (6,), found {k.shape}")
-    R = check_rotation(R_base_from_contact, "R_base_from_contact")
+    R = check_rotation(base_R_contact, "base_R_contact")
     K = np.zeros((6, 6))
     K[:3, :3] = (R * k[:3]) @ R.T
     K[3:, 3:] = (R * k[3:]) @ R.T
@@ -348,10 +348,10 @@ def diagonal_gains(K_base: np.ndarray) -> tuple[np.ndarray, float]:
     return d, frac
 
 
-def contact_from_base(v_base: np.ndarray, R_base_from_contact: np.ndarray) -> np.ndarray:
+def contact_from_base(v_base: np.ndarray, base_R_contact: np.ndarray) -> np.ndarray:
     """Express a base-frame 6-vector (pose error, twist) in the contact frame: R^T per 3-block; (6,)."""
     v = np.asarray(v_base, dtype=float)
     out = np.empty(6)
-    out[:3] = v[:3] @ R_base_from_contact
-    out[3:] = v[3:] @ R_base_from_contact
+    out[:3] = v[:3] @ base_R_contact
+    out[3:] = v[3:] @ base_R_contact
     return out

@@ -3,7 +3,7 @@
 SVD of the centred firm-contact positions: ``z`` (normal) is the right singular vector of the
 smallest singular value, oriented so the mean contact force along it is positive (the tool
 pushes along +z); ``x`` is the principal stroke direction (largest singular value), ``y = z x x``.
-``R_contact_from_base`` has the axes as rows, so ``v_contact = R_contact_from_base @ v_base``.
+``contact_R_base`` has the axes as rows, so ``v_contact = contact_R_base @ v_base``.
 """
 
 from __future__ import annotations
@@ -25,11 +25,11 @@ class ContactFrameError(ValueError):
 
 @dataclass(frozen=True)
 class ContactFrame:
-    """``R_contact_from_base`` (3, 3) rows = contact axes in base coordinates; ``origin`` (3,) m the
+    """``contact_R_base`` (3, 3) rows = contact axes in base coordinates; ``origin`` (3,) m the
     centroid of the firm-contact positions; ``planarity`` = s3 / s1; ``singular_values`` (3,);
     ``n_points`` firm-contact samples used."""
 
-    R_contact_from_base: np.ndarray
+    contact_R_base: np.ndarray
     origin: np.ndarray
     planarity: float
     singular_values: np.ndarray
@@ -38,10 +38,10 @@ class ContactFrame:
     @property
     def normal(self) -> np.ndarray:
         """Unit normal (3,) in the base frame (the contact z axis)."""
-        return self.R_contact_from_base[2]
+        return self.contact_R_base[2]
 
     def to_dict(self) -> dict:
-        return {"R_contact_from_base": self.R_contact_from_base.tolist(), "origin": self.origin.tolist(),
+        return {"contact_R_base": self.contact_R_base.tolist(), "origin": self.origin.tolist(),
                 "planarity": self.planarity, "singular_values": self.singular_values.tolist(),
                 "n_points": self.n_points}
 
@@ -114,17 +114,17 @@ def fit_contact_frame(
         x = -x
     y = np.cross(z, x)
     R = np.stack([x, y, z])
-    return ContactFrame(R_contact_from_base=R, origin=p[firm].mean(0), planarity=planarity,
+    return ContactFrame(contact_R_base=R, origin=p[firm].mean(0), planarity=planarity,
                         singular_values=s, n_points=n)
 
 
-def rotate_wrench(R_contact_from_base: np.ndarray, w: np.ndarray) -> np.ndarray:
+def rotate_wrench(contact_R_base: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Rotate both 3-blocks of (N, 6) base-frame vectors (wrenches, pose errors, twists) into the
     contact frame; returns (N, 6)."""
     w = np.asarray(w, dtype=float)
     if w.ndim != 2 or w.shape[1] != 6:
         raise ValueError(f"w: expected shape (N, 6), found {w.shape}")
-    R = np.asarray(R_contact_from_base, dtype=float)
+    R = np.asarray(contact_R_base, dtype=float)
     return np.hstack([w[:, :3] @ R.T, w[:, 3:] @ R.T])
 
 

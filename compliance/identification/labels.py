@@ -71,7 +71,7 @@ class ComplianceLabels:
     ``t`` (M,) s recording time of each label (= ``t_rec[frame_index]``); ``frame_index`` (M,) the
     1 kHz sample nearest the label time (the window's last sample); ``log_k`` (M, 6) ln of
     stiffness in the contact frame (N/m x3, N m/rad x3); ``d`` (M, 6) damping; ``cond`` (M, 6);
-    ``mask`` (M, 6) bool; ``R_contact_from_base`` (3, 3); ``contact_origin`` (3,) m; ``planarity``;
+    ``mask`` (M, 6) bool; ``contact_R_base`` (3, 3); ``contact_origin`` (3,) m; ``planarity``;
     ``sigma_f`` (6,) the force thresholds used (contact frame); ``mask_terms`` each condition (M, 6).
     """
 
@@ -81,7 +81,7 @@ class ComplianceLabels:
     d: np.ndarray
     cond: np.ndarray
     mask: np.ndarray
-    R_contact_from_base: np.ndarray
+    contact_R_base: np.ndarray
     contact_origin: np.ndarray
     planarity: float
     sigma_f: np.ndarray
@@ -96,7 +96,7 @@ class ComplianceLabels:
 
     def to_dict(self) -> dict[str, np.ndarray]:
         out = {"t": self.t, "frame_index": self.frame_index, "log_k": self.log_k, "d": self.d,
-               "cond": self.cond, "mask": self.mask, "R_contact_from_base": self.R_contact_from_base,
+               "cond": self.cond, "mask": self.mask, "contact_R_base": self.contact_R_base,
                "contact_origin": self.contact_origin, "planarity": np.array(self.planarity),
                "sigma_f": self.sigma_f, "k_bounds": self.k_bounds, "damping": np.array(self.damping)}
         out.update({f"mask_terms.{k}": v for k, v in self.mask_terms.items()})
@@ -111,7 +111,7 @@ class ComplianceLabels:
         return cls(t=np.asarray(d["t"], float), frame_index=np.asarray(d["frame_index"], np.int64),
                    log_k=np.asarray(d["log_k"], float), d=np.asarray(d["d"], float),
                    cond=np.asarray(d["cond"], float), mask=np.asarray(d["mask"], bool),
-                   R_contact_from_base=np.asarray(d["R_contact_from_base"], float),
+                   contact_R_base=np.asarray(d["contact_R_base"], float),
                    contact_origin=np.asarray(d["contact_origin"], float), planarity=float(d["planarity"]),
                    sigma_f=np.asarray(d["sigma_f"], float), k_bounds=np.asarray(d["k_bounds"], float),
                    damping=str(d["damping"]), mask_terms=terms)
@@ -176,7 +176,7 @@ def extract_labels(
     xf = np.asarray(x_follower, dtype=float)
     if contact_frame is None:
         contact_frame = fit_contact_frame(xf[:, :3], w[:, :3], firm_force=firm_force, max_planarity=max_planarity)
-    R = contact_frame.R_contact_from_base
+    R = contact_frame.contact_R_base
     e_b = pose_error(x_leader, xf)
     e_dot_b = np.gradient(e_b, 1.0 / rate, axis=0)
     e_c = rotate_wrench(R, e_b)
@@ -197,7 +197,7 @@ def extract_labels(
     kb = np.stack([np.broadcast_to(np.asarray(lo, float), (6,)), np.broadcast_to(np.asarray(hi, float), (6,))])
     return ComplianceLabels(
         t=t[end], frame_index=end.astype(np.int64), log_k=fit.log_k, d=fit.d, cond=fit.cond, mask=im.mask,
-        R_contact_from_base=R.copy(), contact_origin=np.asarray(contact_frame.origin, float).copy(),
+        contact_R_base=R.copy(), contact_origin=np.asarray(contact_frame.origin, float).copy(),
         planarity=float(contact_frame.planarity), sigma_f=sf_c, k_bounds=kb, damping=damping,
         mask_terms={"cond_ok": im.cond_ok, "e_ok": im.e_ok, "f_ok": im.f_ok, "contact": im.contact})
 

@@ -84,5 +84,5 @@ def episode_from_session(recording, labels: ComplianceLabels, wrench: np.ndarray
         timestamp=np.arange(len(idx), dtype=np.float64) / fps, images=images, state=state,
         force_history=history, x_eq=pose6_from_pose7(recording["leader.pose"][idx]).astype(np.float32),
         log_k=labels.log_k[sel].astype(np.float32), log_k_mask=labels.mask[sel].astype(bool), fps=fps,
-        extras={"R_contact_from_base": labels.R_contact_from_base.tolist()},
+        extras={"contact_R_base": labels.contact_R_base.tolist()},
     )

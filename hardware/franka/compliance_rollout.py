@@ -14,7 +14,7 @@ Target = Callable[[float], tuple[np.ndarray, np.ndarray]]
 
 
 def compliance_step_fn(model: Fr3Model, target: Target, *, state: BilateralState,
-                       R_base_from_contact: np.ndarray | None = None, k0: np.ndarray | None = None,
+                       base_R_contact: np.ndarray | None = None, k0: np.ndarray | None = None,
                        impedance: ImpedanceConfig | None = None, shaping: ShapingConfig | None = None,
                        safety: SafetyConfig | None = None, stiffness_mode: str = "full"):
     """A ``FrankaRig.run_policy_rollout`` step function driving the follower through
@@ -29,7 +29,7 @@ def compliance_step_fn(model: Fr3Model, target: Target, *, state: BilateralState
     imp = impedance if impedance is not None else ImpedanceConfig(q_null=np.asarray(state.follower.q, float).copy())
     loop = VariableImpedanceLoop(model, imp, shaping or ShapingConfig(record=False), safety or SafetyConfig(),
                                  stiffness_mode=stiffness_mode)
-    loop.reset(np.asarray(state.follower.q, float), k0=k0, R_base_from_contact=R_base_from_contact,
+    loop.reset(np.asarray(state.follower.q, float), k0=k0, base_R_contact=base_R_contact,
                tau_prev=np.asarray(state.follower.tau_cmd, float))
 
     def step_fn(s: BilateralState) -> np.ndarray:

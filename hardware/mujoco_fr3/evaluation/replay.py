@@ -165,14 +165,14 @@ def replay_labels(rig, recording, labels: ComplianceLabels, *, fill: str = "near
         raise ValueError(f"recording: sampled at {fs:.1f} Hz, the rig steps at {1.0 / rig.dt:.1f} Hz")
     K = label_stiffness_schedule(labels, n, fill=fill, interpolate=interpolate)
     x_eq = pose6_from_pose7(recording["leader.pose"])
-    R_cb = np.asarray(labels.R_contact_from_base, dtype=float)
+    contact_R_base = np.asarray(labels.contact_R_base, dtype=float)
     q_l0 = recording["leader.q"][0]
     q_f0 = recording["follower.q"][0]
     imp = impedance if impedance is not None else ImpedanceConfig(q_null=q_f0.copy())
     shp = shaping if shaping is not None else ShapingConfig(record=False)
     loop = VariableImpedanceLoop(rig.fr3, imp, shp, safety, stiffness_mode=stiffness_mode)
     rig.reset_posture(q_l0, q_f0, seed=seed)
-    loop.reset(q_f0, k0=K[0], R_base_from_contact=R_cb.T, x_eq=x_eq[0])
+    loop.reset(q_f0, k0=K[0], base_R_contact=contact_R_base.T, x_eq=x_eq[0])
     hold = LeaderHold(q_l0)
     f_true = np.empty((n, 6))
     wall0 = time.perf_counter()
@@ -190,8 +190,8 @@ def replay_labels(rig, recording, labels: ComplianceLabels, *, fill: str = "near
     wall = time.perf_counter() - wall0
     phase = np.rint(recording["phase"][:, 0]).astype(int)
     contact = np.isin(phase, CONTACT_PHASES)
-    fd = lowpass(normal_force(recording["truth.contact_wrench"], R_cb), lowpass_hz, fs)
-    fr = lowpass(normal_force(f_true, R_cb), lowpass_hz, fs)
+    fd = lowpass(normal_force(recording["truth.contact_wrench"], contact_R_base), lowpass_hz, fs)
+    fr = lowpass(normal_force(f_true, contact_R_base), lowpass_hz, fs)
     rms, corr = compare_traces(fd, fr, contact)
     return ReplayResult(
         session_id=recording.spec.session_id, t=np.asarray(recording.t, float).copy(), f_demo=fd, f_replay=fr,

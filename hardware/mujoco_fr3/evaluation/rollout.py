@@ -6,7 +6,8 @@ One rollout (:func:`run_rollout`), at the 1 kHz control rate:
    ``N(0, start_jitter_rad)`` from ``seed``, so repeated rollouts of a deterministic policy differ)
    and take a scoring frame of the untouched board;
 2. session bias: hold still for ``bias_hold_s`` (the paper's 1 s) and average the estimated
-   wrench (payload stage); it is subtracted from then on;
+   wrench (payload stage); it is subtracted from then on, and from the hold's samples of the
+   force history, as the training episodes' whole-session correction does;
 3. policy phase: :class:`~compliance.control.PolicyRunner` queries ``policy_fn(observation)`` every
    ``replan_every`` (3) executed action steps at 30 Hz; the chunk lands ``latency_cycles`` control
    cycles later (inference overlapping the loop, deterministically) in a
@@ -15,18 +16,20 @@ One rollout (:func:`run_rollout`), at the 1 kHz control rate:
    (safety gate, log-space rate limit, energy tank, impedance law); the leader idles under a joint
    hold. A policy that returns no ``log_k`` (pose only, Force-In) gets ``constant_k`` (default
    Fixed-K: 300 N/m, 20 N m/rad);
-4. protective stop: when the estimated contact force norm exceeds ``force_limit`` (40 N) the loop
-   latches a stop, the target is frozen at the follower's current pose (the spring relaxes) for
-   ``stop_hold_s`` and the rollout ends, flagged;
+4. protective stop: counted post hoc as the paper does (peak estimated force > ``force_limit``,
+   40 N: metric ``stop_posthoc``); with ``live_stop`` the loop also latches a stop when the estimate
+   crosses it, the target is frozen at the follower's current pose (the spring relaxes) for
+   ``stop_hold_s`` and the rollout ends, flagged (``stopped``);
 5. a final scoring frame; ink removal of the instructed and of the other mark
    (:class:`~hardware.mujoco_fr3.evaluation.scoring.SceneScorer`) and the simulator's ink grid as truth.
 
 Observation passed to the policy at each query (a dict): ``images`` {"scene", "wrist"} (H, W, 3)
 uint8 (rendered only at queries, resized to ``image_size`` if the rig's cameras differ); ``state``
 (20,) = [q (7), dq (7), x_f (6: position, rotation vector)]; ``force_history`` (20, 6): the
-trailing 500 ms of the ESTIMATED wrench (joint torques through
-:class:`~compliance.identification.WrenchEstimator` with the identified payload and RFF bias model,
-minus the session bias), sampled as the training episodes are
+trailing 500 ms of the ESTIMATED wrench: the training data's estimator run causally
+(:class:`~compliance.identification.OnlineWrenchEstimator` of the given
+:class:`~compliance.identification.WrenchEstimator`: payload, dynamics and friction stages, RFF
+bias model on the axes where each was selected, minus the session bias), sampled as the training episodes are
 (:func:`compliance.learning.from_session.force_history_indices`); with ``frozen_force=True`` the
 first query's history is repeated for the whole rollout; ``task`` "wipe the {referent} mark
 {manner}"; ``t`` (s since the policy phase began) and ``query`` (index).
@@ -36,7 +39,10 @@ estimate) and the TRUE contact force (mean of the 1 kHz sensor over each period:
 makes the instantaneous force impulsive), each as norm and normal component (contact-frame z), the
 applied contact-frame K (6,), the tank energy and the dropped off-diagonal fraction; at 30 Hz the
 commanded log K of every executed action step. Metrics: peak and RMS (over in-contact samples,
-|f| > ``contact_force``) of both forces, stop flag, ink removal, commanded K geometric means.
+|f| > ``contact_force``) of both forces, in-contact fractions of both, stop flags, ink removal,
+commanded K geometric means, and the simulator's contact truth at ``record_hz``: the fraction of
+the policy phase in which another follower geom touches anything (``other_contact_frac``) or a
+joint is at a limit (``joint_limit_frac``), each change also an event of the recorded stream.
 """
 
 from __future__ import annotations
@@ -94,7 +100,10 @@ class RolloutConfig:
     ensemble_m: float = 0.05
     ensemble_weighting: str = "newest"
     force_limit: float = 40.0
-    """Protective stop above this estimated contact force norm (N)."""
+    """Protective-stop threshold on the estimated contact force norm (N): counted post hoc on the
+    peak (the paper's proxy) and, with ``live_stop``, enforced in the loop."""
+    live_stop: bool = False
+    """Stop the rollout when the estimate crosses ``force_limit`` (off: the paper counts stops post hoc)."""
     stop_hold_s: float = 0.25
     contact_force: float = 2.0
     """|f| above which a sample counts as in contact for the RMS (N)."""
@@ -518,6 +527,38 @@ class _LoopEnd:
     """Cycle of the protective stop (None: none)."""
     bias: np.ndarray
     """Session bias (6,) subtracted from the estimate after the hold."""
+    truth: dict
+    """Fractions of the policy phase with other follower contacts / a joint at its limit."""
+
+
+class _ContactTruth:
+    """Samples the simulator's contact truth (other follower geoms touching, joints at a limit),
+    writing an event to the rollout's stream whenever either changes."""
+
+    def __init__(self, rig, rec: RolloutRecorder, dt: float) -> None:
+        self.rig, self.rec, self.dt = rig, rec, dt
+        self.k: list[int] = []
+        self.other: list[bool] = []
+        self.limit: list[bool] = []
+        self._last = ((), ())
+
+    def sample(self, k: int) -> None:
+        names, joints = self.rig.contact_truth()
+        if (names, joints) != self._last:
+            if names != self._last[0]:
+                self.rec.event(k * self.dt, "follower_contact", {"geoms": list(names)})
+            if joints != self._last[1]:
+                self.rec.event(k * self.dt, "joint_limit", {"joints": list(joints)})
+            self._last = (names, joints)
+        self.k.append(k)
+        self.other.append(bool(names))
+        self.limit.append(bool(joints))
+
+    def fractions(self, n_hold: int) -> dict:
+        k = np.asarray(self.k)
+        sel = k >= n_hold
+        frac = (lambda v: float(np.asarray(v)[sel].mean()) if sel.any() else 0.0)
+        return {"other_contact_frac": frac(self.other), "joint_limit_frac": frac(self.limit)}
 
 
 def _control_loop(rig, est: WrenchEstimator, loop: VariableImpedanceLoop, hold: LeaderHold, runner: PolicyRunner,
@@ -528,7 +569,10 @@ def _control_loop(rig, est: WrenchEstimator, loop: VariableImpedanceLoop, hold: 
     strip_cycles = sorted({n_hold + min(int(round(f * tl.n_policy)), tl.n_policy - 1) for f in cfg.strip_fractions})
     bias = np.zeros(6)
     bias_acc = np.zeros(6)
+    n_acc = 0
     w_est = np.zeros(6)
+    online = est.online()
+    truth = _ContactTruth(rig, rec, dt)
     stop_at: int | None = None
     x_stop = None
     k_end = tl.n_max - 1
@@ -537,16 +581,16 @@ def _control_loop(rig, est: WrenchEstimator, loop: VariableImpedanceLoop, hold: 
     for k in range(tl.n_max - 1):
         s = rig.read_state()
         fq, fdq = s.follower.q, s.follower.dq
-        # wrench estimate from the torques measured last cycle
+        # wrench estimate from the torques measured last cycle: the training estimator, causal
         if k % cfg.estimate_every == 0:
-            st = est.estimate(fq[None], fdq[None], s.follower.tau_J[None], bias=bias)
+            w_est = online.update(fq, fdq, s.follower.tau_J)
             if k < n_hold:
-                bias_acc += st.payload[0]
-                w_est = st.session_bias[0]
-            else:
-                w_est = st.final[0]
-        if k == n_hold:  # session bias from the hold, then the estimate is corrected
-            bias = bias_acc / max(1, math.ceil(n_hold / cfg.estimate_every))
+                bias_acc += online.payload_stage
+                n_acc += 1
+        if k == n_hold:  # session bias from the hold, subtracted from then on and from the hold's history
+            bias = bias_acc / max(1, n_acc)
+            online.set_bias(bias)
+            rec.f_est[:k] -= bias  # the first force history is corrected as the training episodes are
             w_est = w_est - bias
             phase_val = int(Phase.MOVING)
             rec.event(k * dt, "phase", {"phase": "policy", "value": phase_val, "bias": bias.tolist()})
@@ -563,7 +607,7 @@ def _control_loop(rig, est: WrenchEstimator, loop: VariableImpedanceLoop, hold: 
                 rec.strip(k, scorer.render(show_arm=True))
         else:
             x_eq, k_cmd = x_stop, loop.last.k_applied
-        tau = loop.step(fq, fdq, x_eq, k_cmd, f_est=w_est if k >= n_hold else None)
+        tau = loop.step(fq, fdq, x_eq, k_cmd, f_est=w_est if k >= n_hold and cfg.live_stop else None)
         tau_l = hold.torque(s.leader.q, s.leader.dq)
         rig.send_torques(tau_l, tau)
         rig.step()
@@ -571,6 +615,8 @@ def _control_loop(rig, est: WrenchEstimator, loop: VariableImpedanceLoop, hold: 
         wiper.add(w_true)
         rec.state(k, s, tau, tau_l, w_true, x_eq, loop.last.k_applied, phase_val)
         rec.cycle(k, w_est, w_true, loop.shaper.energy, loop.last.dropped_fraction, loop.last.k_applied)
+        if k % rec.every == 0:
+            truth.sample(k)
         if stop_at is None and k >= n_hold and loop.last.stopped:
             stop_at = k
             x_stop = pose6_from_pose7_one(rig.read_state().follower.pose)
@@ -581,7 +627,7 @@ def _control_loop(rig, est: WrenchEstimator, loop: VariableImpedanceLoop, hold: 
         if stop_at is None and k + 1 >= n_hold + tl.n_policy:
             k_end = k + 1
             break
-    return _LoopEnd(k_end, stop_at, bias)
+    return _LoopEnd(k_end, stop_at, bias, truth.fractions(n_hold))
 
 
 def run_rollout(
@@ -628,9 +674,12 @@ def run_rollout(
     if k_const.shape != (6,) or np.any(k_const <= 0):
         raise ValueError(f"constant_k: expected (6,) positive stiffnesses, found {constant_k!r}")
     log_k_const = np.log(k_const)
-    c_R_b = board_contact_frame(rig.scene) if contact_R_base is None else np.asarray(contact_R_base, float)
+    contact_R_base = board_contact_frame(rig.scene) if contact_R_base is None else np.asarray(contact_R_base, float)
     tl = _Timeline.of(cfg, duration, rig.dt)
     est = estimator if estimator is not None else WrenchEstimator(rig.fr3)
+    if est.dynamics is not None and cfg.estimate_every != 1:
+        raise ValueError(f"RolloutConfig.estimate_every: the dynamics stages filter consecutive 1 kHz samples; "
+                         f"expected 1, found {cfg.estimate_every}")
     rng = np.random.default_rng([int(seed), 0x4011])
 
     # 1. start posture and the untouched board
@@ -644,12 +693,12 @@ def run_rollout(
                                  SafetyConfig(force_limit=cfg.force_limit), stiffness_mode=cfg.stiffness_mode)
     s0 = rig.read_state()
     x_start = pose6_from_pose7_one(s0.follower.pose)
-    loop.reset(s0.follower.q, k0=k_const, R_base_from_contact=c_R_b.T, x_eq=x_start)
+    loop.reset(s0.follower.q, k0=k_const, base_R_contact=contact_R_base.T, x_eq=x_start)
 
     sink = layout = None
     if record_sink is not None:
         sink, layout = _open_sink(rig, record_sink, policy_name, seed, referent, manner, cfg.bias_hold_s + duration)
-    rec = RolloutRecorder(rig, tl, cfg.record_hz, c_R_b[2].copy(), sink, layout)
+    rec = RolloutRecorder(rig, tl, cfg.record_hz, contact_R_base[2].copy(), sink, layout)
     obs = ObservationBuilder(cams, rec.f_est, tl, task, frozen_force=frozen_force, on_frames=rec.frames)
     chunks = ChunkSource(policy_fn, log_k_const)
     runner = PolicyRunner(
@@ -701,6 +750,7 @@ def _rollout_summary(traces: Mapping[str, np.ndarray], end: _LoopEnd, tl: _Timel
         "grid_mean_removal": ink.grid_mean_removal, "stopped": stop_at is not None,
         "t_stop": tl.policy_time(stop_at) if stop_at is not None else float("nan"),
         "duration_s": tl.policy_time(end.k_end), **counts, "bias_norm": float(np.linalg.norm(end.bias[:3])),
+        **end.truth, "stop_posthoc": bool(metrics["peak_est"] > cfg.force_limit), "live_stop": bool(cfg.live_stop),
         "realtime_factor": realtime_factor,
         "tank_min": float(traces["tank"].min()) if traces["tank"].size else float("nan"),
         "dropped_fraction_mean": float(traces["dropped"].mean()) if traces["dropped"].size else 0.0,

@@ -42,7 +42,7 @@ class LeaderHold:
 
 
 def board_contact_frame(scene) -> np.ndarray:
-    """``R_contact_from_base`` (3, 3) of the board: rows ``[u, -v, -n]`` (z into the board).
+    """``contact_R_base`` (3, 3) of the board: rows ``[u, -v, -n]`` (z into the board).
 
     The labels' contact frame has z along the mean contact force (the tool pushing into the
     board); its in-plane axes come from an SVD and are arbitrary, so prefer the frame of the
@@ -52,9 +52,9 @@ def board_contact_frame(scene) -> np.ndarray:
     return np.stack([R[:, 0], -R[:, 1], -R[:, 2]])
 
 
-def normal_force(wrench: np.ndarray, R_contact_from_base: np.ndarray) -> np.ndarray:
+def normal_force(wrench: np.ndarray, contact_R_base: np.ndarray) -> np.ndarray:
     """Contact-frame z force (...,) N of base-frame wrenches (..., 6) (positive: pressing in)."""
-    return np.asarray(wrench, dtype=float)[..., :3] @ np.asarray(R_contact_from_base, dtype=float)[2]
+    return np.asarray(wrench, dtype=float)[..., :3] @ np.asarray(contact_R_base, dtype=float)[2]
 
 
 class InkWiper:
