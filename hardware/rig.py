@@ -197,6 +197,11 @@ class SimulatedRig(BilateralRig):
         """Wrench (6,) of the tool on the scene during the last cycle (N, N m), simulator truth."""
 
     @abc.abstractmethod
+    def contact_truth(self) -> tuple[tuple[str, ...], tuple[int, ...]]:
+        """Simulator truth now beyond the tool on the work surface: names of follower geoms in any
+        other contact, and the follower joints (0-based) at a position limit."""
+
+    @abc.abstractmethod
     def follower_tcp_frame(self) -> tuple[np.ndarray, np.ndarray]:
         """Simulator truth of the follower TCP now: position (3,) m and ``base_R_tcp`` (3, 3)."""
 

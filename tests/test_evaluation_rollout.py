@@ -20,15 +20,31 @@ def rig():
 CFG = RolloutConfig(bias_hold_s=0.3, strip_fractions=(0.0, 1.0), score_size=(120, 160))
 
 
+def _estimator(rig):
+    """The dynamic estimator with the simulator's true eraser (identification is tested elsewhere)."""
+    from compliance.identification import DynamicsConfig, PayloadEstimate, WrenchEstimator
+    from compliance.robot_model import Fr3Model
+
+    er = rig.scene.eraser
+    com = np.asarray(er.com_flange, float)
+    pay = PayloadEstimate(mass=er.mass, com=com, theta=np.concatenate([[er.mass], er.mass * com]),
+                          residuals=np.zeros((1, 7)), rms_residual=0.0, condition_number=1.0,
+                          scaled_condition_number=1.0, singular_values=np.ones(4), n_poses=15)
+    return WrenchEstimator(Fr3Model(rig.tcp_offset), pay, dynamics=DynamicsConfig())
+
+
 @pytest.mark.slow
 def test_pressing_on_instructed_mark_removes_its_ink_only(rig):
     pol = scripted_press_policy(rig, "left", depth=0.01, k=[300, 300, 600, 20, 20, 20])
-    r = run_rollout(rig, pol, referent="left", manner="firmly", duration_s=8.0, seed=1, config=CFG)
+    r = run_rollout(rig, pol, referent="left", manner="firmly", duration_s=8.0, seed=1, config=CFG,
+                    estimator=_estimator(rig))
     m = r.metrics
     assert not m["stopped"]
     assert m["grid_removal"] > 0.2 and m["grid_removal_other"] == 0.0
     assert m["removal"] > 0.2 and m["removal_other"] < 0.02
     assert abs(m["removal"] - m["grid_removal"]) < 0.15  # pixel score vs ink-grid truth
+    assert abs(m["contact_frac_est"] - m["contact_frac_true"]) < 0.1  # the estimate sees the true contact
+    assert m["other_contact_frac"] == 0.0 and m["joint_limit_frac"] == 0.0
     assert 2.0 < m["rms_true"] < 20.0 and 2.0 < m["rms_est"] < 20.0
     assert m["cmd_k_z"] == pytest.approx(600.0)
     # Wiping the left mark scores nothing for an instruction about the right one.
@@ -55,10 +71,17 @@ def test_frozen_force_history_holds_first_value(rig):
 
 
 def test_protective_stop_on_deep_target(rig):
+    from dataclasses import replace
+
     pol = scripted_press_policy(rig, "right", depth=0.08, k=[1500, 1500, 1500, 20, 20, 20], approach_s=1.0)
     r = run_rollout(rig, pol, referent="right", manner="firmly", duration_s=4.0, seed=2, config=CFG)
+    assert r.metrics["stop_posthoc"] and not r.metrics["stopped"]  # the paper's rule: counted, not enforced
+    assert r.metrics["duration_s"] == pytest.approx(4.0, abs=2e-3)
+    pol = scripted_press_policy(rig, "right", depth=0.08, k=[1500, 1500, 1500, 20, 20, 20], approach_s=1.0)
+    r = run_rollout(rig, pol, referent="right", manner="firmly", duration_s=4.0, seed=2,
+                    config=replace(CFG, live_stop=True))
     m = r.metrics
-    assert m["stopped"] and r.stop_reason and "40" in r.stop_reason
+    assert m["stopped"] and m["stop_posthoc"] and r.stop_reason and "40" in r.stop_reason
     assert m["t_stop"] < 4.0 and m["duration_s"] == pytest.approx(m["t_stop"] + CFG.stop_hold_s, abs=2e-3)
     # ended safely: the estimated force at the end is far below the limit
     assert r.traces["f_est_norm"][-1] < 40.0

@@ -13,7 +13,14 @@ Input: rollout results (:class:`~hardware.mujoco_fr3.evaluation.rollout.RolloutR
   estimated contact force; arithmetic means, d in newtons, as the paper's "linear units");
   Cohen's d with pooled SD (ddof 1) and two-sided Mann-Whitney U p;
 * :func:`table_manner_force`: per policy, firmly vs normally RMS estimated force;
-* :func:`table_frozen`: success live vs frozen force history for the force-taking policies.
+* :func:`table_frozen`: success live vs frozen force history for the force-taking policies;
+* :func:`table_truth` (beyond the paper): what the simulator knows: ink-grid removal of the
+  instructed and of the wrong mark, true RMS contact force and in-contact fraction against the
+  estimated one, contacts of other follower geoms and joint-limit engagement.
+
+Protective stops are counted as the paper does, post hoc (``peak_est`` > 40 N, column
+``stops``); ``live_stops`` counts the rollouts a live stop ended (``stopped``), when that
+option was on.
 """
 
 from __future__ import annotations
@@ -27,8 +34,11 @@ import pandas as pd
 from compliance.identification.stats import contrast
 from compliance.identification.validation import episode_stiffness
 
-__all__ = ["results_frame", "table_e1", "table_chain", "table_manner_force", "table_frozen", "to_markdown",
-           "contrast", "demonstrated_kx"]
+__all__ = ["results_frame", "table_e1", "table_chain", "table_manner_force", "table_frozen", "table_truth",
+           "to_markdown", "contrast", "demonstrated_kx", "STOP_FORCE_N"]
+
+#: The paper's protective-stop proxy: a rollout whose peak estimated contact force exceeds this (N).
+STOP_FORCE_N = 40.0
 
 REQUIRED = ("policy", "seed", "referent", "manner", "frozen", "success", "removal", "peak_est", "rms_est", "stopped")
 
@@ -70,7 +80,7 @@ def table_e1(results, policies: Sequence[str] | None = None) -> pd.DataFrame:
             "removal_mean_pct": 100 * float(g["removal"].mean()), "removal_sd_pct": 100 * sd(g["removal"]),
             "peak_mean_N": float(g["peak_est"].mean()), "peak_sd_N": sd(g["peak_est"]),
             "rms_mean_N": float(g["rms_est"].mean()), "rms_sd_N": sd(g["rms_est"]),
-            "stops": int(g["stopped"].sum()), "n": n,
+            "stops": int((g["peak_est"] > STOP_FORCE_N).sum()), "live_stops": int(g["stopped"].sum()), "n": n,
         })
     return pd.DataFrame(out)
 
@@ -136,6 +146,33 @@ def table_frozen(results, policies: Sequence[str] | None = None) -> pd.DataFrame
         rows.append({"policy": p, "live_success": lr, "live_k": int(live["success"].sum()), "live_n": len(live),
                      "frozen_success": fr, "frozen_k": int(froz["success"].sum()), "frozen_n": len(froz),
                      "delta_pts": 100 * (fr - lr)})
+    return pd.DataFrame(rows)
+
+
+def table_truth(results, policies: Sequence[str] | None = None) -> pd.DataFrame:
+    """Per policy (live rollouts), the simulator's truth beside the estimate (module docstring).
+
+    Columns: ink-grid removal of the instructed mark (mean %), ink removed from the other mark
+    (mean %), true RMS contact force (N), fraction of time in true contact, in estimated contact,
+    the largest |estimated - true| contact fraction of a rollout, fraction of time another follower
+    geom touches anything, fraction of time a joint is at its limit.
+    """
+    df = results_frame(results)
+    df = df[~df["frozen"]]
+    col = (lambda g, c: g[c].astype(float) if c in g else pd.Series([np.nan] * len(g), index=g.index))
+    rows = []
+    for p in _order(policies, df):
+        g = df[df["policy"] == p]
+        ct, ce = col(g, "contact_frac_true"), col(g, "contact_frac_est")
+        rows.append({
+            "policy": p, "grid_removal_pct": 100 * float(col(g, "grid_removal").mean()),
+            "wrong_mark_pct": 100 * float(col(g, "grid_removal_other").mean()),
+            "rms_true_N": float(col(g, "rms_true").mean()),
+            "contact_true": float(ct.mean()), "contact_est": float(ce.mean()),
+            "contact_gap_max": float((ce - ct).abs().max()),
+            "other_geom_contact": float(col(g, "other_contact_frac").mean()),
+            "joint_limit": float(col(g, "joint_limit_frac").mean()), "n": len(g),
+        })
     return pd.DataFrame(rows)
 
 

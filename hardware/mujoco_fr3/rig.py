@@ -172,6 +172,7 @@ class MujocoRig(SimulatedRig):
         self._c_board = np.asarray(self.scene.board_center, dtype=float)
         yaw = np.deg2rad(self.scene.eraser.yaw_deg)
         self._pad_x = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        self._follower_geom = None
         self.reset_posture(self._postures.start, self._postures.start)
 
     def disconnect(self) -> None:
@@ -305,6 +306,32 @@ class MujocoRig(SimulatedRig):
         returned before the last ``step``), base frame, about the TCP (N, N m)."""
         self._check_connected()
         return self._wrench_last.copy()
+
+    def contact_truth(self) -> tuple[tuple[str, ...], tuple[int, ...]]:
+        """What touches what now, beyond the pad on the board: the names of follower geoms in any
+        other contact, and the follower joints (0-based) within 1 mrad of a limit."""
+        self._check_connected()
+        m, d = self.model, self.data
+        if self._follower_geom is None:
+            fb = np.array([m.body(b).name.startswith("follower/") for b in range(m.nbody)])
+            self._follower_geom = fb[m.geom_bodyid]
+            adr = self.index.qpos["follower"]
+            jnt = m.dof_jntid[self.index.dof["follower"]]
+            self._follower_range = m.jnt_range[jnt].copy()
+            self._follower_qadr = adr
+        others = []
+        pad, board = self.index.eraser_geom, self.index.board_geom
+        for i in range(d.ncon):
+            g1, g2 = int(d.contact[i].geom1), int(d.contact[i].geom2)
+            if {g1, g2} == {pad, board}:
+                continue
+            for g in (g1, g2):
+                if self._follower_geom[g]:
+                    others.append(m.geom(g).name or f"geom{g}")
+        q = d.qpos[self._follower_qadr]
+        lo, hi = self._follower_range[:, 0], self._follower_range[:, 1]
+        at_limit = tuple(int(j) for j in np.flatnonzero((q < lo + 1e-3) | (q > hi - 1e-3)))
+        return tuple(sorted(set(others))), at_limit
 
     def true_joint_torque(self) -> np.ndarray:
         """Noise-free link-side joint torques (14,) N m of the last cycle, follower then leader."""
