@@ -126,7 +126,7 @@ def test_feature_cache_trains_exactly_like_decoding_every_step(dataset, tmp_path
 
 def test_cache_batch_equals_the_preprocessed_dataset_items(dataset):
     from compliance.learning.dataset import chunk_delta_timestamps
-    from compliance.learning.frame_cache import FrameFeatureCache
+    from compliance.learning.frame_cache import FeatureCacheUnavailable, FrameFeatureCache
     from compliance.learning.training import build_policy, prepare_batch, training_stats
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -148,8 +148,11 @@ def test_cache_batch_equals_the_preprocessed_dataset_items(dataset):
     with pytest.raises(IndexError, match=r"rows: expected indices in \[0, 80\)"):
         cache.batch([80])
     policy.model.vlm_with_expert.get_vlm_model().connector.requires_grad_(True)
-    with pytest.raises(ValueError, match="feature_cache: the VLM's connector has trainable parameters"):
+    with pytest.raises(FeatureCacheUnavailable, match="feature_cache: the VLM's connector has trainable parameters"):
         FrameFeatureCache(ds, policy, pre, 32, "cpu")
+    policy.model.vlm_with_expert.get_vlm_model().connector.requires_grad_(False)
+    with pytest.raises(FeatureCacheUnavailable, match=r"feature_cache: 80 frames x \(8, 32\) image tokens need"):
+        FrameFeatureCache(ds, policy, pre, 32, "cpu", max_bytes=1000)
 
 
 def test_validation_loss_is_logged_written_and_plotted(dataset, tmp_path):
@@ -181,3 +184,14 @@ def test_train_config_rejects_bad_settings(tmp_path):
         train_policy("ours")
     cfg = TrainConfig("ours", tmp_path, REPO, tmp_path, episodes=np.array([3, 1]), steps=7)
     assert cfg.episodes == (3, 1) and cfg.resolved_profile().steps == 7
+
+
+def test_feature_cache_falls_back_when_the_vlm_is_trained(dataset, tmp_path):
+    _, root = dataset
+    prof = TrainProfile(steps=2, batch_size=4, save_every=2, log_every=2,
+                        config_overrides={"num_steps": 2, "train_expert_only": False, "freeze_vision_encoder": False})
+    lines = []
+    res = train("force_in", root, tmp_path / "auto", prof, log_fn=lines.append)
+    assert res.steps == 2 and any("decoding images at every step" in ln and "vision_model" in ln for ln in lines)
+    with pytest.raises(ValueError, match="vision_model has trainable parameters"):
+        train("force_in", root, tmp_path / "forced", prof, feature_cache=True)

@@ -31,6 +31,10 @@ from .policies.modeling_compliance_smolvla import IMAGE_EMBS_KEY, IMAGE_PAD_KEY,
 DEFAULT_MAX_BYTES = 8 * 1024**3
 
 
+class FeatureCacheUnavailable(ValueError):
+    """The features cannot be cached: the VLM is not frozen, or the cache would exceed its memory limit."""
+
+
 def _frozen_prefix_problem(policy) -> str | None:
     """Why the image/instruction embeddings depend on trained weights, or None when they do not."""
     vlm = policy.model.vlm_with_expert.get_vlm_model()
@@ -49,8 +53,9 @@ class FrameFeatureCache:
 
     dataset: a ``LeRobotDataset`` (any episode selection; whole episodes); policy: a compliance
     policy whose VLM is frozen; preprocessor: its pre-processor (normalisation, tokeniser);
-    chunk_size: H; device: where batches are returned. Raises ValueError when the VLM is not
-    frozen or the cache would exceed ``max_bytes``.
+    chunk_size: H; device: where batches are returned. Image tokens are kept in the VLM's dtype
+    (bfloat16 for SmolVLM2 weights), as ``embed_prefix`` computes them. Raises
+    FeatureCacheUnavailable when the VLM is not frozen or the cache would exceed ``max_bytes``.
     """
 
     def __init__(self, dataset, policy, preprocessor, chunk_size: int, device: str | torch.device,
@@ -59,7 +64,7 @@ class FrameFeatureCache:
 
         problem = _frozen_prefix_problem(policy)
         if problem is not None:
-            raise ValueError(f"feature_cache: {problem}; train with feature_cache=False")
+            raise FeatureCacheUnavailable(f"feature_cache: {problem}; train with feature_cache=False")
         if chunk_size < 1:
             raise ValueError(f"chunk_size: expected >= 1, found {chunk_size}")
         self.chunk_size = int(chunk_size)
@@ -111,7 +116,7 @@ class FrameFeatureCache:
                             bytes_per_row = emb[0].numel() * emb.element_size()
                             total = bytes_per_row * n
                             if total > max_bytes:
-                                raise ValueError(
+                                raise FeatureCacheUnavailable(
                                     f"feature_cache: {n} frames x {tuple(emb.shape[1:])} image tokens need "
                                     f"{total / 1024**3:.1f} GiB, above the {max_bytes / 1024**3:.1f} GiB limit; "
                                     "train with feature_cache=False or fewer/smaller camera images"

@@ -10,7 +10,14 @@ Checkpoint layout under ``out_dir``::
   checkpoints/<step:06d>/pretrained_model/   config.json, model.safetensors, processor jsons + stats
   checkpoints/<step:06d>/training_state.pt   optimizer state, step, RNG states, loss history
   checkpoints/last                            text file naming the latest complete step directory
-  loss_curve.png, losses.csv
+  losses.csv                                  step, loss, val_loss (blank where not evaluated)
+  loss_curve.png                              training loss per step and its running mean, validation loss
+
+The validation loss is the mean per-frame loss on held-out episodes (``TrainConfig.val_episodes``)
+with flow noise and time fixed per frame and no force augmentation, so its curve moves only with the
+weights; the number of training steps is chosen from it. Training batches come from a
+``FrameFeatureCache`` (the frozen VLM's image and instruction features computed once per frame)
+when it is available: the same batches and losses as decoding the videos at every step.
 
 A checkpoint directory is written under a temporary name and renamed when complete, and ``last`` is
 replaced atomically, so an interrupted run resumes from the last complete checkpoint.
@@ -32,7 +39,7 @@ import numpy as np
 import torch
 
 from .dataset import ACTION_KEY, FORCE_KEY, MASK_KEY, VIDEO_BACKEND, chunk_delta_timestamps, load_log_k_stats
-from .frame_cache import FrameFeatureCache, evenly_spaced_rows
+from .frame_cache import FeatureCacheUnavailable, FrameFeatureCache, evenly_spaced_rows
 from .policies import PAPER_POLICIES, POLICY_TYPES
 
 
@@ -85,6 +92,8 @@ class TrainConfig:
       saves). None: on when launched with several processes or when several GPUs are visible.
     feature_cache: precompute the frozen VLM's image and instruction features once per frame
       (``FrameFeatureCache``) instead of decoding and embedding at every step; same losses.
+      None: cache when possible (VLM frozen, cache within its memory limit), else decode every
+      step and say why in the log; True: cache or fail; False: decode every step.
     progress: a tqdm bar on the main process.
     """
 
@@ -103,7 +112,7 @@ class TrainConfig:
     batch_size: int | None = None
     device: str | None = None
     accelerate: bool | None = None
-    feature_cache: bool = True
+    feature_cache: bool | None = None
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -478,13 +487,24 @@ def train_policy(config: TrainConfig, log_fn: Callable[[str], None] | None = Non
         log(f"resumed {policy_name} from step {start_step} ({last})")
 
     # Built after a resume has loaded the (frozen) weights the features come from.
+    def feature_cache(ds) -> FrameFeatureCache | None:
+        if config.feature_cache is False:
+            return None
+        try:
+            return FrameFeatureCache(ds, policy, pre, cfg.chunk_size, dev)
+        except FeatureCacheUnavailable as exc:
+            if config.feature_cache:
+                raise
+            log(f"{policy_name}: decoding images at every step ({exc})")
+            return None
+
     t_cache = time.perf_counter()
-    cache = FrameFeatureCache(dataset, policy, pre, cfg.chunk_size, dev) if config.feature_cache else None
+    cache = feature_cache(dataset)
     train_batches = _Batches(dataset, cache, pre, dev, prof.num_workers)
     val = None
     if config.val_episodes and main:
         val_ds = open_split(config.val_episodes)
-        val_cache = FrameFeatureCache(val_ds, policy, pre, cfg.chunk_size, dev) if config.feature_cache else None
+        val_cache = feature_cache(val_ds) if cache is not None else None
         val_rows = evenly_spaced_rows(len(val_ds), prof.val_frames)
         noise, vtime = _validation_draws(len(val_rows), cfg.chunk_size, cfg.max_action_dim, seed)
         val = (_Batches(val_ds, val_cache, pre, dev, prof.num_workers), val_rows, noise, vtime)
