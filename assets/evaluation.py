@@ -14,7 +14,6 @@ import pandas as pd
 
 from assets.identification import ALL_LABELS, ALL_SESSIONS, _png
 from assets.learning import policy_seed_partitions
-from assets.recording import load_recording
 from compliance import identification as ident
 from compliance.evaluation import figures
 from compliance.session import SessionRef
@@ -147,8 +146,7 @@ def evaluation_tables(context: dg.AssetExecutionContext, policy_rollouts: dict[s
     flat = [{k: v for k, v in r.items() if not k.startswith("trace_")} for r in rows]
     episodes = []
     for sid, lab in compliance_labels.items():
-        rec = load_recording(recorded_session[sid])
-        episodes.append({"manner": rec.spec.manner, "log_k": lab.log_k, "mask": lab.mask})
+        episodes.append({"manner": recorded_session[sid].spec.manner, "log_k": lab.log_k, "mask": lab.mask})
     demonstrated = tables.demonstrated_kx(episodes)
     out = {
         "e1_task_performance": tables.table_e1(flat, policies),

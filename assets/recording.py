@@ -1,62 +1,79 @@
 """Recording assets: one MCAP per session partition, recorded through the rig resource."""
 
 
-import hashlib
 import json
+import os
 import tempfile
 import time
+from collections import OrderedDict
 from pathlib import Path
 
 from upath import UPath
 
 import dagster as dg
 
-from compliance.session import SessionRef, SessionSpec
-from hardware.campaign import check_session_id
+from compliance.session import SessionRef
 from resources.rig import RigResource
-from resources.storage import ProjectStorage, atomic_write_bytes, publish_file
+from resources.storage import ProjectStorage, publish_file
 
 sessions_partitions = dg.DynamicPartitionsDefinition(name="sessions")
-_RECORDING_CACHE: dict[tuple[str, int], object] = {}
+#: Decoded recordings kept per process, least recently used first out past this many bytes.
+RECORDING_CACHE_BYTES = int(os.environ.get("FREE_COMPLIANCE_RECORDING_CACHE_MB", "2048")) * 2**20
+
+
+class RecordingCache:
+    """Each recording decoded once per process: keyed by (path, modification time, size), so a
+    re-recorded session is decoded again; bounded by the bytes of the decoded arrays and frames."""
+
+    def __init__(self, max_bytes: int) -> None:
+        self.max_bytes = max_bytes
+        self._items: OrderedDict[tuple, tuple[object, int]] = OrderedDict()
+        self.decodes = 0
+
+    @staticmethod
+    def _key(path: UPath) -> tuple:
+        info = path.fs.info(path.path)
+        stamp = next((info[k] for k in ("mtime", "LastModified", "last_modified", "created") if k in info), None)
+        if stamp is None:
+            raise dg.Failure(f"{path}: storage reports no modification time (found {sorted(info)})")
+        return (str(path), str(stamp), int(info.get("size", -1)))
+
+    @staticmethod
+    def _nbytes(rec) -> int:
+        return (sum(a.nbytes for a in rec.channels.values()) + rec.t.nbytes
+                + sum(len(j) for cam in rec.cameras.values() for j in cam.jpeg))
+
+    def get(self, ref: SessionRef):
+        from hardware.recording import read_session
+
+        path = UPath(ref.path)
+        key = self._key(path)
+        if key in self._items:
+            self._items.move_to_end(key)
+            return self._items[key][0]
+        with ProjectStorage(base_dir=str(path.parent.parent)).local_file(path) as local:
+            rec = read_session(local)
+        self.decodes += 1
+        if not rec.complete:
+            raise dg.Failure(f"{ref.path}: recording is incomplete; re-record session {ref.session_id}")
+        self._items[key] = (rec, self._nbytes(rec))
+        while len(self._items) > 1 and sum(n for _, n in self._items.values()) > self.max_bytes:
+            self._items.popitem(last=False)
+        return rec
+
+    def clear(self) -> None:
+        self._items.clear()
+
+
+RECORDINGS = RecordingCache(RECORDING_CACHE_BYTES)
 
 
 def load_recording(ref: SessionRef):
-    """The :class:`SessionRecording` behind a ref, validated; cached per process (path, size)."""
-    from hardware.recording import read_session
+    """The :class:`SessionRecording` behind a ref, validated; decoded once per process (see :class:`RecordingCache`).
 
-    path = UPath(ref.path)
-    key = (ref.path, ref.size_bytes)
-    if key not in _RECORDING_CACHE:
-        with ProjectStorage(base_dir=str(path.parent.parent)).local_file(path) as local:
-            rec = read_session(local)
-        if not rec.complete:
-            raise dg.Failure(f"{ref.path}: recording is incomplete; re-record session {ref.session_id}")
-        _RECORDING_CACHE.clear()  # keep one session's arrays resident, not the campaign's
-        _RECORDING_CACHE[key] = rec
-    return _RECORDING_CACHE[key]
-
-
-def spec_fingerprint(spec: SessionSpec) -> str:
-    """Short hash of a spec; part of the sensor's run key so an edited spec is re-recorded."""
-    return hashlib.sha256(json.dumps(spec.to_dict(), sort_keys=True).encode()).hexdigest()[:12]
-
-
-def write_spec(storage: ProjectStorage, spec: SessionSpec) -> None:
-    atomic_write_bytes(storage.spec_path(spec.session_id),
-                       json.dumps(spec.to_dict(), indent=2, sort_keys=True).encode())
-
-
-def read_spec(storage: ProjectStorage, session_id: str) -> SessionSpec:
-    path = storage.spec_path(check_session_id(session_id))
-    if not path.exists():
-        raise dg.Failure(
-            f"session {session_id!r}: no spec at {path}. Register sessions with the "
-            "`register_campaign` job (or `python -m pipelines.cli demo`) before recording them."
-        )
-    spec = SessionSpec.from_dict(json.loads(path.read_text()))
-    if spec.session_id != session_id:
-        raise dg.Failure(f"{path}: field session_id: expected {session_id!r}, found {spec.session_id!r}")
-    return spec
+    Where only the spec is needed, use ``ref.spec``: it needs no decoding.
+    """
+    return RECORDINGS.get(ref)
 
 
 @dg.asset(
@@ -70,9 +87,9 @@ def recorded_session(
     """One recorded session: 1 kHz bilateral state, ground truth where simulated, and camera frames, as MCAP."""
     from hardware.recording import mcap_sink_factory, read_session
 
-    spec = read_spec(storage, context.partition_key)
+    spec = storage.read_spec(context.partition_key)
     dest = storage.session_path(spec.session_id)
-    device = rig.build_rig()
+    device = rig.build_rig(spec)
     started = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         local = Path(tmp) / dest.name

@@ -150,6 +150,12 @@ class SessionSpec:
         names = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in names})
 
+    def fingerprint(self) -> str:
+        """Short hash of every field: an edited spec has another fingerprint (and is re-recorded)."""
+        import hashlib
+
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:12]
+
 
 def _fields_from(cls, d: Any, where: str) -> dict[str, Any]:
     """Constructor arguments of dataclass ``cls`` from mapping ``d``; a missing required field is named."""

@@ -45,6 +45,7 @@ class CampaignPlan:
     demonstration_duration_s: float = 20.0
     cameras: bool = True  # cameras are recorded on demonstrations only
     camera_hz: float = 30.0
+    camera_px: int = 224  # square frames of every camera, fixed in each session's spec
     extra_tags: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -53,6 +54,8 @@ class CampaignPlan:
                 "held_out_sweeps_per_speed: expected <= sweeps_per_speed "
                 f"({self.sweeps_per_speed}), found {self.held_out_sweeps_per_speed}"
             )
+        if self.camera_px < 8:
+            raise ValueError(f"camera_px: expected >= 8, found {self.camera_px}")
         for name in ("calibration_sessions", "sweeps_per_speed", "episodes_per_cell"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: expected >= 0, found {getattr(self, name)}")
@@ -83,14 +86,15 @@ class CampaignPlan:
                         specs.append(SessionSpec(
                             sid, SessionKind.DEMONSTRATION, derive_seed(self.base_seed, sid),
                             duration_s=self.demonstration_duration_s, operator=op, referent=referent,
-                            manner=manner, cameras=self.cameras, camera_hz=self.camera_hz))
+                            manner=manner, cameras=self.cameras, camera_hz=self.camera_hz,
+                            camera_width=self.camera_px, camera_height=self.camera_px))
         for s in specs:
             check_session_id(s.session_id)
         return specs
 
 
-#: Small enough for ``make demo`` on two CPU cores.
-DEMO_PLAN = CampaignPlan(sweep_duration_s=12.0, demonstration_duration_s=14.0)
+#: Small enough for ``make demo`` on two CPU cores (small frames: rendering dominates recording time).
+DEMO_PLAN = CampaignPlan(sweep_duration_s=12.0, demonstration_duration_s=14.0, camera_px=96)
 #: Closer to the paper's collection (4 operators, 3 episodes per cell, 4 sweeps per speed).
 FULL_PLAN = CampaignPlan(sweeps_per_speed=4, held_out_sweeps_per_speed=1, sweep_duration_s=30.0,
                          operators=("op0", "op1", "op2", "op3"), episodes_per_cell=3,

@@ -6,7 +6,7 @@ import dataclasses
 import dagster as dg
 
 from assets.identification import demonstrations_partitions
-from assets.recording import read_spec, recorded_session, sessions_partitions, spec_fingerprint, write_spec
+from assets.recording import recorded_session, sessions_partitions
 from compliance.session import SessionKind
 from hardware.campaign import PLANS, CampaignPlan
 from resources.storage import ProjectStorage
@@ -26,6 +26,7 @@ class CampaignConfig(dg.Config):
     demonstration_duration_s: float | None = None
     cameras: bool | None = None
     camera_hz: float | None = None
+    camera_px: int | None = None
 
     def to_plan(self) -> CampaignPlan:
         if self.plan not in PLANS:
@@ -41,7 +42,7 @@ def register_plan(plan: CampaignPlan, storage: ProjectStorage, instance: dg.Dags
     """Write every session's spec and add its partition; returns the session ids."""
     specs = plan.sessions()
     for spec in specs:
-        write_spec(storage, spec)
+        storage.write_spec(spec)
     ids = [s.session_id for s in specs]
     demos = [s.session_id for s in specs if s.kind is SessionKind.DEMONSTRATION]
     for partitions, keys in ((sessions_partitions, ids), (demonstrations_partitions, demos)):
@@ -75,8 +76,8 @@ def campaign_recording_sensor(context: dg.SensorEvaluationContext, storage: Proj
     keys = context.instance.get_dynamic_partitions(sessions_partitions.name)
     requests = []
     for key in keys:
-        spec = read_spec(storage, key)
-        requests.append(dg.RunRequest(run_key=f"{key}:{spec_fingerprint(spec)}", partition_key=key))
+        spec = storage.read_spec(key)
+        requests.append(dg.RunRequest(run_key=f"{key}:{spec.fingerprint()}", partition_key=key))
     if not requests:
         return dg.SkipReason("no registered sessions; run the register_campaign job")
     return requests

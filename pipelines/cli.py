@@ -56,8 +56,6 @@ def run_demo(plan_name: str, force: bool, seeds: list[str]) -> int:
     home = ensure_dagster_home()
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    # The demo records small camera frames: rendering dominates recording time on a CPU.
-    os.environ.setdefault("FREE_COMPLIANCE_CAMERA_PX", "96" if plan_name == "demo" else "224")
     os.environ.setdefault("FREE_COMPLIANCE_PROFILE", plan_name)
     os.environ.setdefault("SVT_LOG", "1")  # the AV1 video encoder's banner on every episode: errors only
     import dagster as dg

@@ -5,20 +5,24 @@ import os
 
 from dagster import ConfigurableResource
 
+from compliance.session import SessionSpec
 from hardware.rig import BilateralRig, CameraConfig
 
 
 class RigResource(ConfigurableResource):
-    """Base of the rig resources; ``build_rig()`` returns a disconnected :class:`BilateralRig`."""
+    """Base of the rig resources; ``build_rig(spec)`` returns a disconnected :class:`BilateralRig`.
 
-    camera_width: int = 224
-    camera_height: int = 224
+    What a session records (cameras on/off, frame size and rate) comes from its registered
+    :class:`SessionSpec`, never from the resource or the environment of the process that runs it.
+    """
 
-    def cameras(self) -> list[CameraConfig]:
-        return [CameraConfig("scene", self.camera_width, self.camera_height),
-                CameraConfig("wrist", self.camera_width, self.camera_height)]
+    def cameras(self, spec: SessionSpec | None = None) -> list[CameraConfig]:
+        """The scene and wrist cameras at the spec's frame size (the default size without a spec)."""
+        if spec is None:
+            return [CameraConfig("scene"), CameraConfig("wrist")]
+        return [CameraConfig(name, spec.camera_width, spec.camera_height) for name in ("scene", "wrist")]
 
-    def build_rig(self) -> BilateralRig:  # pragma: no cover - abstract
+    def build_rig(self, spec: SessionSpec | None = None) -> BilateralRig:  # pragma: no cover - abstract
         raise NotImplementedError
 
 
@@ -27,21 +31,21 @@ class MujocoRigResource(RigResource):
 
     mismatch_seed: int = 7  # seeds the simulator's deviation from the nominal model (inertials, friction)
 
-    def build_rig(self) -> BilateralRig:
+    def build_rig(self, spec: SessionSpec | None = None) -> BilateralRig:
         os.environ.setdefault("MUJOCO_GL", "egl")
         from hardware.mujoco_fr3.rig import MujocoRig, MujocoRigConfig
 
-        return MujocoRig(MujocoRigConfig(cameras=self.cameras(), mismatch_seed=self.mismatch_seed))
+        return MujocoRig(MujocoRigConfig(cameras=self.cameras(spec), mismatch_seed=self.mismatch_seed))
 
 
 class FakeRigResource(RigResource):
     """Physics-free rig implementing the whole contract; for tests of the pipeline."""
 
-    def build_rig(self) -> BilateralRig:
+    def build_rig(self, spec: SessionSpec | None = None) -> BilateralRig:
         from hardware.fake import FakeRig
         from hardware.rig import RigConfig
 
-        return FakeRig(RigConfig(cameras=self.cameras()))
+        return FakeRig(RigConfig(cameras=self.cameras(spec)))
 
 
 class FrankaRigResource(RigResource):
@@ -54,7 +58,8 @@ class FrankaRigResource(RigResource):
     tau_ext_source: str = "state"  # "residual" for simulators without external-torque estimation
     settings: dict = {}  # any other FrankaRigConfig field (hardware/franka/config.py), by name
 
-    def build_rig(self) -> BilateralRig:
+    def build_rig(self, spec: SessionSpec | None = None) -> BilateralRig:
+        # No frame source is configured here: real-arm sessions record no camera streams from this resource.
         from hardware.franka import FrankaRig, FrankaRigConfig
 
         return FrankaRig(FrankaRigConfig.from_dict({
@@ -66,13 +71,12 @@ class FrankaRigResource(RigResource):
 
 def rig_resource_from_env() -> RigResource:
     """``FREE_COMPLIANCE_RIG`` = ``mujoco`` (default) | ``fake`` | ``franka`` (addresses from
-    ``FRANKA_LEADER`` and ``FRANKA_FOLLOWER``); camera size ``FREE_COMPLIANCE_CAMERA_PX`` (224)."""
+    ``FRANKA_LEADER`` and ``FRANKA_FOLLOWER``). Camera settings come from each session's spec."""
     kind = os.environ.get("FREE_COMPLIANCE_RIG", "mujoco")
-    px = int(os.environ.get("FREE_COMPLIANCE_CAMERA_PX", "224"))
     if kind == "mujoco":
-        return MujocoRigResource(camera_width=px, camera_height=px)
+        return MujocoRigResource()
     if kind == "fake":
-        return FakeRigResource(camera_width=px, camera_height=px)
+        return FakeRigResource()
     if kind == "franka":
         missing = [v for v in ("FRANKA_LEADER", "FRANKA_FOLLOWER") if not os.environ.get(v)]
         if missing:

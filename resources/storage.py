@@ -9,6 +9,7 @@ publish an object only when its upload completes), so a half-written file never 
 
 
 import contextlib
+import json
 import os
 import pickle
 import shutil
@@ -21,11 +22,15 @@ from typing import Any
 from dagster import (
     ConfigurableIOManagerFactory,
     ConfigurableResource,
+    Failure,
     InputContext,
     OutputContext,
     UPathIOManager,
 )
 from upath import UPath
+
+from compliance.session import SessionSpec
+from hardware.campaign import check_session_id
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
@@ -109,6 +114,28 @@ class ProjectStorage(ConfigurableResource):
 
     def spec_path(self, session_id: str) -> UPath:
         return self.root / "session_specs" / f"{session_id}.json"
+
+    def write_spec(self, spec: SessionSpec) -> UPath:
+        """Register what session ``spec.session_id`` records (atomic JSON)."""
+        path = self.spec_path(check_session_id(spec.session_id))
+        atomic_write_bytes(path, json.dumps(spec.to_dict(), indent=2, sort_keys=True).encode())
+        return path
+
+    def read_spec(self, session_id: str) -> SessionSpec:
+        """The registered spec of ``session_id``; a Dagster failure saying how to register it when missing."""
+        path = self.spec_path(check_session_id(session_id))
+        if not path.exists():
+            raise Failure(
+                f"session {session_id!r}: no spec at {path}. Register sessions with the "
+                "`register_campaign` job (or `python -m pipelines.cli demo`) before recording them."
+            )
+        try:
+            spec = SessionSpec.from_dict(json.loads(path.read_text()))
+        except (ValueError, TypeError) as exc:
+            raise Failure(f"{path}: not a session spec: {exc}") from None
+        if spec.session_id != session_id:
+            raise Failure(f"{path}: field session_id: expected {session_id!r}, found {spec.session_id!r}")
+        return spec
 
     def artifact_path(self, asset: str, name: str) -> UPath:
         return self.root / "artifacts" / asset / name

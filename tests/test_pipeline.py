@@ -66,10 +66,10 @@ def instance(tmp_path):
 
 def test_session_partition_materializes_and_rerecords_identically(tmp_path, instance):
     data = tmp_path / "data"
-    d = build_definitions(str(data), rig=FakeRigResource(camera_width=32, camera_height=24))
+    d = build_definitions(str(data), rig=FakeRigResource())
     storage = ProjectStorage(base_dir=str(data))
     plan = CampaignPlan(calibration_sessions=1, sweeps_per_speed=1, held_out_sweeps_per_speed=0,
-                        sweep_duration_s=1.0, operators=("op0",), demonstration_duration_s=2.0)
+                        sweep_duration_s=1.0, operators=("op0",), demonstration_duration_s=2.0, camera_px=32)
     ids = register_plan(plan, storage, instance)
     assert set(instance.get_dynamic_partitions("sessions")) == set(ids)
     job = d.resolve_implicit_global_asset_job_def()
@@ -84,6 +84,7 @@ def test_session_partition_materializes_and_rerecords_identically(tmp_path, inst
     mat = instance.get_latest_materialization_event(key).asset_materialization
     assert mat.partition == sid and mat.metadata["samples"].value == first.n_samples > 1000
     assert first.complete and first.spec.instruction == "wipe the left mark firmly"
+    assert first.cameras["scene"].decode(0).shape == (32, 32, 3)  # the registered spec's frame size
     # Re-running the partition re-records exactly that session (deterministic for its seed).
     res = job.execute_in_process(instance=instance, partition_key=sid, asset_selection=[key])
     assert res.success
@@ -91,6 +92,43 @@ def test_session_partition_materializes_and_rerecords_identically(tmp_path, inst
     assert second.channels.keys() == first.channels.keys()
     for name in first.channels:
         np.testing.assert_array_equal(first[name], second[name], err_msg=name)
+
+
+@pytest.mark.slow
+def test_partition_rerun_from_a_fresh_process_reproduces_the_campaign_file(tmp_path, monkeypatch):
+    """A demonstration recorded for its campaign, then re-materialized by `dagster asset materialize` in a
+    process without the campaign's environment: the same MCAP, byte for byte (the spec fixes the cameras)."""
+    import subprocess
+    import sys
+
+    from resources.rig import MujocoRigResource
+    from resources.storage import PROJECT_ROOT
+
+    home, data = tmp_path / "dagster_home", tmp_path / "data"
+    home.mkdir()
+    (home / "dagster.yaml").write_text("telemetry:\n  enabled: false\n")
+    monkeypatch.setenv("FREE_COMPLIANCE_CAMERA_PX", "96")  # what the demo CLI used to set: must not matter
+    storage = ProjectStorage(base_dir=str(data))
+    plan = CampaignPlan(calibration_sessions=0, sweeps_per_speed=0, held_out_sweeps_per_speed=0, operators=("op0",),
+                        demonstration_duration_s=12.0, camera_px=32)
+    sid = "demo-op0-left-firmly-e00"
+    with dg.DagsterInstance.from_config(str(home)) as instance:
+        register_plan(plan, storage, instance)
+        job = build_definitions(str(data), rig=MujocoRigResource()).resolve_implicit_global_asset_job_def()
+        assert job.execute_in_process(instance=instance, partition_key=sid,
+                                      asset_selection=[dg.AssetKey("recorded_session")]).success
+    path = storage.session_path(sid)
+    campaign_bytes = path.read_bytes()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FREE_COMPLIANCE_")}
+    env.update(DAGSTER_HOME=str(home), FREE_COMPLIANCE_DATA=str(data))
+    cmd = [sys.executable, "-m", "dagster", "asset", "materialize", "-m", "pipelines.definitions",
+           "--select", "recorded_session", "--partition", sid]
+    out = subprocess.run(cmd, cwd=PROJECT_ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    from hardware.recording import read_session
+
+    assert read_session(path).cameras["wrist"].decode(0).shape == (32, 32, 3)
+    assert path.read_bytes() == campaign_bytes
 
 
 def test_sensor_requests_each_registered_session_once(tmp_path, instance):
@@ -124,7 +162,7 @@ def test_object_store_url_as_storage(instance):
     from hardware.recording import read_session
 
     base = "memory://free-compliance-test"
-    d = build_definitions(base, rig=FakeRigResource(camera_width=16, camera_height=16))
+    d = build_definitions(base, rig=FakeRigResource())
     storage = ProjectStorage(base_dir=base)
     plan = CampaignPlan(sweeps_per_speed=1, held_out_sweeps_per_speed=0, sweep_duration_s=1.0, operators=("op0",),
                         demonstration_duration_s=2.0)
@@ -157,3 +195,30 @@ def test_demo_stages_follow_dependencies_and_group_by_partitions():
         seen |= set(keys)
     assert seen == set(graph.get_all_asset_keys())
     assert dg.AssetKey("payload_calibration") in stages[0][0] and stages[0][1] is None
+
+
+def test_each_recording_is_decoded_once_until_rewritten(tmp_path):
+    from assets.recording import RecordingCache
+    from compliance.session import SessionKind, SessionRef, SessionSpec
+    from hardware.fake import FakeRig
+    from hardware.recording import mcap_sink_factory
+
+    spec = SessionSpec("sweep-slow-s000", SessionKind.FREE_SPACE_SWEEP, seed=1, duration_s=1.0, cameras=False)
+    path = tmp_path / "sessions" / "sweep-slow-s000.mcap"
+    path.parent.mkdir()
+
+    def record():
+        with FakeRig() as rig:
+            rig.record_session(spec, mcap_sink_factory(path))
+        return SessionRef(spec.session_id, str(path), spec, 1000, 1.0, path.stat().st_size, True)
+
+    ref = record()
+    cache = RecordingCache(max_bytes=2**30)
+    first = cache.get(ref)
+    assert cache.get(ref) is first and cache.decodes == 1
+    os.utime(path, ns=(path.stat().st_atime_ns, path.stat().st_mtime_ns + 10**9))  # a re-recorded file
+    assert cache.get(ref) is not first and cache.decodes == 2
+    tiny = RecordingCache(max_bytes=1)  # over budget: only the latest stays
+    tiny.get(ref)
+    tiny.get(ref)
+    assert tiny.decodes == 1
