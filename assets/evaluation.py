@@ -12,7 +12,7 @@ import dagster as dg
 import numpy as np
 import pandas as pd
 
-from assets.identification import ALL_LABELS, ALL_SESSIONS, _png
+from assets.identification import ALL_LABELS, ALL_SESSIONS, _json, _png
 from assets.learning import policy_seed_partitions
 from compliance import identification as ident
 from compliance.evaluation import figures
@@ -21,7 +21,7 @@ from resources.rig import RigResource
 from resources.storage import ProjectStorage, publish_file
 
 ALL_ROLLOUTS = dg.AssetIn("policy_rollouts", metadata={"allow_missing_partitions": True})
-POLICY_ORDER = ("fixed_k", "fitted_k", "force_in", "hybrid", "ours")
+POLICY_ORDER = ("replay", "replay_fixed_k", "fixed_k", "fitted_k", "force_in", "hybrid", "ours")
 
 
 class EvaluationConfig(dg.ConfigurableResource):
@@ -70,113 +70,232 @@ def controller_validation(context: dg.AssetExecutionContext, rig: RigResource,
     return table
 
 
-@dg.asset(group_name="evaluation", partitions_def=policy_seed_partitions, kinds={"mujoco"})
-def policy_rollouts(context: dg.AssetExecutionContext, trained_policies: dict, fitted_stiffness: np.ndarray,
-                    payload_calibration: ident.PayloadEstimate, contact_frames: dict[str, ident.ContactFrame],
-                    rig: RigResource, evaluation: EvaluationConfig, storage: ProjectStorage) -> list[dict]:
-    """Closed-loop rollouts of one trained policy over the 2x2 instruction grid (and frozen force where it applies)."""
-    from compliance.evaluation.profiles import PROFILES, evaluation_cells
-    from hardware.mujoco_fr3.evaluation.rollout import FIXED_K, RolloutConfig, predictor_policy, run_rollout
-    from hardware.mujoco_fr3.evaluation.scoring import SceneScorer
-    from compliance.learning.inference import ChunkPredictor
-    from compliance.robot_model import Fr3Model
-    from hardware.recording import mcap_sink_factory
+def _profile(evaluation: "EvaluationConfig"):
+    from compliance.evaluation.profiles import PROFILES
 
-    keys = context.partition_key.keys_by_dimension
-    policy, seed = keys["policy"], int(keys["seed"])
     if evaluation.profile not in PROFILES:
         raise dg.Failure(f"evaluation profile: expected one of {sorted(PROFILES)}, found {evaluation.profile!r}")
-    profile = PROFILES[evaluation.profile]
-    predictor = ChunkPredictor(trained_policies["checkpoint"], device="cpu")
-    constant_k = np.asarray(fitted_stiffness, float) if policy == "fitted_k" else FIXED_K
-    contact_R_base = _contact_frame(contact_frames)
-    cfg = RolloutConfig(duration_s=profile.duration_s, bias_hold_s=profile.bias_hold_s,
-                        image_size=(profile.camera_size, profile.camera_size))
-    cells = list(evaluation_cells(profile, [policy], [seed]))
-    sim = _simulated_rig(rig, profile.camera_size)
-    rows, traces, strips = [], [], []
-    with sim, tempfile.TemporaryDirectory() as tmp:
-        estimator = ident.WrenchEstimator(Fr3Model(tcp_offset=sim.tcp_offset), payload=payload_calibration)
-        scorer = SceneScorer(sim, width=cfg.score_size[1], height=cfg.score_size[0])
+    return PROFILES[evaluation.profile]
+
+
+@dg.asset(group_name="evaluation", ins={"recorded_session": ALL_SESSIONS})
+def evaluation_protocol(context: dg.AssetExecutionContext, recorded_session: dict[str, SessionRef],
+                        lerobot_dataset: dict, evaluation: "EvaluationConfig") -> dict:
+    """What the rollouts need from the demonstrations: per-cell policy-phase length (the demonstrated approach and
+    wiping plus a margin), the held-out demonstration each Replay row replays, and the demonstrations' own ink removal."""
+    from compliance.evaluation.profiles import CELLS, cell_durations
+    from hardware.mujoco_fr3.evaluation.reference import demonstration_start_index
+    from hardware.recording import demonstration_result
+
+    profile = _profile(evaluation)
+    sids = list(lerobot_dataset["episodes"])
+    held = {sids[i] for i in lerobot_dataset["split"].get("val", [])}
+    demos = []
+    for sid in sids:
+        rec = load_recording(recorded_session[sid])
+        res = demonstration_result(rec) or {}
+        t0 = float(rec.t[demonstration_start_index(rec)] - rec.t[0])
+        start, wiping = res.get("wiping_start_s"), res.get("wiping_s")
+        demos.append({"session_id": sid, "referent": rec.spec.referent, "manner": rec.spec.manner,
+                      "operator": rec.spec.operator, "held_out": sid in held, "ended_by": res.get("ended_by"),
+                      "wiping_end_s": None if start is None or wiping is None else float(start + wiping - t0),
+                      "instructed_removal": res.get("instructed_removal"), "other_removal": res.get("other_removal")})
+    try:
+        durations = cell_durations(demos, profile)
+    except ValueError as err:
+        raise dg.Failure(f"evaluation_protocol: {err}") from err
+    replay = {}
+    for ref, man in CELLS:
+        cell = [d for d in demos if (d["referent"], d["manner"]) == (ref, man)]
+        pick = next((d for d in cell if d["held_out"]), cell[0])
+        replay[f"{ref}-{man}"] = {"session_id": pick["session_id"], "held_out": pick["held_out"]}
+    table = pd.DataFrame(demos)
+    storage_rows = table.round(4)
+    context.add_output_metadata({
+        "profile": profile.name,
+        "durations_s": _json({f"{r}-{m}": round(v, 2) for (r, m), v in durations.items()}),
+        "replay": _json(replay),
+        "demonstrations": dg.MetadataValue.md(storage_rows.to_markdown(index=False)),
+        "demonstrated_removal_mean": round(float(table["instructed_removal"].astype(float).mean()), 4)
+        if table["instructed_removal"].notna().any() else -1.0,
+    })
+    return {"durations": {f"{r}-{m}": v for (r, m), v in durations.items()}, "replay": replay,
+            "demonstrations": demos, "profile": profile.name}
+
+
+def _rollout_estimator(sim, payload, wrench_dynamics, rff, noise_floor):
+    from compliance.robot_model import Fr3Model
+
+    return wrench_dynamics.estimator(Fr3Model(tcp_offset=sim.tcp_offset), payload, rff, noise_floor.used_corrected)
+
+
+def _run_cells(context, sim, cells, make_policy, *, name: str, seed: int, profile, protocol: dict, estimator,
+               constant_k, contact_R_base, storage: ProjectStorage, folder: str) -> tuple[list[dict], dict]:
+    """Run every cell's rollout through the same protocol; MCAP per rollout; rows and metadata."""
+    from hardware.mujoco_fr3.evaluation.rollout import RolloutConfig, run_rollout
+    from hardware.mujoco_fr3.evaluation.scoring import SceneScorer
+    from hardware.recording import mcap_sink_factory
+
+    rows, strips = [], []
+    base_cfg = RolloutConfig(bias_hold_s=profile.bias_hold_s, image_size=(profile.camera_size, profile.camera_size))
+    with tempfile.TemporaryDirectory() as tmp:
+        scorer = SceneScorer(sim, width=base_cfg.score_size[1], height=base_cfg.score_size[0])
         for i, cell in enumerate(cells):
             tag = f"{cell['referent']}-{cell['manner']}{'-frozen' if cell['frozen'] else ''}-r{cell['seed']}"
-            dest = storage.root / "rollouts" / f"{policy}-seed{seed}" / f"{tag}.mcap"
+            dest = storage.root / "rollouts" / folder / f"{tag}.mcap"
             tmp_path = Path(tmp) / f"{tag}.mcap"
-            result = run_rollout(sim, predictor_policy(predictor, seed=cell["seed"]), referent=cell["referent"],
-                                 manner=cell["manner"], seed=cell["seed"], config=cfg, estimator=estimator,
+            duration = float(protocol["durations"][f"{cell['referent']}-{cell['manner']}"])
+            result = run_rollout(sim, make_policy(cell), referent=cell["referent"], manner=cell["manner"],
+                                 seed=cell["seed"], config=base_cfg, duration_s=duration, estimator=estimator,
                                  constant_k=constant_k, contact_R_base=contact_R_base, frozen_force=cell["frozen"],
-                                 record_sink=mcap_sink_factory(tmp_path), policy_name=policy, scorer=scorer)
+                                 record_sink=mcap_sink_factory(tmp_path), policy_name=name, scorer=scorer)
             publish_file(tmp_path, dest)
-            row = {**result.row(), "train_seed": seed, "rollout_seed": cell["seed"], "mcap": str(dest),
-                   "wall_s": result.wall_s}
-            rows.append(row)
             t = result.traces
-            traces.append({"manner": cell["manner"], "frozen": cell["frozen"],
-                           "t": t["t"], "f": t["f_est_normal"]})
+            rows.append({**result.row(), "train_seed": seed, "rollout_seed": cell["seed"], "mcap": str(dest),
+                         "wall_s": result.wall_s, "trace_t": t["t"], "trace_f": t["f_est_normal"],
+                         "trace_f_true": t["f_true_normal"], "trace_k_t": t["cmd_t"], "trace_k_x": t["cmd_log_k"][:, 0]})
             if "strip" in result.frames and not cell["frozen"]:
                 strips.append((tag, result.frames["strip"]))
-            context.log.info(f"[{i + 1}/{len(cells)}] {policy} seed {seed} {tag}: removal "
-                             f"{row.get('removal', float('nan')):.2f}, rms force {row.get('rms_est', float('nan')):.2f} N, "
-                             f"{result.wall_s:.1f} s wall")
+            m = result.metrics
+            context.log.info(f"[{i + 1}/{len(cells)}] {name} seed {seed} {tag}: removal {m['removal']:.2f} "
+                             f"(grid {m['grid_mean_removal']:.2f}), rms force {m['rms_est']:.2f} N est / "
+                             f"{m['rms_true']:.2f} N true, contact {m['contact_frac_est']:.2f} est / "
+                             f"{m['contact_frac_true']:.2f} true, {result.wall_s:.1f} s wall")
+        scorer.close()
+    live = [r for r in rows if not r["frozen"]]
     meta = {"rollouts": len(rows), "profile": profile.name,
-            "success_rate": round(float(np.mean([r["success"] for r in rows if not r["frozen"]])), 3),
-            "mean_removal": round(float(np.mean([r["removal"] for r in rows if not r["frozen"]])), 3)}
+            "success_rate": round(float(np.mean([r["success"] for r in live])), 3) if live else -1.0,
+            "mean_removal": round(float(np.mean([r["removal"] for r in live])), 3) if live else -1.0,
+            "contact_frac_est_vs_true": _json([[round(r["contact_frac_est"], 3), round(r["contact_frac_true"], 3)]
+                                               for r in rows])}
     if strips:
         n_cols = max(s.shape[0] for _, s in strips)  # a protective stop ends a strip early: pad with black
         padded = [np.concatenate([s, np.zeros((n_cols - s.shape[0], *s.shape[1:]), s.dtype)]) for _, s in strips]
-        png = figures.video_strip(np.stack(padded), rows=[n for n, _ in strips],
-                                  title=f"{policy} seed {seed}")
-        meta["video_strip"] = _png(context, storage, "policy_rollouts", f"{policy}-seed{seed}-strip.png", png)
+        png = figures.video_strip(np.stack(padded), rows=[n for n, _ in strips], title=f"{name} seed {seed}")
+        meta["video_strip"] = _png(context, storage, "policy_rollouts", f"{folder}-strip.png", png)
+    return rows, meta
+
+
+@dg.asset(group_name="evaluation", partitions_def=policy_seed_partitions, kinds={"mujoco"})
+def policy_rollouts(context: dg.AssetExecutionContext, trained_policies: dict, fitted_stiffness: np.ndarray,
+                    payload_calibration: ident.PayloadEstimate, wrench_dynamics: ident.WrenchDynamicsModel,
+                    rff_bias_model: ident.RffRidge, free_space_noise_floor: ident.NoiseFloor,
+                    contact_frames: dict[str, ident.ContactFrame], evaluation_protocol: dict,
+                    rig: RigResource, evaluation: EvaluationConfig, storage: ProjectStorage) -> list[dict]:
+    """Closed-loop rollouts of one trained policy over the 2x2 instruction grid (and frozen force where it applies)."""
+    from compliance.evaluation.profiles import evaluation_cells
+    from compliance.learning.inference import ChunkPredictor
+    from hardware.mujoco_fr3.evaluation.rollout import FIXED_K, predictor_policy
+
+    keys = context.partition_key.keys_by_dimension
+    policy, seed = keys["policy"], int(keys["seed"])
+    profile = _profile(evaluation)
+    predictor = ChunkPredictor(trained_policies["checkpoint"], device="cpu")
+    constant_k = np.asarray(fitted_stiffness, float) if policy == "fitted_k" else FIXED_K
+    cells = list(evaluation_cells(profile, [policy], [seed]))
+    sim = _simulated_rig(rig, profile.camera_size)
+    with sim:
+        rows, meta = _run_cells(context, sim, cells, lambda c: predictor_policy(predictor, seed=c["seed"]),
+                                name=policy, seed=seed, profile=profile, protocol=evaluation_protocol,
+                                estimator=_rollout_estimator(sim, payload_calibration, wrench_dynamics,
+                                                             rff_bias_model, free_space_noise_floor),
+                                constant_k=constant_k, contact_R_base=_contact_frame(contact_frames),
+                                storage=storage, folder=f"{policy}-seed{seed}")
     context.add_output_metadata(meta)
-    return [{**r, "trace_t": tr["t"], "trace_f": tr["f"]} for r, tr in zip(rows, traces)]
+    return rows
+
+
+@dg.asset(group_name="evaluation", ins={"recorded_session": ALL_SESSIONS, "compliance_labels": ALL_LABELS},
+          kinds={"mujoco"})
+def reference_rollouts(context: dg.AssetExecutionContext, recorded_session: dict[str, SessionRef],
+                       compliance_labels: dict[str, ident.ComplianceLabels], fitted_stiffness: np.ndarray,
+                       payload_calibration: ident.PayloadEstimate, wrench_dynamics: ident.WrenchDynamicsModel,
+                       rff_bias_model: ident.RffRidge, free_space_noise_floor: ident.NoiseFloor,
+                       contact_frames: dict[str, ident.ContactFrame], evaluation_protocol: dict, rig: RigResource,
+                       evaluation: EvaluationConfig, storage: ProjectStorage) -> list[dict]:
+    """Upper references scored by the same protocol: Replay (a held-out demonstration's x_eq and K labels) and
+    Replay-Fixed-K (its x_eq at 300 N/m, 20 N m/rad)."""
+    from compliance.evaluation.profiles import evaluation_cells
+    from hardware.mujoco_fr3.evaluation.reference import REFERENCE_POLICIES, replay_policy
+    from hardware.mujoco_fr3.evaluation.rollout import FIXED_K
+
+    profile = _profile(evaluation)
+    log_fitted = np.log(np.asarray(fitted_stiffness, float))
+    sim = _simulated_rig(rig, profile.camera_size)
+    rows_all, meta_all = [], {}
+    recs = {}
+    for cell, pick in evaluation_protocol["replay"].items():
+        sid = pick["session_id"]
+        if sid not in compliance_labels:
+            raise dg.Failure(f"reference_rollouts: demonstration {sid} (cell {cell}) has no compliance_labels")
+        recs[cell] = (load_recording(recorded_session[sid]), compliance_labels[sid])
+    with sim:
+        estimator = _rollout_estimator(sim, payload_calibration, wrench_dynamics, rff_bias_model,
+                                       free_space_noise_floor)
+        for name, with_labels in REFERENCE_POLICIES.items():
+            cells = list(evaluation_cells(profile, [name], [0], frozen_policies=()))
+
+            def make(c, with_labels=with_labels):
+                rec, lab = recs[f"{c['referent']}-{c['manner']}"]
+                return replay_policy(rec, lab if with_labels else None, fallback_log_k=log_fitted)
+
+            rows, meta = _run_cells(context, sim, cells, make, name=name, seed=0, profile=profile,
+                                    protocol=evaluation_protocol, estimator=estimator, constant_k=FIXED_K,
+                                    contact_R_base=_contact_frame(contact_frames), storage=storage, folder=name)
+            for r in rows:
+                pick = evaluation_protocol["replay"][f"{r['referent']}-{r['manner']}"]
+                r["replayed_session"], r["replayed_held_out"] = pick["session_id"], pick["held_out"]
+            rows_all += rows
+            meta_all[f"{name}_success_rate"] = meta["success_rate"]
+            meta_all[f"{name}_mean_removal"] = meta["mean_removal"]
+    context.add_output_metadata({**meta_all, "rollouts": len(rows_all), "profile": profile.name,
+                                 "replayed": _json(evaluation_protocol["replay"])})
+    return rows_all
 
 
 @dg.asset(group_name="evaluation", ins={"policy_rollouts": ALL_ROLLOUTS, "compliance_labels": ALL_LABELS,
                                         "recorded_session": ALL_SESSIONS})
 def evaluation_tables(context: dg.AssetExecutionContext, policy_rollouts: dict[str, list[dict]],
+                      reference_rollouts: list[dict], evaluation_protocol: dict,
                       compliance_labels: dict[str, ident.ComplianceLabels],
                       recorded_session: dict[str, SessionRef], storage: ProjectStorage) -> dict[str, pd.DataFrame]:
-    """The paper's tables: task performance (e1), the instruction chain, manner vs force, frozen-force ablation."""
-    from compliance.evaluation import tables
+    """The paper's tables (task performance, the instruction chain, manner vs force, frozen-force ablation) with the
+    Replay reference rows, a simulator-truth table, figures and summary.json."""
+    from compliance.evaluation import report, tables
 
-    rows = [r for runs in policy_rollouts.values() for r in runs]
+    rows = [r for runs in policy_rollouts.values() for r in runs] + list(reference_rollouts)
     if not rows:
         raise dg.Failure("evaluation_tables: no policy_rollouts partition materialized")
     policies = [p for p in POLICY_ORDER if any(r["policy"] == p for r in rows)]
     flat = [{k: v for k, v in r.items() if not k.startswith("trace_")} for r in rows]
-    episodes = []
-    for sid, lab in compliance_labels.items():
-        episodes.append({"manner": recorded_session[sid].spec.manner, "log_k": lab.log_k, "mask": lab.mask})
+    episodes = [{"manner": recorded_session[sid].spec.manner, "log_k": lab.log_k, "mask": lab.mask}
+                for sid, lab in compliance_labels.items()]
     demonstrated = tables.demonstrated_kx(episodes)
     out = {
         "e1_task_performance": tables.table_e1(flat, policies),
         "chain": tables.table_chain(flat, demonstrated, policies),
         "manner_vs_force": tables.table_manner_force(flat, policies),
         "frozen_force_ablation": tables.table_frozen(flat, policies),
+        "simulator_truth": tables.table_truth(flat, policies),
+        "demonstrations": pd.DataFrame(evaluation_protocol["demonstrations"]),
         "rollouts": tables.results_frame(flat),
     }
+    notes = {"e1_task_performance": f"Protective stops (`stops`) counted post hoc: peak estimated force > "
+                                    f"{tables.STOP_FORCE_N:.0f} N; `live_stops`: rollouts a live stop ended.",
+             "simulator_truth": "From the simulator: ink-grid removal, true contact force and in-contact fraction "
+                                "(|f| > 2 N, 10 ms means) against the estimate's."}
     md = []
     for name, df in out.items():
         storage.write_artifact("evaluation_tables", f"{name}.parquet", df.to_parquet(index=False))
         if name != "rollouts":
-            md.append(f"## {name}\n\n{tables.to_markdown(df)}\n")
-    report = "\n".join(md)
-    storage.write_artifact("evaluation_tables", "tables.md", report.encode())
-    by_policy = {}
-    for p in policies:
-        runs = [r for r in rows if r["policy"] == p and not r["frozen"] and r["trace_t"] is not None]
-        by_policy[p] = {m: [(r["trace_t"], r["trace_f"]) for r in runs if r["manner"] == m]
-                        for m in ("normally", "firmly")}
-    meta = {"tables": dg.MetadataValue.md(report), "rollouts": len(rows)}
-    for p, traces in by_policy.items():
-        if any(traces.values()):
-            meta[f"force_traces_{p}"] = _png(context, storage, "evaluation_tables", f"force_traces_{p}.png",
-                                             figures.force_traces_by_manner(traces, title=p))
-    e1 = out["e1_task_performance"]
-    if "removal_mean_pct" in e1:
-        meta["ink_removal_figure"] = _png(context, storage, "evaluation_tables", "ink_removal.png",
-                                          figures.grouped_bars({"ink removal": e1["removal_mean_pct"].tolist()},
-                                                               e1["policy"].tolist(), ylabel="ink removal (%)",
-                                                               title="ink removal of the instructed mark"))
+            md.append(f"## {name}\n\n{notes.get(name, '')}\n\n{tables.to_markdown(df)}\n".replace("\n\n\n", "\n\n"))
+    report_md = "\n".join(md)
+    storage.write_artifact("evaluation_tables", "tables.md", report_md.encode())
+    pngs = report.figures_for(rows, policies)
+    meta = {"tables": dg.MetadataValue.md(report_md), "rollouts": len(rows)}
+    for fname, png in pngs.items():
+        meta[fname.removesuffix(".png")] = _png(context, storage, "evaluation_tables", fname, png)
+    summary = report.summary(flat, demonstrated, policies, plan=evaluation_protocol.get("profile", ""))
+    storage.write_artifact("evaluation_tables", "summary.json", report.dumps(summary).encode())
     context.add_output_metadata(meta)
     return out

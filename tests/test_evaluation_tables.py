@@ -16,7 +16,8 @@ def _rows():
     for m in ("firmly", "normally"):
         for i in range(3):
             rows.append({"policy": "ours", "seed": i, "referent": "left", "manner": m, "frozen": False,
-                         "success": i < 2, "removal": 0.3 * i, "peak_est": 20.0 + i, "rms_est": force[m][i],
+                         "success": i < 2, "removal": 0.3 * i, "peak_est": 45.0 if (i, m) == (1, "normally") else 20.0 + i,
+                         "rms_est": force[m][i],
                          "stopped": i == 2 and m == "firmly", "cmd_k_x": kx[m][i]})
     rows.append({"policy": "ours", "seed": 9, "referent": "left", "manner": "firmly", "frozen": True,
                  "success": False, "removal": 0.1, "peak_est": 5.0, "rms_est": 3.0, "stopped": False, "cmd_k_x": 100.0})
@@ -32,7 +33,7 @@ def _d(a, b):
 def test_e1_by_hand():
     rows, *_ = _rows()
     t = table_e1(rows).iloc[0]
-    assert t["n"] == 6 and t["stops"] == 1
+    assert t["n"] == 6 and t["stops"] == 1 and t["live_stops"] == 1  # post hoc (peak > 40 N) and live
     assert t["success_rate"] == pytest.approx(4 / 6)
     assert t["removal_mean_pct"] == pytest.approx(100 * np.mean([0, 0.3, 0.6] * 2))
     assert t["rms_sd_N"] == pytest.approx(np.std([9, 10, 12, 6, 7, 6.5], ddof=1))
@@ -135,3 +136,79 @@ def test_video_strip_places_frames_on_a_grid():
     assert by.min() > ry.max() and bx.min() > gx.max()  # blue: second row, right of the green cells
     with pytest.raises(ValueError, match="frames: expected"):
         video_strip(np.zeros((8, 8, 3), np.uint8))
+
+
+def test_truth_table_and_summary_by_hand():
+    from compliance.evaluation.report import dumps, summary
+    from compliance.evaluation.tables import table_truth
+
+    rows, force, kx = _rows()
+    for i, r in enumerate(rows):
+        r.update(grid_removal=0.5, grid_removal_other=0.1 * (i % 2), grid_mean_removal=0.6, rms_true=8.0 + i,
+                 contact_frac_true=0.5, contact_frac_est=0.5 + 0.05 * i, other_contact_frac=0.0,
+                 joint_limit_frac=0.25 if i == 0 else 0.0, policy_log_k=True)
+    t = table_truth(rows).iloc[0]
+    live = [r for r in rows if not r["frozen"]]
+    assert t["n"] == 6 and t["grid_removal_pct"] == pytest.approx(50.0)
+    assert t["wrong_mark_pct"] == pytest.approx(100 * np.mean([r["grid_removal_other"] for r in live]))
+    assert t["rms_true_N"] == pytest.approx(np.mean([r["rms_true"] for r in live]))
+    assert t["contact_gap_max"] == pytest.approx(0.25)
+    assert t["joint_limit"] == pytest.approx(0.25 / 6)
+    s = summary(rows, {"firmly": [150.0, 160.0], "normally": [100.0, 110.0]}, ["ours"], plan="test")
+    o = s["policies"]["ours"]
+    assert o["n"] == 6 and o["stops"] == 1 and o["success"] == pytest.approx(4 / 6)
+    assert o["realized_force"]["firmly"] == pytest.approx(np.mean(force["firmly"]))
+    assert o["realized_force"]["d"] == pytest.approx(_d(force["firmly"], force["normally"]))
+    assert o["commanded_kx"]["firmly"] == pytest.approx(np.exp(np.mean(np.log(kx["firmly"]))))
+    assert o["frozen_force"]["n"] == 1
+    assert s["demonstrated_kx"]["d"] == pytest.approx(_d(np.log([150, 160]), np.log([100, 110])))
+    assert '"commit": null' in dumps(s)  # NaN and None read as null
+
+
+def test_rollout_length_covers_the_demonstrations():
+    from compliance.evaluation.profiles import PROFILES, cell_durations
+
+    demos = [{"referent": r, "manner": m, "wiping_end_s": 10.0 + i}
+             for i, (r, m) in enumerate([("left", "firmly"), ("left", "normally"), ("right", "firmly"),
+                                         ("right", "normally")])]
+    demos.append({"referent": "left", "manner": "firmly", "wiping_end_s": 20.0})
+    d = cell_durations(demos, PROFILES["demo"])
+    assert d[("left", "firmly")] == pytest.approx(20.0 + PROFILES["demo"].margin_s)
+    assert d[("right", "normally")] == pytest.approx(13.0 + PROFILES["demo"].margin_s)
+    assert cell_durations(demos, PROFILES["full"])[("left", "normally")] == pytest.approx(43.5)  # the paper's floor
+    with pytest.raises(ValueError, match="right/normally"):
+        cell_durations(demos[:3], PROFILES["demo"])
+
+
+def test_replay_policy_follows_the_demonstration_in_time():
+    from types import SimpleNamespace
+
+    from compliance.session import Phase
+    from hardware.mujoco_fr3.evaluation.reference import replay_policy
+
+    n = 3000
+    t = np.arange(n) * 1e-3
+    phase = np.where(t < 1.0, int(Phase.HOLD), int(Phase.MOVING)).astype(float)[:, None]
+    pose = np.zeros((n, 7))
+    pose[:, 0] = t  # x = time, identity orientation
+    pose[:, 6] = 1.0
+    channels = {"leader.pose": pose, "phase": phase}
+
+    class Rec:
+        def __init__(self):
+            self.t, self.spec = t, SimpleNamespace(session_id="demo")
+
+        def __getitem__(self, k):
+            return channels[k]
+
+    idx = np.arange(0, n, 100)
+    labels = SimpleNamespace(frame_index=idx, log_k=np.log(np.full((idx.size, 6), 500.0)),
+                             mask=np.tile([True, False, True, True, True, True], (idx.size, 1)))
+    pol = replay_policy(Rec(), labels, fallback_log_k=np.log(np.full(6, 77.0)), horizon=4)
+    out = pol({"t": 0.5})
+    np.testing.assert_allclose(out["x_eq"][:, 0], 1.0 + 0.5 + np.arange(4) / 30.0, atol=1.5e-3)
+    np.testing.assert_allclose(np.exp(out["log_k"][:, 1]), 77.0)  # masked: the Fitted-K fallback
+    np.testing.assert_allclose(np.exp(out["log_k"][:, 0]), 500.0)
+    late = pol({"t": 10.0})
+    np.testing.assert_allclose(late["x_eq"][:, 0], t[-1])  # held at the end
+    assert "log_k" not in replay_policy(Rec(), None, fallback_log_k=np.zeros(6))({"t": 0.0})

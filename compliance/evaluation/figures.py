@@ -168,6 +168,34 @@ def force_traces_by_manner(traces: Mapping[str, Sequence[tuple[np.ndarray, np.nd
     return _png(fig)
 
 
+def values_by_manner(values: Mapping[str, Mapping[str, Sequence[float]]], *, ylabel: str, title: str = "",
+                     log: bool = False) -> bytes:
+    """One column of points per (group, manner): ``values[group][manner]`` a list of per-rollout values,
+    with the group's mean (geometric if ``log``) as a bar."""
+    plt = _plt()
+    groups = list(values)
+    fig, ax = plt.subplots(figsize=(max(5, 1.4 * len(groups) + 2), 3.4))
+    colours = {"normally": "#3a6fb0", "firmly": "#c0392b"}
+    rng = np.random.default_rng(0)
+    for gi, g in enumerate(groups):
+        for mi, manner in enumerate(("normally", "firmly")):
+            v = np.asarray(values[g].get(manner, []), float)
+            v = v[np.isfinite(v) & ((v > 0) if log else True)]
+            x = gi + (mi - 0.5) * 0.35
+            if v.size:
+                ax.scatter(x + rng.uniform(-0.06, 0.06, v.size), v, s=14, color=colours[manner], alpha=0.8,
+                           label=manner if gi == 0 else None)
+                centre = float(np.exp(np.log(v).mean())) if log else float(v.mean())
+                ax.hlines(centre, x - 0.13, x + 0.13, color=colours[manner], lw=2)
+    ax.set_xticks(range(len(groups)), groups)
+    if log:
+        ax.set_yscale("log")
+    ax.set_ylabel(ylabel)
+    ax.legend()
+    ax.set_title(title)
+    return _png(fig)
+
+
 def video_strip(frames: np.ndarray, times: Sequence[float] | None = None, *, rows: Sequence[str] | None = None,
                 title: str = "") -> bytes:
     """PNG grid of frames (R, C, H, W, 3) or (C, H, W, 3) uint8: one row per rollout, one column per phase."""

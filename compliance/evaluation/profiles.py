@@ -1,8 +1,15 @@
 """Evaluation profiles: how many rollouts, how long, at what camera size.
 
 ``"full"``: 2 rollouts per instruction cell per training seed, i.e. 8 per seed and 24 per policy over 3
-seeds, as DESIGN.md reads the paper (its "n = 8 per cell" and "24 per policy" cannot both hold), 43.5 s each; ``"demo"``: n = 1 per cell, 10 s, 64 x 64 policy cameras, so 5
-policies x 4 cells plus the frozen-force variants run in minutes on 2 CPU cores.
+seeds, as DESIGN.md reads the paper (its "n = 8 per cell" and "24 per policy" cannot both hold), 43.5 s
+each (or longer, see below); ``"repro"``: 4 per cell, the reproduction plan on 2 CPU cores; ``"demo"``:
+n = 1 per cell, 64 x 64 policy cameras, so 5 policies x 4 cells plus the frozen-force variants run in
+minutes on 2 CPU cores.
+
+Rollout length is never shorter than what the demonstrations of a cell needed: per cell, the latest
+end of wiping over its demonstrations, counted from the end of their initial hold, plus
+``margin_s`` (:func:`cell_durations`); a profile's ``duration_s`` is a floor (the paper's fixed
+43.5 s) or None (the demonstrations alone set it).
 """
 
 from __future__ import annotations
@@ -12,7 +19,10 @@ from dataclasses import dataclass
 
 from compliance.learning.episode import MANNERS, REFERENTS
 
-__all__ = ["EvalProfile", "PROFILES", "FORCE_POLICIES", "evaluation_cells"]
+__all__ = ["EvalProfile", "PROFILES", "FORCE_POLICIES", "evaluation_cells", "cell_durations", "CELLS"]
+
+#: The 2x2 instruction grid, (referent, manner).
+CELLS = tuple((r, m) for r in REFERENTS for m in MANNERS)
 
 #: Policies that consume the force history (the frozen-force ablation applies to them).
 FORCE_POLICIES = ("force_in", "hybrid", "ours")
@@ -22,15 +32,36 @@ FORCE_POLICIES = ("force_in", "hybrid", "ours")
 class EvalProfile:
     name: str
     n_per_cell: int
-    duration_s: float
+    duration_s: float | None
+    """Floor of the policy phase (s); None: the demonstrations of the cell set it."""
     camera_size: int
     bias_hold_s: float = 1.0
+    margin_s: float = 3.0
+    """Added to the demonstrations' latest end of wiping (s)."""
 
 
 PROFILES = {
     "full": EvalProfile("full", n_per_cell=2, duration_s=43.5, camera_size=224),
-    "demo": EvalProfile("demo", n_per_cell=1, duration_s=10.0, camera_size=64, bias_hold_s=0.5),
+    "repro": EvalProfile("repro", n_per_cell=4, duration_s=None, camera_size=64),
+    "demo": EvalProfile("demo", n_per_cell=1, duration_s=None, camera_size=64),
 }
+
+
+def cell_durations(demonstrations: Sequence[dict], profile: EvalProfile) -> dict[tuple[str, str], float]:
+    """Policy-phase length (s) per (referent, manner) cell.
+
+    ``demonstrations``: mappings with ``referent``, ``manner`` and ``wiping_end_s`` (end of wiping,
+    s after the demonstration's initial hold). Raises naming a cell without a demonstration.
+    """
+    out = {}
+    for cell in CELLS:
+        ends = [float(d["wiping_end_s"]) for d in demonstrations
+                if (d["referent"], d["manner"]) == cell and d.get("wiping_end_s") is not None]
+        if not ends:
+            raise ValueError(f"cell {cell[0]}/{cell[1]}: no demonstration with a wiping phase to size the rollouts by")
+        need = max(ends) + profile.margin_s
+        out[cell] = max(need, profile.duration_s or 0.0)
+    return out
 
 
 def evaluation_cells(profile: EvalProfile, policies: Sequence[str], seeds: Sequence[int],
@@ -41,7 +72,7 @@ def evaluation_cells(profile: EvalProfile, policies: Sequence[str], seeds: Seque
     every policy meets the same start postures and sensor noise.
     """
     for train_seed in seeds:
-        for ci, (ref, man) in enumerate((r, m) for r in REFERENTS for m in MANNERS):
+        for ci, (ref, man) in enumerate(CELLS):
             for rep in range(profile.n_per_cell):
                 rollout_seed = (int(train_seed) * 1000 + ci * 100 + rep)
                 for pol in policies:
