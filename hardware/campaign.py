@@ -99,4 +99,9 @@ DEMO_PLAN = CampaignPlan(sweep_duration_s=12.0, demonstration_duration_s=14.0, c
 FULL_PLAN = CampaignPlan(sweeps_per_speed=4, held_out_sweeps_per_speed=1, sweep_duration_s=30.0,
                          operators=("op0", "op1", "op2", "op3"), episodes_per_cell=3,
                          demonstration_duration_s=25.0)
-PLANS = {"demo": DEMO_PLAN, "full": FULL_PLAN}
+#: The reproduction plan on 2 CPU cores: 4 operators x 2x2 cells x 3 episodes = 48 demonstrations, 64 px
+#: cameras (the tiny backbone's input size), demonstrations long enough for the slowest clean wipe.
+REPRO_PLAN = CampaignPlan(sweeps_per_speed=3, held_out_sweeps_per_speed=1, sweep_duration_s=20.0,
+                          operators=("op0", "op1", "op2", "op3"), episodes_per_cell=3,
+                          demonstration_duration_s=30.0, camera_px=64)
+PLANS = {"demo": DEMO_PLAN, "repro": REPRO_PLAN, "full": FULL_PLAN}

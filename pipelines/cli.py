@@ -52,7 +52,52 @@ def materialization_stages(defs, exclude=frozenset()):
     yield from stages
 
 
-def run_demo(plan_name: str, force: bool, seeds: list[str]) -> int:
+def write_report(storage, report_dir: Path, plan_name: str, wall_s: float) -> Path:
+    """Copy the evaluation's tables, figures and summary.json into ``report_dir`` (e.g.
+    ``docs/results/repro``), with the plan, commit, machine and wall time that made them."""
+    import json
+    import platform
+    import shutil
+    import subprocess
+
+    src = storage.artifact_path("evaluation_tables", "summary.json")
+    if not src.exists():
+        raise FileNotFoundError(f"{src}: no evaluation summary to report (did evaluation_tables materialize?)")
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=PROJECT_ROOT, capture_output=True,
+                                text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=PROJECT_ROOT,
+                               capture_output=True, text=True, check=True).stdout.strip()
+        commit += "-dirty" if dirty else ""
+    except (OSError, subprocess.CalledProcessError):
+        commit = None
+    machine = f"{platform.machine()}, {os.cpu_count()} CPU cores, {platform.system()} (no GPU)"
+    try:
+        import torch
+
+        if torch.cuda.is_available():
+            machine = f"{platform.machine()}, {os.cpu_count()} CPU cores, {torch.cuda.get_device_name(0)}"
+    except ImportError:
+        pass
+    summary = json.loads(Path(src).read_text())
+    summary.update({"plan": plan_name, "commit": commit, "wall_s": round(wall_s, 1), "machine": machine})
+    report_dir.mkdir(parents=True, exist_ok=True)
+    art = Path(str(src)).parent
+    for f in sorted(art.iterdir()):
+        if f.suffix in (".md", ".png"):
+            shutil.copyfile(f, report_dir / f.name)
+    tmp = report_dir / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2) + "\n")
+    tmp.replace(report_dir / "summary.json")
+    cmd = f"python -m pipelines.cli demo --plan {plan_name} --report {report_dir}"
+    (report_dir / "README.md").write_text(
+        f"# Evaluation report: plan `{plan_name}`\n\nMade by `{cmd}` at commit `{commit}` on {machine}, "
+        f"{wall_s / 60:.1f} min wall.\n\n- [tables](tables.md)\n- [summary.json](summary.json)\n"
+        + "".join(f"- ![{f.stem}]({f.name})\n" for f in sorted(report_dir.glob("*.png"))))
+    return report_dir
+
+
+def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None = None) -> int:
     home = ensure_dagster_home()
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -102,7 +147,10 @@ def run_demo(plan_name: str, force: bool, seeds: list[str]) -> int:
     tables = storage.artifact_path("evaluation_tables", "tables.md")
     if tables.exists():
         print("\n" + tables.read_text())
-    print(f"\ndone in {time.perf_counter() - started:.0f} s")
+    wall = time.perf_counter() - started
+    if report is not None:
+        print(f"  report:                              {write_report(storage, report, plan_name, wall)}")
+    print(f"\ndone in {wall:.0f} s")
     print(f"  recordings (MCAP, open in Foxglove): {storage.root / 'sessions'}")
     print(f"  figures and tables:                  {storage.root / 'artifacts'}")
     print(f"  Dagster instance:                    {home}")
@@ -114,14 +162,18 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m pipelines.cli", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser("demo", help="record a campaign and materialize every asset")
-    demo.add_argument("--plan", default="demo", choices=["demo", "full"])
+    demo.add_argument("--plan", default="demo", choices=["demo", "repro", "full"],
+                      help="demo: minutes on a laptop; repro: the paper's chain on 2 CPU cores (about 3 h); "
+                           "full: the paper's scale (GPU)")
+    demo.add_argument("--report", type=Path, default=None,
+                      help="also write the tables, figures and summary.json into this folder (e.g. docs/results/repro)")
     demo.add_argument("--force", action="store_true", help="re-record sessions already recorded")
     demo.add_argument("--seeds", default=None, help="training/evaluation seeds, comma separated "
-                      "(default: 0 for the demo plan, 0,1,2 for the full plan)")
+                      "(default: 0 for the demo and repro plans, 0,1,2 for the full plan)")
     args = parser.parse_args(argv)
     if args.command == "demo":
-        seeds = (args.seeds or ("0" if args.plan == "demo" else "0,1,2")).split(",")
-        return run_demo(args.plan, args.force, [s.strip() for s in seeds])
+        seeds = (args.seeds or ("0,1,2" if args.plan == "full" else "0")).split(",")
+        return run_demo(args.plan, args.force, [s.strip() for s in seeds], args.report)
     return 2
 
 
