@@ -467,6 +467,11 @@ def train_policy(config: TrainConfig, log_fn: Callable[[str], None] | None = Non
 
     dataset = open_split(config.episodes)
     optimizer = cfg.get_optimizer_preset().build(policy.get_optim_params())
+    for group in optimizer.param_groups:
+        # One fused pass over all parameters instead of a Python loop per tensor (CUDA's default;
+        # on the CPU a few ms of a ~12 ms step); the same arithmetic, bit for bit.
+        if "foreach" in group and group["foreach"] is None and not group.get("fused"):
+            group["foreach"] = True
 
     start_step, losses, val_losses, resumed_from = 0, [], [], None
     last = _last_checkpoint(out_dir) if config.resume else None
@@ -536,6 +541,7 @@ def train_policy(config: TrainConfig, log_fn: Callable[[str], None] | None = Non
         rows = [b[rank::world] for b in perm[skip:].tolist()]  # this process's share
         return train_batches.iterate(rows, seed * 1_000_003 + epoch)
 
+    params = policy.get_optim_params()
     policy.train()
     ckpt = last
     t0 = time.perf_counter()
@@ -556,10 +562,10 @@ def train_policy(config: TrainConfig, log_fn: Callable[[str], None] | None = Non
                 optimizer.zero_grad(set_to_none=True)
                 if acc is not None:
                     acc.backward(loss)
-                    grad_norm = acc.clip_grad_norm_(policy.get_optim_params(), prof.grad_clip_norm)
+                    grad_norm = acc.clip_grad_norm_(params, prof.grad_clip_norm)
                 else:
                     loss.backward()
-                    grad_norm = torch.nn.utils.clip_grad_norm_(policy.get_optim_params(), prof.grad_clip_norm)
+                    grad_norm = torch.nn.utils.clip_grad_norm_(params, prof.grad_clip_norm, foreach=True)
                 optimizer.step()
                 step += 1
                 done_here += 1

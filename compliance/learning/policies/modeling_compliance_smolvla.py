@@ -319,9 +319,11 @@ class _CompliancePolicyBase(SmolVLAPolicy):
                 pred, target = v_t[..., LOG_K], u_t[..., LOG_K]
             else:
                 pred, target = self.model.log_k_head(feats), batch[ACTION][..., LOG_K].masked_fill(~mask, 0.0)
-            loss_k = masked_huber(pred, target, mask, self.config.huber_delta)
-            per = F.huber_loss(pred, target, reduction="none", delta=self.config.huber_delta) * mask
-            per_sample_k = per.sum((1, 2)) / mask.sum((1, 2)).clamp_min(1)
+            # masked_huber, with the per-element terms kept for the per-sample losses.
+            m = mask.to(pred.dtype)
+            per = F.huber_loss(pred, target, reduction="none", delta=self.config.huber_delta) * m
+            loss_k = per.sum() / m.sum().clamp_min(1.0)
+            per_sample_k = per.sum((1, 2)) / m.sum((1, 2)).clamp_min(1.0)
         w = self.config.log_k_loss_weight
         info = {"loss_x_eq": float(loss_x.detach()), "loss_log_k": float(loss_k.detach())}
         if reduction == "none":
