@@ -42,7 +42,7 @@ class CampaignPlan:
     sweep_duration_s: float = 20.0
     operators: tuple[str, ...] = ("op0", "op1")
     episodes_per_cell: int = 1  # per (operator, referent, manner)
-    demonstration_duration_s: float = 20.0
+    demonstration_duration_s: float = 45.0  # time limit: the simulated operator stops once the mark is clean
     cameras: bool = True  # cameras are recorded on demonstrations only
     camera_hz: float = 30.0
     camera_px: int = 224  # square frames of every camera, fixed in each session's spec
@@ -94,14 +94,14 @@ class CampaignPlan:
 
 
 #: Small enough for ``make demo`` on two CPU cores (small frames: rendering dominates recording time).
-DEMO_PLAN = CampaignPlan(sweep_duration_s=12.0, demonstration_duration_s=14.0, camera_px=96)
+DEMO_PLAN = CampaignPlan(sweep_duration_s=12.0, demonstration_duration_s=40.0, camera_px=96)
 #: Closer to the paper's collection (4 operators, 3 episodes per cell, 4 sweeps per speed).
 FULL_PLAN = CampaignPlan(sweeps_per_speed=4, held_out_sweeps_per_speed=1, sweep_duration_s=30.0,
                          operators=("op0", "op1", "op2", "op3"), episodes_per_cell=3,
-                         demonstration_duration_s=25.0)
+                         demonstration_duration_s=45.0)
 #: The reproduction plan on 2 CPU cores: 4 operators x 2x2 cells x 3 episodes = 48 demonstrations, 64 px
-#: cameras (the tiny backbone's input size), demonstrations long enough for the slowest clean wipe.
+#: cameras (the tiny backbone's input size), a time limit well above the slowest clean wipe (~31 s).
 REPRO_PLAN = CampaignPlan(sweeps_per_speed=3, held_out_sweeps_per_speed=1, sweep_duration_s=20.0,
                           operators=("op0", "op1", "op2", "op3"), episodes_per_cell=3,
-                          demonstration_duration_s=30.0, camera_px=64)
+                          demonstration_duration_s=45.0, camera_px=64)
 PLANS = {"demo": DEMO_PLAN, "repro": REPRO_PLAN, "full": FULL_PLAN}
