@@ -25,7 +25,6 @@ $(STAMP): pyproject.toml | $(PY)
 install: $(STAMP)
 
 demo: install
-	@mkdir -p $(DAGSTER_HOME) && touch $(DAGSTER_HOME)/dagster.yaml
 	$(PY) -m pipelines.cli demo
 
 test: install
@@ -35,7 +34,7 @@ test-fast: install
 	$(PY) -m pytest -q -m "not slow"
 
 dev: install
-	@mkdir -p $(DAGSTER_HOME) && touch $(DAGSTER_HOME)/dagster.yaml
+	@$(PY) -m pipelines.cli init-instance >/dev/null
 	$(VENV)/bin/dagster dev -w workspace.yaml
 
 bench: install

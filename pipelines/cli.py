@@ -17,10 +17,19 @@ from resources.storage import PROJECT_ROOT, default_data_dir
 QUIET = {"loggers": {"console": {"config": {"log_level": "ERROR"}}}}
 
 
+#: The project's instance settings: an offline tool sends no telemetry.
+INSTANCE_YAML = "telemetry:\n  enabled: false\n"
+
+
 def ensure_dagster_home() -> Path:
+    """``$DAGSTER_HOME`` (default ``data/dagster_home``) with a ``dagster.yaml`` that turns telemetry off;
+    an existing file without a ``telemetry`` section gets one, any other setting in it is kept."""
     home = Path(os.environ.setdefault("DAGSTER_HOME", str(Path(default_data_dir()) / "dagster_home")))
     home.mkdir(parents=True, exist_ok=True)
-    (home / "dagster.yaml").touch(exist_ok=True)
+    path = home / "dagster.yaml"
+    text = path.read_text() if path.exists() else ""
+    if not any(line.startswith("telemetry:") for line in text.splitlines()):
+        path.write_text(text + ("" if not text or text.endswith("\n") else "\n") + INSTANCE_YAML)
     return home
 
 
@@ -161,6 +170,7 @@ def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m pipelines.cli", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("init-instance", help="create $DAGSTER_HOME/dagster.yaml (telemetry off) and print the folder")
     demo = sub.add_parser("demo", help="record a campaign and materialize every asset")
     demo.add_argument("--plan", default="demo", choices=["demo", "repro", "full"],
                       help="demo: minutes on a laptop; repro: the paper's chain on 2 CPU cores (about 3 h); "
@@ -171,6 +181,9 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--seeds", default=None, help="training/evaluation seeds, comma separated "
                       "(default: 0 for the demo and repro plans, 0,1,2 for the full plan)")
     args = parser.parse_args(argv)
+    if args.command == "init-instance":
+        print(ensure_dagster_home())
+        return 0
     if args.command == "demo":
         seeds = (args.seeds or ("0,1,2" if args.plan == "full" else "0")).split(",")
         return run_demo(args.plan, args.force, [s.strip() for s in seeds], args.report)

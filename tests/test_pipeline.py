@@ -222,3 +222,21 @@ def test_each_recording_is_decoded_once_until_rewritten(tmp_path):
     tiny.get(ref)
     tiny.get(ref)
     assert tiny.decodes == 1
+
+
+def test_project_instance_has_telemetry_off(tmp_path, monkeypatch):
+    from pipelines.cli import ensure_dagster_home
+
+    home = tmp_path / "home"
+    monkeypatch.setenv("DAGSTER_HOME", str(home))
+    assert ensure_dagster_home() == home
+    with dg.DagsterInstance.from_config(str(home)) as instance:
+        assert not instance.telemetry_enabled
+    # An existing instance file keeps its settings and gains the telemetry section once.
+    (home / "dagster.yaml").write_text("run_monitoring:\n  enabled: true")
+    ensure_dagster_home()
+    ensure_dagster_home()
+    text = (home / "dagster.yaml").read_text()
+    assert text.count("telemetry:") == 1 and "run_monitoring:" in text
+    with dg.DagsterInstance.from_config(str(home)) as instance:
+        assert not instance.telemetry_enabled
