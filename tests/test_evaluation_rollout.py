@@ -86,3 +86,39 @@ def test_protective_stop_on_deep_target(rig):
     # ended safely: the estimated force at the end is far below the limit
     assert r.traces["f_est_norm"][-1] < 40.0
     assert m["peak_est"] > 40.0
+
+
+def test_rollout_force_history_equals_the_training_episodes(rig):
+    """One recorded demonstration through both paths: the dataset's force token (offline estimate,
+    session bias from the hold) and the rollout's (online estimate, bias set at the end of the hold)."""
+    from compliance.identification import initial_hold_mask
+    from compliance.learning.from_session import force_history_indices
+    from compliance.session import SessionSpec
+    from hardware.fake import MemorySink
+    from hardware.mujoco_fr3.evaluation.rollout import ObservationBuilder, RolloutForceEstimate, _Timeline
+
+    sink = MemorySink()
+    rig.record_session(SessionSpec("demo-token", "demonstration", seed=5, operator="op0", referent="left",
+                                   manner="firmly", duration_s=12.0, cameras=False), sink)
+    rec = sink.to_recording()
+    q, dq, tau = rec["follower.q"], rec["follower.dq"], rec["follower.tau_J"]
+    est = _estimator(rig)
+    hold = initial_hold_mask(rec["phase"], rec.t)
+    n_hold = int(hold.sum())
+    assert hold[:n_hold].all()  # the demonstration's hold is its first second
+    bias = est.estimate(q[hold], dq[hold], tau[hold]).payload.mean(0)  # the session_wrench_bias asset
+    offline = est.estimate(q, dq, tau, bias=bias).final  # the estimated_wrench asset
+    n = q.shape[0]
+    f_est = np.zeros((n, 6))
+    force = RolloutForceEstimate(est, n_hold, f_est)
+    obs = ObservationBuilder(None, f_est, _Timeline(1e-3, n_hold, n - n_hold, 0), task="")
+    frames = [n_hold, n_hold + 100, n_hold + 2500, n - 1]  # the first query sees only the hold
+    tokens = {}
+    for k in range(n):
+        force.update(k, q[k], dq[k], tau[k])
+        if k in frames:
+            tokens[k] = obs.force_history(k)
+    for k in frames:
+        want = offline[force_history_indices(np.array([k]), 1000.0)[0]]
+        np.testing.assert_allclose(tokens[k], want, atol=1e-9)
+    assert np.linalg.norm(tokens[n_hold][:, :3], axis=1).max() < 1.0  # bias-corrected: the resting wrench reads ~0

@@ -113,8 +113,6 @@ class RolloutConfig:
     image_size: tuple[int, int] | None = None
     """(H, W) the policy expects; None: the rig's camera size."""
     start_jitter_rad: float = 0.01
-    estimate_every: int = 1
-    """Estimate the wrench every this many cycles (held in between)."""
     strip_fractions: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0)
     """Times (fractions of the policy phase) of the scene frames kept for a video strip."""
     score_size: tuple[int, int] = (240, 320)
@@ -129,8 +127,6 @@ class RolloutConfig:
             v = getattr(self, name)
             if not (v >= 0 and math.isfinite(v)):
                 raise ValueError(f"RolloutConfig.{name}: expected a finite value >= 0, found {v}")
-        if int(self.estimate_every) != self.estimate_every or self.estimate_every < 1:
-            raise ValueError(f"RolloutConfig.estimate_every: expected an integer >= 1, found {self.estimate_every}")
         if self.image_size is not None and (len(self.image_size) != 2 or min(self.image_size) < 1):
             raise ValueError(f"RolloutConfig.image_size: expected (H, W) > 0 or None, found {self.image_size}")
 
@@ -531,6 +527,33 @@ class _LoopEnd:
     """Fractions of the policy phase with other follower contacts / a joint at its limit."""
 
 
+class RolloutForceEstimate:
+    """The rollout's wrench estimate, cycle by cycle: ``estimator`` run online (as the training data
+    were estimated offline), the session bias the mean payload stage over the first ``n_hold``
+    cycles, subtracted from then on and from the hold's samples already in ``f_est`` (n_max, 6), so
+    the first force history is corrected like the training episodes' whole-session correction."""
+
+    def __init__(self, estimator: WrenchEstimator, n_hold: int, f_est: np.ndarray) -> None:
+        self.online = estimator.online()
+        self.n_hold = int(n_hold)
+        self.f_est = f_est
+        self.bias = np.zeros(6)
+        self._acc = np.zeros(6)
+
+    def update(self, k: int, q: np.ndarray, dq: np.ndarray, tau_J: np.ndarray) -> np.ndarray:
+        """Estimate (6,) of cycle ``k`` (consecutive cycles from 0), also written to ``f_est[k]``."""
+        w = self.online.update(q, dq, tau_J)
+        if k < self.n_hold:
+            self._acc += self.online.payload_stage
+        elif k == self.n_hold:
+            self.bias = self._acc / max(1, self.n_hold)
+            self.online.set_bias(self.bias)
+            self.f_est[:k] -= self.bias
+            w = w - self.bias
+        self.f_est[k] = w
+        return w
+
+
 class _ContactTruth:
     """Samples the simulator's contact truth (other follower geoms touching, joints at a limit),
     writing an event to the rollout's stream whenever either changes."""
@@ -567,11 +590,7 @@ def _control_loop(rig, est: WrenchEstimator, loop: VariableImpedanceLoop, hold: 
     """The 1 kHz loop: bias hold, policy phase, protective stop (module docstring, steps 2-4)."""
     dt, n_hold = tl.dt, tl.n_hold
     strip_cycles = sorted({n_hold + min(int(round(f * tl.n_policy)), tl.n_policy - 1) for f in cfg.strip_fractions})
-    bias = np.zeros(6)
-    bias_acc = np.zeros(6)
-    n_acc = 0
-    w_est = np.zeros(6)
-    online = est.online()
+    force = RolloutForceEstimate(est, n_hold, rec.f_est)
     truth = _ContactTruth(rig, rec, dt)
     stop_at: int | None = None
     x_stop = None
@@ -582,19 +601,10 @@ def _control_loop(rig, est: WrenchEstimator, loop: VariableImpedanceLoop, hold: 
         s = rig.read_state()
         fq, fdq = s.follower.q, s.follower.dq
         # wrench estimate from the torques measured last cycle: the training estimator, causal
-        if k % cfg.estimate_every == 0:
-            w_est = online.update(fq, fdq, s.follower.tau_J)
-            if k < n_hold:
-                bias_acc += online.payload_stage
-                n_acc += 1
-        if k == n_hold:  # session bias from the hold, subtracted from then on and from the hold's history
-            bias = bias_acc / max(1, n_acc)
-            online.set_bias(bias)
-            rec.f_est[:k] -= bias  # the first force history is corrected as the training episodes are
-            w_est = w_est - bias
+        w_est = force.update(k, fq, fdq, s.follower.tau_J)
+        if k == n_hold:
             phase_val = int(Phase.MOVING)
-            rec.event(k * dt, "phase", {"phase": "policy", "value": phase_val, "bias": bias.tolist()})
-        rec.f_est[k] = w_est
+            rec.event(k * dt, "phase", {"phase": "policy", "value": phase_val, "bias": force.bias.tolist()})
         if k < n_hold:
             x_eq, k_cmd = x_start, k_const
         elif stop_at is None:
@@ -627,7 +637,7 @@ def _control_loop(rig, est: WrenchEstimator, loop: VariableImpedanceLoop, hold: 
         if stop_at is None and k + 1 >= n_hold + tl.n_policy:
             k_end = k + 1
             break
-    return _LoopEnd(k_end, stop_at, bias, truth.fractions(n_hold))
+    return _LoopEnd(k_end, stop_at, force.bias, truth.fractions(n_hold))
 
 
 def run_rollout(
@@ -677,9 +687,6 @@ def run_rollout(
     contact_R_base = board_contact_frame(rig.scene) if contact_R_base is None else np.asarray(contact_R_base, float)
     tl = _Timeline.of(cfg, duration, rig.dt)
     est = estimator if estimator is not None else WrenchEstimator(rig.fr3)
-    if est.dynamics is not None and cfg.estimate_every != 1:
-        raise ValueError(f"RolloutConfig.estimate_every: the dynamics stages filter consecutive 1 kHz samples; "
-                         f"expected 1, found {cfg.estimate_every}")
     rng = np.random.default_rng([int(seed), 0x4011])
 
     # 1. start posture and the untouched board

@@ -1,0 +1,153 @@
+"""Wrench estimation against the simulator's truth: the dynamic estimator against the paper's.
+
+Records a small seeded campaign on the MuJoCo rig (one static calibration, two training and two
+held-out free-space sweeps, two demonstrations), identifies the payload, the dynamics and friction
+stages and the RFF bias model exactly as the assets do, and prints per stage and axis the
+in-contact RMSE against the true eraser wrench (1 kHz, and 10 ms means, the rollouts' truth) and
+the held-out noise floor, for the chosen estimator and the paper's, then the cost of the estimator
+online per 1 kHz sample and its offline throughput.
+
+    python benchmarks/bench_wrench.py [--seed 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from compliance import identification as ident  # noqa: E402
+from compliance.robot_model import Fr3Model  # noqa: E402
+from compliance.session import SessionSpec  # noqa: E402
+from hardware.fake import MemorySink  # noqa: E402
+from hardware.mujoco_fr3 import MujocoRig, MujocoRigConfig  # noqa: E402
+
+STILL = (0, 1)
+AXES = ("fx", "fy", "fz", "tx", "ty", "tz")
+
+
+def record(rig, spec):
+    sink = MemorySink()
+    rig.record_session(spec, sink)
+    return sink.to_recording()
+
+
+def inputs(rec):
+    hold = ident.initial_hold_mask(rec["phase"], rec.t, still_phases=STILL)
+    return rec["follower.q"], rec["follower.dq"], rec["follower.tau_J"], hold
+
+
+def chain(model, payload, dynamics, train, held):
+    """The estimator the assets build: dynamics model, RFF on its last stage, RFF axes on held-out."""
+    if dynamics is None:
+        dyn = ident.WrenchDynamicsModel(config=None)
+    else:
+        dyn = ident.identify_wrench_dynamics(model, payload, [inputs(r) for r in train], [inputs(r) for r in held],
+                                             dynamics)
+    est0 = dyn.estimator(model, payload)
+    q, dq, w = [], [], []
+    for r in train:
+        st = est0.estimate(*inputs(r)[:3], hold=inputs(r)[3])
+        q.append(r["follower.q"])
+        dq.append(r["follower.dq"])
+        w.append(st.friction)
+    rff = ident.fit_bias_model(q, dq, w)
+    full = dyn.estimator(model, payload, rff, np.ones(6, bool))
+    hs = [full.estimate(*inputs(r)[:3], hold=inputs(r)[3]) for r in held]
+    nf = ident.noise_floor([h.friction for h in hs], [h.rff for h in hs])
+    return dyn.estimator(model, payload, rff, nf.used_corrected), nf, dyn
+
+
+def mean_10ms(x):
+    n = x.shape[0] // 10 * 10
+    return x[:n].reshape(-1, 10, x.shape[1]).mean(1)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    t0 = time.perf_counter()
+    rig = MujocoRig(MujocoRigConfig(cameras=[]))
+    rig.connect()
+    s = args.seed
+    calib = record(rig, SessionSpec("calib", "static_calibration", seed=100 + s, cameras=False))
+    train = [record(rig, SessionSpec(f"sweep-{sp}-{i}", "free_space_sweep", seed=200 + 10 * s + i, duration_s=12.0,
+                                     speed=sp, cameras=False)) for i, sp in enumerate(("slow", "fast"))]
+    held = [record(rig, SessionSpec(f"sweep-{sp}-{i}-heldout", "free_space_sweep", seed=300 + 10 * s + i,
+                                    duration_s=12.0, speed=sp, cameras=False, held_out=True))
+            for i, sp in enumerate(("slow", "fast"))]
+    demos = [record(rig, SessionSpec(f"demo-{m}", "demonstration", seed=400 + 10 * s + i, operator="op0",
+                                     referent="left", manner=m, duration_s=30.0, cameras=False))
+             for i, m in enumerate(("firmly", "normally"))]
+    t_rec = time.perf_counter() - t0
+    model = Fr3Model(tcp_offset=rig.tcp_offset)
+    poses = ident.static_pose_means_from_recording(calib)
+    payload = ident.identify_payload(model, poses.q, poses.tau)
+    results = {}
+    for name, dyn_cfg in (("dynamic (chosen)", ident.DynamicsConfig()), ("paper (static)", None)):
+        est, nf, dyn = chain(model, payload, dyn_cfg, train, held)
+        err = {st: [] for st in ident.STAGES}
+        err10 = []
+        for rec in demos:
+            q, dq, tau, hold = inputs(rec)
+            stages = est.estimate(q, dq, tau, hold=hold)
+            truth = rec["truth.contact_wrench"]
+            contact = np.linalg.norm(truth[:, :3], axis=1) > 0.5
+            for st in ident.STAGES:
+                err[st].append((stages.stage(st) - truth)[contact])
+            c10 = np.linalg.norm(mean_10ms(truth)[:, :3], axis=1) > 0.5
+            err10.append((mean_10ms(stages.final) - mean_10ms(truth))[c10])
+        rmse = {st: np.sqrt(np.mean(np.concatenate(e) ** 2, 0)) for st, e in err.items()}
+        rmse10 = np.sqrt(np.mean(np.concatenate(err10) ** 2, 0))
+        results[name] = (rmse, rmse10, nf, dyn, est)
+        print(f"\n== {name}: in-contact RMSE against the true eraser wrench (N, N m), {len(demos)} demonstrations")
+        print("stage         " + "".join(f"{a:>8s}" for a in AXES))
+        for st in ident.STAGES:
+            print(f"{st:13s} " + "".join(f"{v:8.3f}" for v in rmse[st]))
+        print(f"{'final, 10 ms':13s} " + "".join(f"{v:8.3f}" for v in rmse10))
+        print(f"{'noise floor':13s} " + "".join(f"{v:8.3f}" for v in nf.sigma))
+        if dyn.config is not None:
+            print("dynamics axes " + " ".join(a for a, on in zip(AXES, dyn.stage_axes["dynamics"]) if on))
+            print("friction axes " + " ".join(a for a, on in zip(AXES, dyn.stage_axes["friction"]) if on))
+            print("variants (held-out RMS with friction): " + "; ".join(
+                f"{k} " + " ".join(f"{v:.3f}" for v in r[:3]) for k, r in dyn.alternatives.items()))
+        print("RFF axes      " + " ".join(a for a, on in zip(AXES, nf.used_corrected) if on))
+    rmse, rmse10, nf, dyn, est = results["dynamic (chosen)"]
+    prmse, _, pnf, _, _ = results["paper (static)"]
+    print("\nratios paper / chosen (final stage, in contact): " + " ".join(
+        f"{a} {p / c:.2f}x" for a, p, c in zip(AXES[:3], prmse["rff"][:3], rmse["rff"][:3])))
+    print("noise floor paper / chosen: " + " ".join(f"{a} {p / c:.2f}x" for a, p, c in zip(AXES[:3], pnf.sigma[:3],
+                                                                                          nf.sigma[:3])))
+    # cost online and offline
+    rec = demos[0]
+    q, dq, tau, hold = inputs(rec)
+    n = min(5000, q.shape[0])
+    on = est.online()
+    t1 = time.perf_counter()
+    for i in range(n):
+        on.update(q[i], dq[i], tau[i])
+    online_us = (time.perf_counter() - t1) / n * 1e6
+    t1 = time.perf_counter()
+    est.estimate(q, dq, tau, hold=hold)
+    offline_s = time.perf_counter() - t1
+    per_hour = offline_s / (q.shape[0] / 1000.0) * 3600.0
+    print(f"\nonline: {online_us:.1f} us per 1 kHz sample ({online_us / 20.0:.2f}x the 20 us goal)")
+    print(f"offline: {q.shape[0] / offline_s / 1000:.0f}x real time, one hour of 1 kHz data in {per_hour:.0f} s "
+          f"({per_hour / 60.0:.2f}x the 60 s goal)")
+    print(f"recording the campaign: {t_rec:.0f} s; total {time.perf_counter() - t0:.0f} s")
+    f = rmse["rff"][:3]
+    print(f"in-contact RMSE fx fy fz: {f[0]:.2f} {f[1]:.2f} {f[2]:.2f} N; noise floor: "
+          f"{nf.sigma[0]:.2f} {nf.sigma[1]:.2f} {nf.sigma[2]:.2f} N")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
