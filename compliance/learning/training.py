@@ -68,6 +68,9 @@ PROFILES: dict[str, TrainProfile] = {
     # The paper's recipe: 2500 steps, batch 64, AdamW 1e-4 constant, betas (0.9, 0.95), wd 1e-10, clip 10.
     "full": TrainProfile(steps=2500, batch_size=64, backbone="smolvlm2-500m", save_every=500, log_every=25, num_workers=4,
                          val_every=100),
+    # The reproduction plan on 2 CPU cores: tiny backbone at 64 px, batch 16; the step count is read
+    # off the validation loss curve (held-out sessions), where it stops falling.
+    "repro": TrainProfile(steps=3000, batch_size=16, backbone="tiny", save_every=500, log_every=100, val_every=100),
     # A CPU-sized profile: tiny random SmolVLM at 64 px, a few minutes per policy on 2 cores.
     "demo": TrainProfile(
         steps=200, batch_size=8, backbone="tiny", save_every=50, log_every=10, num_workers=0, val_every=25,
