@@ -199,3 +199,26 @@ def test_compare_sources_tells_which_stiffness_the_labels_follow():
     assert rows["rx"]["n"] == 0 and np.isnan(rows["rx"]["ratio_hand"])
     with pytest.raises(ValueError, match="episodes"):
         compare_sources([])
+
+
+def _decode(png: bytes) -> np.ndarray:
+    import io
+
+    from PIL import Image
+
+    assert png[:4] == b"\x89PNG"
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+
+
+def test_labels_vs_sources_figure_draws_a_row_per_source_and_manner_colours():
+    from compliance.evaluation.figures import labels_vs_sources
+
+    rng = np.random.default_rng(0)
+    label, hand = rng.uniform(100, 900, (6, 6)), rng.uniform(100, 900, (6, 6))
+    red, blue = (0xC0, 0x39, 0x2B), (0x2E, 0x6F, 0xB0)
+    near = lambda img, rgb: int((np.abs(img - np.asarray(rgb)).max(-1) <= 30).sum())  # noqa: E731
+    one = _decode(labels_vs_sources(label, {"hand": hand}, ["firmly"] * 6))
+    two = _decode(labels_vs_sources(label, {"hand": hand, "series": 0.5 * hand}, ["firmly"] * 3 + ["normally"] * 3))
+    assert near(one, red) > 200 and near(one, blue) == 0
+    assert near(two, red) > 200 and near(two, blue) > 200
+    assert two.shape[0] > 1.6 * one.shape[0]  # one row of axes per source
