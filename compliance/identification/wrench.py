@@ -481,9 +481,19 @@ class OnlineWrenchEstimator:
         self._ax = {k: estimator.axes_of(k).astype(float) for k in ("dynamics", "friction", "rff")}
         self._lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         self._zero = np.zeros(N_JOINTS)
-        self._g_d = -np.asarray(estimator.model.model.gravity.linear, dtype=float)
+        self._pm, self._pd = (estimator._pm, estimator._pd) if estimator._pm is not None else \
+            payload_model(estimator.model, estimator.payload)
+        self._tcp = estimator.model.tcp_frame_id
+        self._mu2 = estimator.damping**2
+        # stages applied on no axis cost nothing online
+        self._dyn_on = dyn is not None and bool(self._ax["dynamics"].any() or estimator.friction is not None)
+        self._fric_on = self._dyn_on and estimator.friction is not None and bool(self._ax["friction"].any())
+        self._rff_on = estimator.rff is not None and bool(self._ax["rff"].any())
+        if self._rff_on:
+            self._rff_scale = np.sqrt(2.0 / estimator.rff.n_features)
         if dyn is not None:
             self._k, self._k_dt, self._a = dyn.observer_gain, dyn.observer_gain * dyn.dt, 1.0 - dyn.observer_gain * dyn.dt
+            self._dt = dyn.dt
         self.reset()
 
     def reset(self) -> None:
@@ -500,58 +510,46 @@ class OnlineWrenchEstimator:
         est = self.est
         q = np.asarray(q, float)
         dq = np.asarray(dq, float)
-        tau_J = np.asarray(tau_J, float)
-        M, D = est.model.model, est.model.data
-        g0 = pin.computeGeneralizedGravity(M, D, q)
-        pin.computeJointJacobians(M, D, q)
-        pin.updateFramePlacements(M, D)
-        Jt = pin.getFrameJacobian(M, D, est.model.tcp_frame_id, self._lwa)
-        tau_pay = tau_J - g0
-        if est.payload is not None:
-            Jf = pin.getFrameJacobian(M, D, est.model.flange_frame_id, self._lwa)
-            tau_pay -= self._payload_torque(Jf, D.oMf[est.model.flange_frame_id].rotation)
-        cfg = est.dynamics
+        # one pinocchio model holds the arm and the payload (a point mass): its gravity torque is the
+        # nominal one plus the payload's, as the offline payload stage subtracts
+        pm, pd = self._pm, self._pd
+        g = pin.computeGeneralizedGravity(pm, pd, q)
+        pin.computeJointJacobians(pm, pd, q)
+        pin.updateFramePlacements(pm, pd)
+        Jt = pin.getFrameJacobian(pm, pd, self._tcp, self._lwa)
+        tau_pay = np.asarray(tau_J, float) - g
         cols = [tau_pay]
-        if cfg is not None:
-            pm, pd = est._pm, est._pd
+        if self._dyn_on:
             u = tau_pay + pin.computeCoriolisMatrix(pm, pd, q, dq).T @ dq
-            p = pin.rnea(pm, pd, q, self._zero, dq) - pin.computeGeneralizedGravity(pm, pd, q)
+            p = pin.rnea(pm, pd, q, self._zero, dq) - g
             if self._r is None:
-                self._r = u.copy()  # at rest: r_0 = u_0
+                self._r = u  # at rest: r_0 = u_0
             else:
-                self._r = self._a * self._r + self._k * (cfg.dt * self._u_prev - (p - self._p_prev))
+                self._r = self._a * self._r + self._k * (self._dt * self._u_prev - (p - self._p_prev))
             self._u_prev, self._p_prev = u, p
             cols.append(self._r)
-            if est.friction is not None:
+            if self._fric_on:
                 tf = est.friction.torque(dq)
                 self._tf = tf if self._tf is None else self._a * self._tf + self._k_dt * self._tf_prev
                 self._tf_prev = tf
                 cols.append(self._tf)
         # one solve for every torque: the damped pseudo-inverse applied to each column
         JJt = Jt @ Jt.T
-        JJt.flat[::7] += est.damping**2
+        JJt.flat[::7] += self._mu2
         W = np.linalg.solve(JJt, Jt @ np.column_stack(cols))
         self.payload_stage = W[:, 0]
         w = W[:, 0] - self.bias
-        if cfg is not None:
+        if self._dyn_on:
             w += self._ax["dynamics"] * (W[:, 1] - self.bias - w)
-            if est.friction is not None:
+            if self._fric_on:
                 w -= self._ax["friction"] * W[:, 2]
-        if est.rff is not None:
+        if self._rff_on:
             rff = est.rff
             z = (np.concatenate([q, dq]) - rff.mean_) / rff.scale_
-            w -= self._ax["rff"] * (np.sqrt(2.0 / rff.n_features) * np.cos(z @ rff.omega_ + rff.phase_) @ rff.coef_
-                                    + rff.intercept_)
+            w -= self._ax["rff"] * (self._rff_scale * np.cos(z @ rff.omega_ + rff.phase_) @ rff.coef_ + rff.intercept_)
         self.n += 1
         return w
 
-    def _payload_torque(self, Jf: np.ndarray, base_R_flange: np.ndarray) -> np.ndarray:
-        th = self.est.payload.theta
-        g_d = self._g_d
-        rc = base_R_flange @ th[1:]
-        gxrc = np.array([g_d[1] * rc[2] - g_d[2] * rc[1], g_d[2] * rc[0] - g_d[0] * rc[2],
-                         g_d[0] * rc[1] - g_d[1] * rc[0]])
-        return Jf[:3].T @ (th[0] * g_d) - Jf[3:].T @ gxrc
 
 
 # -- session bias, RFF fit, noise floor --------------------------------------------------------
