@@ -45,6 +45,7 @@ class ArmState:
     tau_J: np.ndarray  # measured link-side joint torque, N m (includes gravity)
     tau_cmd: np.ndarray  # last commanded gravity-free torque, N m
     pose: np.ndarray  # TCP pose in this arm's base frame
+    wrench_ext: np.ndarray | None = None  # the arm's own external wrench estimate (6,), where it has one
 
 
 @dataclass

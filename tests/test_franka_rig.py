@@ -324,3 +324,30 @@ def test_compliance_controller_rollout_holds_the_target_pose(connected):
     # move most of the way along x and stay put on the other axes.
     assert x_end[0] - x0[0] > 0.01 and np.abs(x_end[1:3] - x0[1:3]).max() < 0.005
     assert loop.last is not None and np.allclose(loop.last.k_applied, k) and not loop.last.stopped
+
+
+def test_compliance_rollout_runs_the_project_wrench_estimator_online(connected):
+    from compliance.identification import DynamicsConfig, WrenchEstimator
+    from hardware.franka.compliance_rollout import compliance_step_fn
+
+    s0 = connected.read_state()
+    model = Fr3Model(connected.config.tcp_offset)
+    x0 = model.tcp_pose(s0.follower.q)
+    k = np.array([600.0, 600.0, 600.0, 30.0, 30.0, 30.0])
+    est = WrenchEstimator(model, dynamics=DynamicsConfig())
+    seen = []
+
+    def target(t):
+        seen.append((step_fn.estimate.copy(), step_fn.fr3_estimate))
+        return x0 + np.array([0.02 * min(t, 1.0), 0.0, 0.0, 0.0, 0.0, 0.0]), k
+
+    step_fn, loop = compliance_step_fn(model, target, state=s0, k0=k, estimator=est, bias_hold_s=0.5)
+    summary = connected.run_policy_rollout(step_fn, 2.0, MemorySink())
+    assert summary["stop_reason"] == "completed" and not summary["protective_stop"]
+    ours = np.array([e for e, _ in seen[5:]])
+    assert np.all(np.isfinite(ours)) and ours.shape[0] > 100
+    # the simulator has no contact: after the bias hold our estimate reads (near) zero force
+    late = ours[len(ours) // 2:, :3]
+    assert np.linalg.norm(late, axis=1).max() < 5.0  # measured 3.4 N: franky-sim's arm is not our nominal model
+    fr3 = [w for _, w in seen[5:] if w is not None]
+    assert fr3 and np.asarray(fr3[-1]).shape == (6,)  # the arm's own estimate beside ours

@@ -505,8 +505,12 @@ class OnlineWrenchEstimator:
     def set_bias(self, bias: np.ndarray) -> None:
         self.bias = np.asarray(bias, float).reshape(6).copy()
 
-    def update(self, q: np.ndarray, dq: np.ndarray, tau_J: np.ndarray) -> np.ndarray:
-        """Final-stage wrench (6,) N, N m for one sample; :attr:`payload_stage` (6,) is kept too."""
+    def update(self, q: np.ndarray, dq: np.ndarray, tau_J: np.ndarray, dt: float | None = None) -> np.ndarray:
+        """Final-stage wrench (6,) N, N m for one sample; :attr:`payload_stage` (6,) is kept too.
+
+        ``dt`` (s) the time since the previous sample where the loop's period varies (a real arm's
+        missed cycles); None: the configured period, as offline.
+        """
         est = self.est
         q = np.asarray(q, float)
         dq = np.asarray(dq, float)
@@ -522,15 +526,20 @@ class OnlineWrenchEstimator:
         if self._dyn_on:
             u = tau_pay + pin.computeCoriolisMatrix(pm, pd, q, dq).T @ dq
             p = pin.rnea(pm, pd, q, self._zero, dq) - g
+            if dt is None:
+                a, k_dt, step = self._a, self._k_dt, self._dt
+            else:
+                step = min(float(dt), 0.5 / self._k)  # a long gap: the filter settles, never overshoots
+                a, k_dt = 1.0 - self._k * step, self._k * step
             if self._r is None:
                 self._r = u  # at rest: r_0 = u_0
             else:
-                self._r = self._a * self._r + self._k * (self._dt * self._u_prev - (p - self._p_prev))
+                self._r = a * self._r + self._k * (step * self._u_prev - (p - self._p_prev))
             self._u_prev, self._p_prev = u, p
             cols.append(self._r)
             if self._fric_on:
                 tf = est.friction.torque(dq)
-                self._tf = tf if self._tf is None else self._a * self._tf + self._k_dt * self._tf_prev
+                self._tf = tf if self._tf is None else a * self._tf + k_dt * self._tf_prev
                 self._tf_prev = tf
                 cols.append(self._tf)
         # one solve for every torque: the damped pseudo-inverse applied to each column

@@ -543,7 +543,8 @@ class FrankaRig(BilateralRig):
 
 
 def _arm_state(x: ArmSnapshot) -> ArmState:
-    return ArmState(q=x.q.copy(), dq=x.dq.copy(), tau_J=x.tau_J.copy(), tau_cmd=x.tau_cmd.copy(), pose=x.pose.copy())
+    return ArmState(q=x.q.copy(), dq=x.dq.copy(), tau_J=x.tau_J.copy(), tau_cmd=x.tau_cmd.copy(), pose=x.pose.copy(),
+                    wrench_ext=x.wrench.copy())
 
 
 def _torque(name: str, tau: Any) -> np.ndarray:
