@@ -1,7 +1,8 @@
 """The embedded default hardware: a MuJoCo simulation of the bilateral leader/follower FR3 rig.
 
-``MujocoRig(MujocoRigConfig(...))`` implements :class:`hardware.rig.BilateralRig`. Offscreen
-rendering uses EGL unless ``MUJOCO_GL`` is already set.
+``MujocoRig(MujocoRigConfig(...))`` implements :class:`hardware.rig.SimulatedRig` (the rig contract
+and its simulator extension); the closed-loop evaluation harness that drives it is
+:mod:`hardware.mujoco_fr3.evaluation`. Offscreen rendering uses EGL unless ``MUJOCO_GL`` is already set.
 """
 
 import os

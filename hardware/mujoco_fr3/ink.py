@@ -83,3 +83,64 @@ class InkBoard:
         ink = self.ink[name][:, None]
         rgb = BOARD_RGB + ink * (self.rgba[name][:3] - BOARD_RGB)
         return np.concatenate([rgb, np.ones((len(ink), 1))], axis=1)
+
+
+class BoardInk:
+    """The ink of a built scene: the :class:`InkBoard` state, the colours of its geoms, and the
+    eraser pad that wipes it (pad centre and short axis from the follower TCP body).
+
+    ``geoms`` maps mark name -> ink geom ids (any shape); ``base_R_board`` (3, 3) and
+    ``board_center`` (3,) m place the board; ``pad_yaw_deg`` turns the pad about the TCP z axis.
+    """
+
+    def __init__(self, state: InkBoard, geom_rgba: np.ndarray, geoms: dict[str, np.ndarray], tcp_body: int,
+                 base_R_board: np.ndarray, board_center: np.ndarray, pad_yaw_deg: float) -> None:
+        self.state = state
+        self._rgba = geom_rgba  # the model's geom_rgba, written in place
+        self._geoms = {k: np.asarray(v).ravel() for k, v in geoms.items()}
+        self._tcp = tcp_body
+        self._R = np.asarray(base_R_board, dtype=float)
+        self._c = np.asarray(board_center, dtype=float)
+        yaw = np.deg2rad(pad_yaw_deg)
+        self._pad_x = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+
+    def _check(self, mark: str) -> None:
+        if mark not in self.state.ink:
+            raise ValueError(f"mark: expected one of {list(self.state.names)}, found {mark!r}")
+
+    def recolour(self, names) -> None:
+        """Write the current ink colours of marks ``names`` into their geoms."""
+        for k in names:
+            self._rgba[self._geoms[k]] = self.state.colors(k)
+
+    def reset(self) -> None:
+        self.state.reset()
+        self.recolour(self.state.names)
+
+    def cells(self, mark: str) -> np.ndarray:
+        """Ink fraction (n_cells,) left in each cell of ``mark`` (a copy)."""
+        self._check(mark)
+        return self.state.ink[mark].copy()
+
+    def set_cells(self, mark: str, fraction: np.ndarray | float) -> None:
+        """Set ``mark``'s cells (scalar or (n_cells,) in [0, 1]) and their colours."""
+        self._check(mark)
+        f = np.broadcast_to(np.asarray(fraction, dtype=float), self.state.ink[mark].shape)
+        if not np.all((f >= 0.0) & (f <= 1.0)):
+            raise ValueError(f"fraction: expected ink fractions in [0, 1] for {mark!r}, found {fraction!r}")
+        self.state.ink[mark][:] = f
+        self.recolour((mark,))
+
+    def wipe(self, xpos: np.ndarray, xmat: np.ndarray, normal_force: float) -> None:
+        """One ink update from the simulator's body poses (``data.xpos`` (nbody, 3), ``data.xmat``
+        (nbody, 9)) with the pad pressing with ``normal_force`` (N)."""
+        b = self._tcp
+        R = self._R
+        uvw = (xpos[b] - self._c) @ R
+        x_pad = xmat[b].reshape(3, 3) @ self._pad_x
+        axis_uv = x_pad @ R[:, :2]
+        if uvw[2] > 0.01:  # not at the board: only remember where the pad is
+            normal_force = 0.0
+        changed = self.state.wipe(uvw[:2], axis_uv, normal_force)
+        if changed:
+            self.recolour(changed)

@@ -5,6 +5,12 @@ Construct with ``MujocoRig(MujocoRigConfig(...))``; everything has defaults. The
 real FR3 pair would be driven; ``record_session`` runs a whole session program (coupling, operator
 or joint-space driver, sensing, ink, cameras) in a lean 1 kHz loop and streams it to a sink.
 
+The parts: :class:`~hardware.mujoco_fr3.pad.PadContact` (pad friction, sensed contact wrench),
+:class:`~hardware.mujoco_fr3.ink.BoardInk` (ink state, its colours, the pad that wipes it),
+:class:`~hardware.mujoco_fr3.cameras.RigCameras` (renderers) and the session loop
+(:func:`~hardware.mujoco_fr3.session_loop.run_session`); this class holds them, the step API
+and the settings.
+
 Cycle timing (both APIs): at cycle k the kinematics of state k are computed (``mj_step1``), the
 controller reads q_k, dq_k and the torques measured at cycle k-1, commands are applied, and
 ``mj_step2`` integrates to k+1. The sample of cycle k holds q_k, dq_k, the command of cycle k, and
@@ -14,7 +20,6 @@ the joint torques and contact wrench that act at state k under that command.
 from __future__ import annotations
 
 import datetime as _dt
-import math
 import time
 from dataclasses import dataclass, field
 
@@ -23,20 +28,21 @@ import numpy as np
 
 from compliance.robot_model import Fr3Model
 from compliance.session import (
-    STATE_CHANNELS, TRUTH_CHANNELS, ChannelLayout, CouplingGains, PayloadTruth, Phase, RigSettings, SessionMetadata,
+    STATE_CHANNELS, TRUTH_CHANNELS, ChannelLayout, CouplingGains, PayloadTruth, RigSettings, SessionMetadata,
     SessionSpec, SimulatorTruth,
 )
-from hardware.mujoco_fr3.coupling import BilateralCoupling, CouplingConfig, EndEffectorLoad, FirmwareModel
-from hardware.mujoco_fr3.ink import InkBoard
+from hardware.mujoco_fr3.coupling import CouplingConfig, EndEffectorLoad, FirmwareModel
+from hardware.mujoco_fr3.cameras import RigCameras
+from hardware.mujoco_fr3.ink import BoardInk, InkBoard
 from hardware.mujoco_fr3.operator import OPERATORS
+from hardware.mujoco_fr3.pad import PadContact
 from hardware.mujoco_fr3.scene import TAU_MAX, TIMESTEP, ModelMismatch, SceneConfig, build_model
+from hardware.mujoco_fr3.session_loop import run_session
 from hardware.mujoco_fr3.sessions import LEADER_KD, LEADER_KP, WORKSPACE_BOX, Postures, SessionProgram, build_program
-from hardware.mujoco_fr3.torque_sensor import StreamingSensorError, TorqueSensorConfig, sensor_error, true_joint_torque
-from hardware.rig import ArmState, BilateralState, CameraConfig, RigConfig, SimulatedRig, SinkFactory, software_versions
+from hardware.mujoco_fr3.torque_sensor import StreamingSensorError, TorqueSensorConfig, true_joint_torque
+from hardware.rig import ArmState, BilateralState, RigConfig, SimulatedRig, SinkFactory, software_versions
 
 _XYZW = np.array([1, 2, 3, 0])  # MuJoCo wxyz -> xyzw
-#: MuJoCo geom groups drawn without the arms: 0 (board, floor) and 1 (ink cells); arms are 2 and 3.
-BOARD_GEOM_GROUPS = (1, 1, 0, 0, 0, 0)
 
 
 def _software_version() -> str:
@@ -94,8 +100,7 @@ class MujocoRig(SimulatedRig):
         self.dt = TIMESTEP
         self.model: mujoco.MjModel | None = None
         self.data: mujoco.MjData | None = None
-        self._renderers: dict[str, mujoco.Renderer] = {}
-        self._view_renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self.cameras: RigCameras | None = None
         self._postures: Postures | None = None
 
     # -- descriptions -----------------------------------------------------------------------------
@@ -164,22 +169,22 @@ class MujocoRig(SimulatedRig):
         self._postures = Postures.for_scene(self.scene, self.fr3)
         self.fw_follower = FirmwareModel(self.config.firmware_load)
         self.fw_leader = FirmwareModel(EndEffectorLoad())
-        self.ink = InkBoard(
-            index.ink_cells_uv, {m.name: m.rgba for m in self.scene.marks}, self.scene.eraser.pad_size, rate=self.config.ink_rate
+        sc = self.scene
+        self.board_ink = BoardInk(
+            InkBoard(index.ink_cells_uv, {m.name: m.rgba for m in sc.marks}, sc.eraser.pad_size, rate=self.config.ink_rate),
+            model.geom_rgba, index.ink_geoms, index.tcp_body["follower"], sc.base_R_board, sc.board_center,
+            sc.eraser.yaw_deg,
         )
-        self._leader_base = np.asarray(self.scene.leader_base, dtype=float)
-        self._R_board = self.scene.base_R_board
-        self._c_board = np.asarray(self.scene.board_center, dtype=float)
-        yaw = np.deg2rad(self.scene.eraser.yaw_deg)
-        self._pad_x = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        self.pad = PadContact(model, self.data, index.tcp_body["follower"], index.contact_sensor_adr, sc)
+        self.cameras = RigCameras(model, self.data, index.cameras, self.config.cameras)
+        self.leader_base = np.asarray(sc.leader_base, dtype=float)
         self._follower_geom = None
         self.reset_posture(self._postures.start, self._postures.start)
 
     def disconnect(self) -> None:
-        for r in (*self._renderers.values(), *self._view_renderers.values()):
-            r.close()
-        self._renderers = {}
-        self._view_renderers = {}
+        if self.cameras is not None:
+            self.cameras.close()
+        self.cameras = None
         self.model = None
         self.data = None
 
@@ -206,27 +211,24 @@ class MujocoRig(SimulatedRig):
         )
         self._tau_J = self._tau_J_true + self._stream_err.next()
         self._tau_cmd = np.zeros(14)
-        self._drag = np.zeros(6)  # board on pad, about the TCP
-        self._xfrc = np.zeros(6)
-        self._drag_on = False
+        self.pad.reset()
         self._wrench_last = np.zeros(6)
-        self._vel6 = np.zeros(6)
-        self._n_board = self.scene.base_R_board[:, 2].copy()
-        self._n_tuple = tuple(float(x) for x in self._n_board)
-        sc = self.scene
-        self._friction_consts = (sc.board_friction, sc.friction_v0, sc.friction_torsion_radius, sc.friction_w0)
         self._normal_force = 0.0
         self.t = 0.0
-        self.ink.reset()
-        self._update_ink_geoms(self.ink.names)
+        self.board_ink.reset()
         mujoco.mj_step1(m, d)
+
+    @property
+    def ink(self) -> InkBoard:
+        """The ink state of the board (cells, per-mark fractions)."""
+        return self.board_ink.state
 
     # -- 1 kHz I/O ----------------------------------------------------------------------------------
     def _arm_state(self, role: str) -> ArmState:
         d = self.data
         s = slice(0, 7) if role == "follower" else slice(7, 14)
         b = self.index.tcp_body[role]
-        p = d.xpos[b] - (self._leader_base if role == "leader" else 0.0)
+        p = d.xpos[b] - (self.leader_base if role == "leader" else 0.0)
         return ArmState(
             q=d.qpos[s].copy(),
             dq=d.qvel[s].copy(),
@@ -252,54 +254,15 @@ class MujocoRig(SimulatedRig):
         self._check_connected()
         m, d = self.model, self.data
         np.clip(self._tau_cmd, -np.tile(TAU_MAX, 2), np.tile(TAU_MAX, 2), out=d.ctrl[:14])
-        self._pad_friction(self._normal_force)
+        self.pad.friction(self._normal_force)
         mujoco.mj_step2(m, d)
-        a = self.index.contact_sensor_adr
-        self._normal_force = -float(d.sensordata[a : a + 3] @ self._n_board)
-        self._contact_wrench(self._wrench_last)
+        self._normal_force = self.pad.normal_force()
+        self.pad.wrench(self._wrench_last)
         true_joint_torque(m, d, out=self._tau_J_true)
         self._tau_J = self._tau_J_true + self._stream_err.next()
-        self._check_warnings()
+        self.check_warnings()
         mujoco.mj_step1(m, d)
         self.t += self.dt
-
-    def _pad_friction(self, normal_force: float) -> None:
-        """Friction of the board on the pad for this cycle, from the last normal force (N) and
-        the current TCP twist; applied at the TCP through ``xfrc_applied``."""
-        d = self.data
-        drag = self._drag
-        b = self.index.tcp_body["follower"]
-        if normal_force <= 0.0:
-            if self._drag_on:
-                drag[:] = 0.0
-                d.xfrc_applied[b] = 0.0
-                self._drag_on = False
-            return
-        mu, v0f, rt, w0f = self._friction_consts
-        n0, n1, n2 = self._n_tuple
-        vel = self._vel6
-        mujoco.mj_objectVelocity(self.model, d, mujoco.mjtObj.mjOBJ_BODY, b, vel, 0)
-        w0, w1, w2, v0, v1, v2 = vel
-        vn = v0 * n0 + v1 * n1 + v2 * n2
-        t0, t1, t2 = v0 - vn * n0, v1 - vn * n1, v2 - vn * n2
-        speed = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
-        mu_n = mu * normal_force
-        if speed > 1e-12:
-            g = -mu_n * math.tanh(speed / v0f) / speed
-            drag[0], drag[1], drag[2] = g * t0, g * t1, g * t2
-        else:
-            drag[0] = drag[1] = drag[2] = 0.0
-        tq = -mu_n * rt * math.tanh((w0 * n0 + w1 * n1 + w2 * n2) / w0f)
-        drag[3], drag[4], drag[5] = tq * n0, tq * n1, tq * n2
-        # xfrc_applied acts at the body's CoM point (xipos), not at the TCP: move the moment.
-        x = self._xfrc
-        x[:] = drag
-        r0, r1, r2 = d.xpos[b] - d.xipos[b]
-        x[3] += r1 * drag[2] - r2 * drag[1]
-        x[4] += r2 * drag[0] - r0 * drag[2]
-        x[5] += r0 * drag[1] - r1 * drag[0]
-        d.xfrc_applied[b] = x
-        self._drag_on = True
 
     def true_contact_wrench(self) -> np.ndarray:
         """Wrench (6,) of the eraser on the board during the last cycle (the state ``read_state``
@@ -338,71 +301,25 @@ class MujocoRig(SimulatedRig):
         self._check_connected()
         return self._tau_J_true.copy()
 
-    def _contact_wrench(self, out: np.ndarray) -> np.ndarray:
-        s = self.data.sensordata
-        a = self.index.contact_sensor_adr
-        F = s[a : a + 3]
-        out[:3] = F
-        if F[0] == 0.0 and F[1] == 0.0 and F[2] == 0.0:
-            np.negative(self._drag, out=out)
-            return out
-        r = s[a + 6 : a + 9] - self.data.xpos[self.index.tcp_body["follower"]]
-        out[3] = s[a + 3] + r[1] * F[2] - r[2] * F[1]
-        out[4] = s[a + 4] + r[2] * F[0] - r[0] * F[2]
-        out[5] = s[a + 5] + r[0] * F[1] - r[1] * F[0]
-        # The rig's pad friction acts on the tool; the tool's reaction acts on the board.
-        out -= self._drag
-        return out
-
-    def _check_warnings(self) -> None:
+    def check_warnings(self) -> None:
+        """Raise on any MuJoCo warning (instability, contact buffer overflow, ...)."""
         w = self.data.warning
         if w.number.any():
             bad = [mujoco.mjtWarning(i).name for i in np.nonzero(w.number)[0]]
             raise RuntimeError(f"{self.name}: MuJoCo warnings {bad} at t={self.t:.3f} s")
 
     # -- cameras ------------------------------------------------------------------------------------
-    def _renderer(self, cam: CameraConfig) -> mujoco.Renderer:
-        r = self._renderers.get(cam.name)
-        if r is None:
-            r = mujoco.Renderer(self.model, height=cam.height, width=cam.width)
-            # Shadows and reflections quadruple the CPU (Mesa) render time; the task needs neither.
-            r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-            r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
-            self._renderers[cam.name] = r
-        return r
-
     def capture_frames(self) -> dict[str, np.ndarray]:
         self._check_connected()
-        out = {}
-        for cam in self.config.cameras:
-            r = self._renderer(cam)
-            r.update_scene(self.data, camera=self.index.cameras[cam.name])
-            out[cam.name] = r.render().copy()
-        return out
+        return self.cameras.capture()
 
     def render_camera(self, camera: str, height: int, width: int, *, show_arms: bool = True) -> np.ndarray:
         self._check_connected()
-        if camera not in self.index.cameras:
-            raise ValueError(f"camera: the rig has no {camera!r} camera (configured: {sorted(self.index.cameras)})")
-        key = (int(height), int(width))
-        r = self._view_renderers.get(key)
-        if r is None:
-            r = self._view_renderers[key] = mujoco.Renderer(self.model, height=key[0], width=key[1])
-        opt = mujoco.MjvOption()
-        if not show_arms:
-            opt.geomgroup[:] = BOARD_GEOM_GROUPS
-        r.update_scene(self.data, camera=self.index.cameras[camera], scene_option=opt)
-        # Shadows and reflections quadruple the CPU (Mesa) render time; the task needs neither.
-        r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-        r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-        return r.render().copy()
+        return self.cameras.view(camera, height, width, show_arms)
 
     def camera_pose(self, camera: str) -> tuple[np.ndarray, np.ndarray, float]:
         self._check_connected()
-        if camera not in self.index.cameras:
-            raise ValueError(f"camera: the rig has no {camera!r} camera (configured: {sorted(self.index.cameras)})")
-        i = self.index.cameras[camera]
-        return self.data.cam_xpos[i].copy(), self.data.cam_xmat[i].reshape(3, 3).copy(), float(self.model.cam_fovy[i])
+        return self.cameras.pose(camera)
 
     # -- simulator truth ----------------------------------------------------------------------------
     def follower_tcp_frame(self) -> tuple[np.ndarray, np.ndarray]:
@@ -431,41 +348,19 @@ class MujocoRig(SimulatedRig):
 
     def ink_remaining(self) -> np.ndarray:
         self._check_connected()
-        return self.ink.remaining()
+        return self.board_ink.state.remaining()
 
     def ink_cells(self, mark: str) -> np.ndarray:
         self._check_connected()
-        if mark not in self.ink.ink:
-            raise ValueError(f"mark: expected one of {list(self.ink.names)}, found {mark!r}")
-        return self.ink.ink[mark].copy()
+        return self.board_ink.cells(mark)
 
     def set_ink_cells(self, mark: str, fraction: np.ndarray | float) -> None:
         self._check_connected()
-        if mark not in self.ink.ink:
-            raise ValueError(f"mark: expected one of {list(self.ink.names)}, found {mark!r}")
-        f = np.broadcast_to(np.asarray(fraction, dtype=float), self.ink.ink[mark].shape)
-        if not np.all((f >= 0.0) & (f <= 1.0)):
-            raise ValueError(f"fraction: expected ink fractions in [0, 1] for {mark!r}, found {fraction!r}")
-        self.ink.ink[mark][:] = f
-        self._update_ink_geoms((mark,))
-
-    def _update_ink_geoms(self, names) -> None:
-        for k in names:
-            ids = self.index.ink_geoms[k].ravel()
-            self.model.geom_rgba[ids] = self.ink.colors(k)
+        self.board_ink.set_cells(mark, fraction)
 
     def wipe_ink(self, normal_force: float) -> None:
-        d = self.data
-        b = self.index.tcp_body["follower"]
-        R = self._R_board
-        uvw = (d.xpos[b] - self._c_board) @ R
-        x_pad = d.xmat[b].reshape(3, 3) @ self._pad_x
-        axis_uv = x_pad @ R[:, :2]
-        if uvw[2] > 0.01:  # not at the board: only remember where the pad is
-            normal_force = 0.0
-        changed = self.ink.wipe(uvw[:2], axis_uv, normal_force)
-        if changed:
-            self._update_ink_geoms(changed)
+        self._check_connected()
+        self.board_ink.wipe(self.data.xpos, self.data.xmat, normal_force)
 
     # -- sessions -----------------------------------------------------------------------------------
     def metadata_for(self, spec: SessionSpec, program: SessionProgram | None = None) -> SessionMetadata:
@@ -514,209 +409,14 @@ class MujocoRig(SimulatedRig):
         }
 
     def _run(self, spec: SessionSpec, program: SessionProgram, sink, layout: ChannelLayout) -> dict:
-        """The 1 kHz loop. Everything per cycle works on preallocated arrays."""
-        m = self.model
+        """The 1 kHz loop (:func:`~hardware.mujoco_fr3.session_loop.run_session`); the step API
+        continues from where it ends."""
         self.reset_posture(program.q0, program.q0, seed=spec.seed)
-        d = self.data
-        dt = self.dt
-        n = program.n_steps
-        rng = np.random.default_rng([int(spec.seed), 0x70C])
-        err = sensor_error(self.config.torque_sensor, n, dt, rng)
-        tau_true = self._tau_J_true
-        tau_J = np.empty(14)
-        np.add(tau_true, err[0], out=tau_J)
-        coupling = BilateralCoupling(self.config.coupling, self.fw_leader, self.fw_follower, dt)
-        coupling.reset(d.qpos[7:14], d.qpos[0:7], tau_J[7:14], tau_J[0:7])
-        coupling.set_null_posture(program.null_posture)
-
-        sl = layout.slices()
-        sample = np.zeros(layout.width)
-        ix = self.index
-        b_f, b_l = ix.tcp_body["follower"], ix.tcp_body["leader"]
-        base_l = self._leader_base
-        qpos, qvel, xpos, xquat, xmat = d.qpos, d.qvel, d.xpos, d.xquat, d.xmat
-        ctrl, qfrc_applied = d.ctrl, d.qfrc_applied
-        armature = m.dof_armature[:14].copy()
-
-        s_lq, s_ldq, s_ltj, s_ltc, s_lp = (sl[f"leader.{k}"] for k in ("q", "dq", "tau_J", "tau_cmd", "pose"))
-        s_fq, s_fdq, s_ftj, s_ftc, s_fp = (sl[f"follower.{k}"] for k in ("q", "dq", "tau_J", "tau_cmd", "pose"))
-        tJf, tJl = sample[s_ftj], sample[s_ltj]  # views: the coupling reads last cycle's values
-        tJf[:] = tau_J[0:7]
-        tJl[:] = tau_J[7:14]
-        ctrl_f, ctrl_l = d.ctrl[0:7], d.ctrl[7:14]
-        coupling.tau_f, coupling.tau_l = ctrl_f, ctrl_l
-        i_phase, i_cal = sl["phase"].start, sl["calibration_pose"].start
-        s_w, s_ip, s_hk, s_hd = sl["truth.contact_wrench"], sl["truth.intent_pose"], sl["truth.hand_stiffness"], sl["truth.hand_damping"]
-        i_if, s_ink = sl["truth.intended_force"].start, sl["truth.ink_remaining"]
-        lp_p = slice(s_lp.start, s_lp.start + 3)
-        lp_q = slice(s_lp.start + 3, s_lp.stop)
-        fp_p = slice(s_fp.start, s_fp.start + 3)
-        fp_q = slice(s_fp.start + 3, s_fp.stop)
-        ip_p = slice(s_ip.start, s_ip.start + 3)
-        ip_q = slice(s_ip.start + 3, s_ip.stop)
-        wrench = np.zeros(6)
-
-        def rows() -> tuple:
-            """Per-sample rows of the program; the operator's watch may shorten them mid-session."""
-            pc = np.column_stack([program.phase, program.calibration_pose]).astype(float)
-            kdf = np.column_stack([program.hand_K, program.hand_D, program.intended_force])
-            wxyz = np.ascontiguousarray(program.intent_pose[:, [6, 3, 4, 5]])
-            return program.phase, program.calibration_pose, program.intent_pose, wxyz, pc, kdf
-
-        phase, cal, intent, intent_wxyz, phase_cal, hand_kdf = rows()
-        watch = program.watch
-        if watch is not None and watch.mark_names != self.ink.names:
-            raise RuntimeError(f"{self.name}: the operator watches marks {watch.mark_names}, the board has {self.ink.names}")
-        ip_off = np.zeros(3)
-        q_off, q_int = np.zeros(4), np.zeros(4)
-        q_int_xyzw = intent[0, 3:].copy()
-        # Precomputed per-sample rows of the channels that are adjacent in the layout.
-        if not (i_cal == i_phase + 1 and s_hd.start == s_hk.stop and i_if == s_hd.stop):
-            raise RuntimeError(f"{self.name}: unexpected channel layout {layout.channels}")
-        s_pc = slice(i_phase, i_cal + 1)
-        s_kdf = slice(s_hk.start, i_if + 1)
-        hand = program.hand
-        joint_ref, joint_vel, kp, kd = program.joint_ref, program.joint_vel_ref, program.kp, program.kd
-        tmp7 = np.zeros(7)
-        # Operator geometry (board frame) for the hand driver.
-        R = self.scene.base_R_board
-        c_board = np.asarray(self.scene.board_center, dtype=float)
-        R6T = np.zeros((6, 6))
-        R6T[:3, :3] = R.T
-        R6T[3:, 3:] = R.T
-        jac = np.zeros((6, m.nv))
-        jacp, jacr = jac[:3], jac[3:]
-        Jb = np.zeros((6, 7))
-        p_b = np.zeros(3)
-        n_depth = R[:, 2].copy()
-        n0, n1, n2 = (float(x) for x in n_depth)
-
-        ink_every = self.ink_update_every
-        sensor_adr = ix.contact_sensor_adr
-        sensordata = d.sensordata
-        cams = list(self.config.cameras) if spec.cameras else []
-        next_frame = 0.0
-        frame_dt = 1.0 / spec.camera_hz if cams else np.inf
-        n_frames = {c.name: 0 for c in cams}
-        for c in cams:
-            self._renderer(c)
-        last_phase = None
-        max_force = 0.0
-        ink_left = self.ink.remaining()
-        write_state = sink.write_state
-        null_every = 10
-        fn = 0.0
-
-        for k in range(n):
-            if k >= n:  # the operator ended the session early
-                break
-            t = k * dt
-            ph = phase[k]
-            if ph != last_phase:
-                payload = {"phase": Phase(int(ph)).name.lower(), "value": int(ph)}
-                if cal[k] >= 0:
-                    payload["calibration_pose"] = int(cal[k])
-                sink.write_event(t, "phase", payload)
-                last_phase = ph
-            # state k (kinematics from mj_step1)
-            ql, dql, qf, dqf = qpos[7:14], qvel[7:14], qpos[0:7], qvel[0:7]
-            sample[s_lq] = ql
-            sample[s_ldq] = dql
-            sample[s_fq] = qf
-            sample[s_fdq] = dqf
-            sample[lp_p] = xpos[b_l]
-            sample[lp_p] -= base_l
-            sample[lp_q] = xquat[b_l][_XYZW]
-            sample[fp_p] = xpos[b_f]
-            sample[fp_q] = xquat[b_f][_XYZW]
-
-            # leader driver
-            if hand is not None:
-                mujoco.mj_jacBody(m, d, jacp, jacr, b_l)
-                np.matmul(R6T, jac[:, 7:14], out=Jb)
-                np.subtract(xpos[b_l], base_l, out=p_b)
-                p_b -= c_board
-                pb = R.T @ p_b
-                np.subtract(xpos[b_f], c_board, out=p_b)
-                F = hand.wrench(k, pb, xmat[b_l].reshape(3, 3), Jb @ dql, R.T @ p_b)
-                qfrc_applied[7:14] = Jb.T @ F
-                if k % null_every == 0:
-                    coupling.update_null_projector(jac[:, 7:14])
-                sample[s_ip] = intent[k]
-                if k % 10 == 0:  # the recorded hand equilibrium (plan + the operator's offsets)
-                    dp, dr = hand.equilibrium_offset()
-                    ip_off = R @ dp
-                    rv = R @ dr
-                    ang = float(np.sqrt(rv @ rv))
-                    mujoco.mju_axisAngle2Quat(q_off, rv / ang if ang > 0 else np.array([1.0, 0.0, 0.0]), ang)
-                    mujoco.mju_mulQuat(q_int, q_off, intent_wxyz[k])
-                    q_int_xyzw[:] = q_int[_XYZW]
-                sample[ip_p] += ip_off
-                sample[ip_q] = q_int_xyzw
-            else:
-                np.subtract(joint_ref[k], ql, out=tmp7)
-                tmp7 *= kp
-                qfrc_applied[7:14] = tmp7
-                np.subtract(joint_vel[k], dql, out=tmp7)
-                tmp7 *= kd
-                qfrc_applied[7:14] += tmp7
-                sample[s_ip] = intent[k]
-
-            # coupling, from the torques measured last cycle
-            coupling.update_tau_ext(ql, tJl, qf, tJf)
-            coupling.compute(ql, dql, qf, dqf)  # writes straight into ctrl (clamped by MuJoCo)
-            sample[s_ftc] = ctrl_f
-            sample[s_ltc] = ctrl_l
-            if fn > 0.0 or self._drag_on:
-                self._pad_friction(fn)
-
-            mujoco.mj_step2(m, d)
-
-            # measured torques at state k
-            np.multiply(armature, d.qacc[:14], out=tau_true)
-            np.subtract(d.qfrc_actuator[:14], tau_true, out=tau_true)
-            e_k = err[k]
-            np.add(tau_true[0:7], e_k[0:7], out=tJf)  # measured torques, straight into the sample
-            np.add(tau_true[7:14], e_k[7:14], out=tJl)
-            s0, s1, s2 = sensordata[sensor_adr], sensordata[sensor_adr + 1], sensordata[sensor_adr + 2]
-            if s0 != 0.0 or s1 != 0.0 or s2 != 0.0:
-                self._contact_wrench(wrench)
-                fn = -(s0 * n0 + s1 * n1 + s2 * n2)
-                if fn > max_force:
-                    max_force = fn
-            else:
-                np.negative(self._drag, out=wrench)
-                fn = 0.0
-            sample[s_w] = wrench
-            if k % ink_every == 0:
-                self.wipe_ink(fn)
-                ink_left = self.ink.remaining()
-                if watch is not None and watch(k, ink_left):
-                    n = program.n_steps
-                    phase, cal, intent, intent_wxyz, phase_cal, hand_kdf = rows()
-            sample[s_ink] = ink_left
-            sample[s_pc] = phase_cal[k]
-            sample[s_kdf] = hand_kdf[k]
-            write_state(t, sample)
-            if t + 1e-9 >= next_frame:
-                for c in cams:
-                    r = self._renderers[c.name]
-                    r.update_scene(d, camera=ix.cameras[c.name])
-                    sink.write_frame(c.name, t, r.render())
-                    n_frames[c.name] += 1
-                next_frame += frame_dt
-            if k % 100 == 0:
-                self._check_warnings()
-            mujoco.mj_step1(m, d)
-        self._check_warnings()
-        self._tau_J = np.concatenate([tJf, tJl])
-        self._tau_cmd[:] = ctrl[:14]
-        self._normal_force = fn
-        self._wrench_last[:] = wrench
-        self.t = n * dt
-        qfrc_applied[:] = 0.0
-        result = None
-        if watch is not None:  # the demonstration's own outcome, as the file's last event
-            result = watch.result(self.ink.remaining())
-            sink.write_event((n - 1) * dt, "demonstration_result", result)
-        return {"frames": n_frames, "max_force": max_force, "demonstration": result}
+        end = run_session(self, spec, program, sink, layout)
+        self._tau_J = end.tau_J
+        self._tau_J_true[:] = end.tau_true
+        self._tau_cmd[:] = self.data.ctrl[:14]
+        self._normal_force = end.normal_force
+        self._wrench_last[:] = end.wrench
+        self.t = end.n_steps * self.dt
+        return {"frames": end.frames, "max_force": end.max_force, "demonstration": end.demonstration}
