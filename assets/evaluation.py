@@ -12,7 +12,7 @@ import dagster as dg
 import numpy as np
 import pandas as pd
 
-from assets.identification import ALL_LABELS, ALL_SESSIONS, _json, _png
+from assets.common import ALL_LABELS, ALL_SESSIONS, json_metadata, png_metadata
 from assets.learning import policy_seed_partitions
 from compliance import identification as ident
 from compliance.evaluation import figures
@@ -60,9 +60,9 @@ def controller_validation(context: dg.AssetExecutionContext, rig: RigResource,
     storage.write_artifact("controller_validation", "probe.parquet", table.to_parquet(index=False))
     context.add_output_metadata({
         "table": dg.MetadataValue.md(table.round(3).to_markdown(index=False)),
-        "stiffness_figure": _png(context, storage, "controller_validation", "stiffness.png",
+        "stiffness_figure": png_metadata(storage, "controller_validation", "stiffness.png",
                                  result.figures["stiffness"]),
-        "tank_figure": _png(context, storage, "controller_validation", "tank.png", result.figures["tank"]),
+        "tank_figure": png_metadata(storage, "controller_validation", "tank.png", result.figures["tank"]),
         "tank_min_J": round(float(np.min(result.tank_energy)), 4),
         "tank_max_J": round(float(np.max(result.tank_energy)), 4),
         "vetoes": int(np.sum(result.vetoed)),
@@ -113,8 +113,8 @@ def evaluation_protocol(context: dg.AssetExecutionContext, recorded_session: dic
     storage_rows = table.round(4)
     context.add_output_metadata({
         "profile": profile.name,
-        "durations_s": _json({f"{r}-{m}": round(v, 2) for (r, m), v in durations.items()}),
-        "replay": _json(replay),
+        "durations_s": json_metadata({f"{r}-{m}": round(v, 2) for (r, m), v in durations.items()}),
+        "replay": json_metadata(replay),
         "demonstrations": dg.MetadataValue.md(storage_rows.to_markdown(index=False)),
         "demonstrated_removal_mean": round(float(table["instructed_removal"].astype(float).mean()), 4)
         if table["instructed_removal"].notna().any() else -1.0,
@@ -166,13 +166,13 @@ def _run_cells(context, sim, cells, make_policy, *, name: str, seed: int, profil
     meta = {"rollouts": len(rows), "profile": profile.name,
             "success_rate": round(float(np.mean([r["success"] for r in live])), 3) if live else -1.0,
             "mean_removal": round(float(np.mean([r["removal"] for r in live])), 3) if live else -1.0,
-            "contact_frac_est_vs_true": _json([[round(r["contact_frac_est"], 3), round(r["contact_frac_true"], 3)]
+            "contact_frac_est_vs_true": json_metadata([[round(r["contact_frac_est"], 3), round(r["contact_frac_true"], 3)]
                                                for r in rows])}
     if strips:
         n_cols = max(s.shape[0] for _, s in strips)  # a protective stop ends a strip early: pad with black
         padded = [np.concatenate([s, np.zeros((n_cols - s.shape[0], *s.shape[1:]), s.dtype)]) for _, s in strips]
         png = figures.video_strip(np.stack(padded), rows=[n for n, _ in strips], title=f"{name} seed {seed}")
-        meta["video_strip"] = _png(context, storage, "policy_rollouts", f"{folder}-strip.png", png)
+        meta["video_strip"] = png_metadata(storage, "policy_rollouts", f"{folder}-strip.png", png)
     return rows, meta
 
 
@@ -249,7 +249,7 @@ def reference_rollouts(context: dg.AssetExecutionContext, recorded_session: dict
             meta_all[f"{name}_success_rate"] = meta["success_rate"]
             meta_all[f"{name}_mean_removal"] = meta["mean_removal"]
     context.add_output_metadata({**meta_all, "rollouts": len(rows_all), "profile": profile.name,
-                                 "replayed": _json(evaluation_protocol["replay"])})
+                                 "replayed": json_metadata(evaluation_protocol["replay"])})
     return rows_all
 
 
@@ -294,7 +294,7 @@ def evaluation_tables(context: dg.AssetExecutionContext, policy_rollouts: dict[s
     pngs = report.figures_for(rows, policies)
     meta = {"tables": dg.MetadataValue.md(report_md), "rollouts": len(rows)}
     for fname, png in pngs.items():
-        meta[fname.removesuffix(".png")] = _png(context, storage, "evaluation_tables", fname, png)
+        meta[fname.removesuffix(".png")] = png_metadata(storage, "evaluation_tables", fname, png)
     summary = report.summary(flat, demonstrated, policies, plan=evaluation_protocol.get("profile", ""))
     storage.write_artifact("evaluation_tables", "summary.json", report.dumps(summary).encode())
     context.add_output_metadata(meta)

@@ -4,11 +4,13 @@ Session-level assets are partitioned by ``demonstrations`` (a subset of ``sessio
 calibration, bias model and noise floor pool every session of their kind.
 """
 
-import json
 
 import dagster as dg
 import numpy as np
 
+from assets.common import (
+    ALL_LABELS, ALL_SESSIONS, SAME_SESSION, json_metadata, md_table, png_metadata, session_errors,
+)
 from assets.recording import load_recording
 from compliance import identification as ident
 from compliance.evaluation import figures
@@ -17,9 +19,6 @@ from compliance.session import Phase, SessionKind, SessionRef
 from resources.storage import ProjectStorage
 
 demonstrations_partitions = dg.DynamicPartitionsDefinition(name="demonstrations")
-ALL_SESSIONS = dg.AssetIn("recorded_session", metadata={"allow_missing_partitions": True})
-SAME_SESSION = dg.AssetIn("recorded_session", partition_mapping=dg.IdentityPartitionMapping())
-ALL_LABELS = dg.AssetIn("compliance_labels", metadata={"allow_missing_partitions": True})
 STILL = (int(Phase.HOLD), int(Phase.STILL))
 
 PAYLOAD_MASS_TOL = 0.05  # relative
@@ -48,15 +47,6 @@ def _payload_truth(recording):
     return None if truth is None else truth.payload
 
 
-def _png(context, storage: ProjectStorage, asset: str, name: str, data: bytes) -> dg.MetadataValue:
-    path = storage.write_artifact(asset, name, data)
-    return dg.MetadataValue.path(str(path))
-
-
-def _json(obj) -> dg.MetadataValue:
-    return dg.MetadataValue.json(json.loads(json.dumps(obj, default=lambda o: np.asarray(o).tolist())))
-
-
 def _estimator(recording, payload, rff) -> ident.WrenchEstimator:
     return ident.WrenchEstimator(Fr3Model(tcp_offset=_tcp_offset(recording)), payload=payload, rff=rff)
 
@@ -73,7 +63,8 @@ def payload_calibration(context: dg.AssetExecutionContext, recorded_session: dic
     truth = None
     for ref in calib:
         rec = load_recording(ref)
-        poses = ident.static_pose_means_from_recording(rec)
+        with session_errors(ref.session_id, "static calibration poses"):
+            poses = ident.static_pose_means_from_recording(rec)
         q.append(poses.q)
         tau.append(poses.tau)
         n += len(poses.pose_id)
@@ -82,7 +73,7 @@ def payload_calibration(context: dg.AssetExecutionContext, recorded_session: dic
     est = ident.identify_payload(model, np.concatenate(q), np.concatenate(tau))
     meta = {
         "mass_kg": round(est.mass, 4),
-        "com_flange_m": _json(est.com),
+        "com_flange_m": json_metadata(est.com),
         "poses": n,
         "rms_residual_Nm": round(est.rms_residual, 5),
         "condition_number": round(est.condition_number, 2),
@@ -161,13 +152,13 @@ def wrench_dynamics(context: dg.AssetExecutionContext, recorded_session: dict[st
     rows += [[f"{k} + friction, every axis", *[f"{v:.3f}" for v in r]] for k, r in dyn.alternatives.items()]
     context.add_output_metadata({
         "variant": dyn.variant,
-        "config": _json(dyn.config.to_dict()),
-        "friction_viscous_Nms": _json(dyn.friction.viscous.round(4)),
-        "friction_coulomb_Nm": _json(dyn.friction.coulomb.round(4)),
-        "friction_fit_rms_before_after_Nm": _json([dyn.friction.rms_before.round(4), dyn.friction.rms_after.round(4)]),
+        "config": json_metadata(dyn.config.to_dict()),
+        "friction_viscous_Nms": json_metadata(dyn.friction.viscous.round(4)),
+        "friction_coulomb_Nm": json_metadata(dyn.friction.coulomb.round(4)),
+        "friction_fit_rms_before_after_Nm": json_metadata([dyn.friction.rms_before.round(4), dyn.friction.rms_after.round(4)]),
         "dynamics_axes": _axes_row(dyn.stage_axes["dynamics"]),
         "friction_axes": _axes_row(dyn.stage_axes["friction"]),
-        "heldout_rms": dg.MetadataValue.md(_md_table(["stage (held-out sweeps)", *figures.FORCE_AXES], rows)),
+        "heldout_rms": dg.MetadataValue.md(md_table(["stage (held-out sweeps)", *figures.FORCE_AXES], rows)),
         "train_sessions": [r.session_id for r in train], "heldout_sessions": [r.session_id for r in held],
     })
     return dyn
@@ -195,9 +186,9 @@ def rff_bias_model(context: dg.AssetExecutionContext, recorded_session: dict[str
         "sessions": [r.session_id for r in train],
         "samples": int(W.shape[0]),
         "fitted_on_stage": "friction" if wrench_dynamics.config is not None else "session_bias",
-        "train_rms_before": _json(np.sqrt(np.mean(W**2, 0)).round(4)),
-        "train_rms_after": _json(np.sqrt(np.mean(resid**2, 0)).round(4)),
-        "params": _json(model.get_params()),
+        "train_rms_before": json_metadata(np.sqrt(np.mean(W**2, 0)).round(4)),
+        "train_rms_after": json_metadata(np.sqrt(np.mean(resid**2, 0)).round(4)),
+        "params": json_metadata(model.get_params()),
     })
     return model
 
@@ -224,15 +215,15 @@ def free_space_noise_floor(context: dg.AssetExecutionContext, recorded_session: 
     rms_static = np.sqrt(np.mean(np.concatenate(paper) ** 2, 0))
     png = figures.noise_floor_bars(nf.rms_raw, nf.rms_corrected, nf.used_corrected)
     context.add_output_metadata({
-        "sigma_f": _json(nf.sigma.round(4)),
-        "rms_raw": _json(nf.rms_raw.round(4)),
-        "rms_corrected": _json(nf.rms_corrected.round(4)),
-        "rms_static_estimator": _json(rms_static.round(4)),
+        "sigma_f": json_metadata(nf.sigma.round(4)),
+        "rms_raw": json_metadata(nf.rms_raw.round(4)),
+        "rms_corrected": json_metadata(nf.rms_corrected.round(4)),
+        "rms_static_estimator": json_metadata(rms_static.round(4)),
         "estimator": wrench_dynamics.variant,
-        "bias_model_helped": _json(nf.used_corrected),
+        "bias_model_helped": json_metadata(nf.used_corrected),
         "sessions": [r.session_id for r in held],
-        "figure": _png(context, storage, "free_space_noise_floor", "noise_floor.png", png),
-        "preview": dg.MetadataValue.md(_md_table(["axis", "static (paper, before RFF)", "before RFF", "after RFF",
+        "figure": png_metadata(storage, "free_space_noise_floor", "noise_floor.png", png),
+        "preview": dg.MetadataValue.md(md_table(["axis", "static (paper, before RFF)", "before RFF", "after RFF",
                                                   "sigma_f"],
                                                  [[a, f"{p:.3f}", f"{r:.3f}", f"{c:.3f}", f"{s:.3f}"]
                                                   for a, p, r, c, s in zip(figures.FORCE_AXES, rms_static, nf.rms_raw,
@@ -241,22 +232,17 @@ def free_space_noise_floor(context: dg.AssetExecutionContext, recorded_session: 
     return nf
 
 
-def _md_table(header: list[str], rows: list[list]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
-    return "\n".join(lines)
-
-
 @dg.asset(group_name="identification", partitions_def=demonstrations_partitions, ins={"recorded_session": SAME_SESSION})
 def session_wrench_bias(context: dg.AssetExecutionContext, recorded_session: SessionRef,
                         payload_calibration: ident.PayloadEstimate) -> np.ndarray:
     """Constant wrench offset (6,) of one demonstration, averaged over its initial 1 s still hold."""
     rec = load_recording(recorded_session)
-    hold = ident.initial_hold_mask(rec["phase"], rec.t)
+    with session_errors(recorded_session.session_id, "initial still hold"):
+        hold = ident.initial_hold_mask(rec["phase"], rec.t)
     stages = _estimator(rec, payload_calibration, None).estimate(rec["follower.q"][hold], rec["follower.dq"][hold],
                                                                  rec["follower.tau_J"][hold])
     bias = stages.payload.mean(0)
-    context.add_output_metadata({"bias": _json(bias.round(4)), "hold_samples": int(hold.sum())})
+    context.add_output_metadata({"bias": json_metadata(bias.round(4)), "hold_samples": int(hold.sum())})
     return bias
 
 
@@ -271,17 +257,18 @@ def estimated_wrench(context: dg.AssetExecutionContext, recorded_session: Sessio
     rec = load_recording(recorded_session)
     est = wrench_dynamics.estimator(Fr3Model(tcp_offset=_tcp_offset(rec)), payload_calibration, rff_bias_model,
                                     free_space_noise_floor.used_corrected)
-    stages = est.estimate(rec["follower.q"], rec["follower.dq"], rec["follower.tau_J"], bias=session_wrench_bias)
+    with session_errors(recorded_session.session_id, "wrench estimate"):
+        stages = est.estimate(rec["follower.q"], rec["follower.dq"], rec["follower.tau_J"], bias=session_wrench_bias)
     meta = {"samples": int(rec.n_samples)}
     truth = rec.channels.get("truth.contact_wrench")
     if truth is not None:
         rmse = ident.stage_rmse(stages, truth)
-        meta["rmse_vs_truth"] = dg.MetadataValue.md(_md_table(
+        meta["rmse_vs_truth"] = dg.MetadataValue.md(md_table(
             ["stage", *figures.FORCE_AXES], [[s, *[f"{v:.3f}" for v in rmse[s]]] for s in ident.STAGES]))
     meta["estimator"] = est.variant
     png = figures.estimated_vs_true_force(rec.t, {"static (paper)": stages.session_bias, "final": stages.final}, truth,
                                           phase=rec["phase"][:, 0], title=recorded_session.session_id)
-    meta["figure"] = _png(context, storage, "estimated_wrench", f"{recorded_session.session_id}.png", png)
+    meta["figure"] = png_metadata(storage, "estimated_wrench", f"{recorded_session.session_id}.png", png)
     context.add_output_metadata(meta)
     return stages
 
@@ -310,14 +297,16 @@ def contact_frames(context: dg.AssetExecutionContext, recorded_session: dict[str
             frames[sid], source = ident.fit_contact_frame(positions[sid], forces[sid]), "own"
         except ident.ContactFrameError as err:
             if pooled is None:
-                raise dg.Failure(f"session {sid}: contact frame rejected ({err}) and the pooled fit too "
-                                 f"({pooled_reason})") from err
+                # No plane to express this session's axes in: its labels are all masked (compliance_labels).
+                rows.append([sid, f"none: {err}; pooled: {pooled_reason}", "", 0])
+                continue
             frames[sid], source = pooled, f"pooled ({err})"
         rows.append([sid, source, f"{frames[sid].planarity:.4f}", frames[sid].n_points])
-    meta = {"frames": dg.MetadataValue.md(_md_table(["session", "frame", "planarity", "points"], rows))}
+    meta = {"frames": dg.MetadataValue.md(md_table(["session", "frame", "planarity", "points"], rows)),
+            "sessions_without_frame": len(positions) - len(frames)}
     if pooled is not None:
         meta["pooled_planarity"] = round(pooled.planarity, 5)
-        meta["pooled_normal"] = _json(pooled.normal.round(4))
+        meta["pooled_normal"] = json_metadata(pooled.normal.round(4))
         if truth is not None:
             n_true = np.asarray(truth)[:, 2]
             meta["pooled_normal_error_deg"] = round(
@@ -328,12 +317,19 @@ def contact_frames(context: dg.AssetExecutionContext, recorded_session: dict[str
 
 @dg.asset_check(asset=contact_frames, description="Every contact frame in use is planar enough to define a surface.")
 def contact_frame_planarity(contact_frames: dict[str, ident.ContactFrame]):
+    if not contact_frames:
+        return dg.AssetCheckResult(passed=False, severity=dg.AssetCheckSeverity.WARN,
+                                   metadata={"note": "no session has a contact frame (no firm contact recorded)"})
     worst = max(f.planarity for f in contact_frames.values())
     return dg.AssetCheckResult(passed=bool(worst <= MAX_PLANARITY),
                                metadata={"worst_planarity": worst, "threshold": MAX_PLANARITY})
 
 
 MIN_TRANSLATIONAL_COVERAGE = 0.2
+#: The fit clips log K to the bounds, so a kept label at a bound is a fit that wanted to leave the
+#: realizable range. Above this share on a translational axis the labels are not trusted. Rotational
+#: axes are reported only: demonstrations rarely load them and their labels sit at the floor (paper).
+MAX_KEPT_AT_BOUND = 0.2
 
 
 @dg.asset(group_name="identification", partitions_def=demonstrations_partitions, ins={"recorded_session": SAME_SESSION},
@@ -349,8 +345,20 @@ def compliance_labels(context: dg.AssetExecutionContext, recorded_session: Sessi
                       free_space_noise_floor: ident.NoiseFloor, storage: ProjectStorage):
     """Masked per-axis log K (M, 6) at 30 Hz in the contact frame, by windowed regression on (e, e_dot, f)."""
     rec = load_recording(recorded_session)
-    labels = ident.labels_from_recording(rec, sigma_f=free_space_noise_floor.sigma, wrench=estimated_wrench.final,
-                                         contact_frame=contact_frames[context.partition_key])
+    sid = recorded_session.session_id
+    frame, masked_because = contact_frames.get(sid), ""
+    if frame is None:
+        try:  # the session's own fit, for the reason it has no frame
+            frame = ident.fit_contact_frame(rec["follower.pose"][:, :3], estimated_wrench.final[:, :3])
+        except ident.ContactFrameError as err:
+            masked_because = f"session {sid}: no contact frame ({err.reason}); labels in base axes, all masked"
+            frame = ident.ContactFrame(np.eye(3), np.zeros(3), float("nan"), np.zeros(3), 0)
+    with session_errors(sid, "labels"):
+        labels = ident.labels_from_recording(rec, sigma_f=free_space_noise_floor.sigma, wrench=estimated_wrench.final,
+                                             contact_frame=frame)
+    if masked_because:
+        labels = labels.masked_out("contact_frame")
+        context.log.warning(masked_because)
     phase = rec["phase"][:, 0]
     in_contact = np.isin(np.rint(phase[labels.frame_index]), (int(Phase.CONTACT), int(Phase.WIPING)))
     cov = labels.mask[in_contact].mean(0) if in_contact.any() else np.zeros(6)
@@ -359,22 +367,27 @@ def compliance_labels(context: dg.AssetExecutionContext, recorded_session: Sessi
                                    title=f"{recorded_session.session_id}: {recorded_session.spec.instruction}")
     yield dg.Output(labels, metadata={
         "labels": int(labels.t.shape[0]),
-        "coverage_in_contact": _json(cov.round(3)),
-        "median_k_masked": _json([None if np.all(np.isnan(c)) else round(float(np.nanmedian(c)), 2) for c in k.T]),
-        "planarity": round(labels.planarity, 5),
-        "figure": _png(context, storage, "compliance_labels", f"{recorded_session.session_id}.png", png),
+        "coverage_in_contact": json_metadata(cov.round(3)),
+        "median_k_masked": json_metadata([None if np.all(np.isnan(c)) else round(float(np.nanmedian(c)), 2) for c in k.T]),
+        "planarity": round(labels.planarity, 5) if np.isfinite(labels.planarity) else -1.0,
+        "masked_because": masked_because or "per the mask terms (cond_ok, e_ok, f_ok, contact)",
+        "figure": png_metadata(storage, "compliance_labels", f"{recorded_session.session_id}.png", png),
     })
-    lk = labels.log_k
-    lo, hi = np.log(labels.k_bounds[0]), np.log(labels.k_bounds[1])
-    finite = bool(np.all(np.isfinite(lk)))
-    inside = finite and bool(np.all((lk >= lo - 1e-9) & (lk <= hi + 1e-9)))
-    yield dg.AssetCheckResult(check_name="labels_finite_in_bounds", passed=inside, metadata={
-        "finite": finite, "inside_bounds": inside,
-        "k_min_found": float(np.exp(lk.min())) if lk.size and finite else 0.0,
-        "k_max_found": float(np.exp(lk.max())) if lk.size and finite else 0.0,
-        "bounds": _json(labels.k_bounds)})
+    at_bound, finite = labels.at_bound(), bool(np.all(np.isfinite(labels.log_k)))
+    kept = labels.mask
+    frac_kept = np.array([at_bound[kept[:, i], i].mean() if kept[:, i].any() else 0.0 for i in range(6)])
+    frac_all = at_bound.mean(0) if at_bound.shape[0] else np.zeros(6)
+    passed = finite and bool(np.all(frac_kept[:3] <= MAX_KEPT_AT_BOUND))
+    yield dg.AssetCheckResult(check_name="labels_finite_in_bounds", passed=passed, metadata={
+        "finite": finite,
+        "kept_at_bound_fraction": json_metadata(frac_kept.round(4)),
+        "all_at_bound_fraction": json_metadata(frac_all.round(4)),
+        "threshold_translational": MAX_KEPT_AT_BOUND,
+        "k_min_found": float(np.exp(labels.log_k.min())) if labels.log_k.size and finite else 0.0,
+        "k_max_found": float(np.exp(labels.log_k.max())) if labels.log_k.size and finite else 0.0,
+        "bounds": json_metadata(labels.k_bounds)})
     yield dg.AssetCheckResult(
         check_name="mask_coverage_in_contact", passed=bool(np.all(cov[:3] >= MIN_TRANSLATIONAL_COVERAGE)),
         severity=dg.AssetCheckSeverity.WARN,
-        metadata={"coverage": _json(cov.round(3)), "threshold_translational": MIN_TRANSLATIONAL_COVERAGE,
+        metadata={"coverage": json_metadata(cov.round(3)), "threshold_translational": MIN_TRANSLATIONAL_COVERAGE,
                   "in_contact_labels": int(in_contact.sum())})

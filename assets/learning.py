@@ -6,13 +6,12 @@ from pathlib import Path
 import dagster as dg
 import numpy as np
 
-from assets.identification import ALL_LABELS, ALL_SESSIONS, _json
+from assets.common import ALL_LABELS, ALL_SESSIONS, ALL_WRENCH, json_metadata
 from assets.recording import load_recording
 from compliance import identification as ident
 from compliance.session import SessionRef
 from resources.storage import ProjectStorage
 
-ALL_WRENCH = dg.AssetIn("estimated_wrench", metadata={"allow_missing_partitions": True})
 POLICIES = ("fixed_k", "fitted_k", "force_in", "hybrid", "ours")
 REPO_ID = "free-compliance/wipe-whiteboard"
 
@@ -72,7 +71,7 @@ def lerobot_dataset(context: dg.AssetExecutionContext, compliance_labels: dict[s
         "minutes": round(summary.minutes, 3),
         "size_mb": round(summary.size_bytes / 1e6, 3),
         "mb_per_minute": round(summary.mb_per_minute, 3),
-        "split": _json({k: list(map(int, v)) for k, v in split.items()}),
+        "split": json_metadata({k: list(map(int, v)) for k, v in split.items()}),
     })
     return {"root": str(summary.root), "repo_id": REPO_ID, "split": {k: list(map(int, v)) for k, v in split.items()},
             "episodes": sids}

@@ -6,7 +6,7 @@ import dagster as dg
 import numpy as np
 import pandas as pd
 
-from assets.identification import ALL_LABELS, ALL_SESSIONS, _json, _md_table, _png
+from assets.common import ALL_LABELS, ALL_SESSIONS, ALL_WRENCH, json_metadata, md_table, png_metadata
 from assets.recording import load_recording
 from compliance import identification as ident
 from compliance.evaluation import figures
@@ -15,7 +15,6 @@ from compliance.session import MANNERS, SessionRef
 from resources.rig import RigResource
 from resources.storage import ProjectStorage
 
-ALL_WRENCH = dg.AssetIn("estimated_wrench", metadata={"allow_missing_partitions": True})
 AXES = figures.AXES
 
 
@@ -40,8 +39,8 @@ def compliance_benchmark(context: dg.AssetExecutionContext, compliance_labels: d
     context.add_output_metadata({
         "aggregate_improvement_translational": round(result.aggregate_improvement, 4),
         "paper_aggregate_improvement": 1.25,
-        "table": dg.MetadataValue.md(_md_table(["axis", "RMSE constant", "RMSE RFF", "ratio", "n test"], rows)),
-        "split": _json(split),
+        "table": dg.MetadataValue.md(md_table(["axis", "RMSE constant", "RMSE RFF", "ratio", "n test"], rows)),
+        "split": json_metadata(split),
     })
     return result
 
@@ -56,7 +55,7 @@ def fitted_stiffness(context: dg.AssetExecutionContext, compliance_labels: dict[
     mask = [lab.mask for lab in val]
     k = ident.fitted_constant_stiffness([lab.log_k for lab in val], mask, k_bounds=bounds, empty="lower_bound")
     context.add_output_metadata({
-        "k": _json(k.round(2)), "paper_k_translational": [141.1, 149.5, 158.4],
+        "k": json_metadata(k.round(2)), "paper_k_translational": [141.1, 149.5, 158.4],
         "validation_sessions": [s for s, p in split.items() if p == "val"],
         "axes_without_labels": ident.axes_without_labels(mask),
     })
@@ -89,7 +88,7 @@ def _label_replay(context, labels: dict[str, ident.ComplianceLabels], refs: dict
             rows.append(result.summary())
             if "replay_figure" not in meta:
                 sel = result.contact
-                meta["replay_figure"] = _png(context, storage, "label_validation", f"replay_{sid}.png",
+                meta["replay_figure"] = png_metadata(storage, "label_validation", f"replay_{sid}.png",
                                              figures.replay_force(result.t[sel], result.f_demo[sel],
                                                                   result.f_replay[sel], title=f"label replay: {sid}"))
     df = pd.DataFrame(rows)
@@ -153,23 +152,22 @@ def label_validation(context: dg.AssetExecutionContext, compliance_labels: dict[
     by_manner = {m: cov_df.loc[cov_df.manner == m, [f"cov_{a}" for a in AXES]].mean().to_numpy()
                  for m in MANNERS if (cov_df.manner == m).any()}
     meta = {
-        "coverage_figure": _png(context, storage, "label_validation", "mask_coverage.png",
+        "coverage_figure": png_metadata(storage, "label_validation", "mask_coverage.png",
                                 figures.mask_coverage_by_manner(by_manner)),
         "manner_signal": dg.MetadataValue.md(tables["manner_signal"].round(4).to_markdown(index=False)),
         "paper_manner_signal": "K_x 146.2 (firmly) vs 127.2 N/m (normally), d = 0.76, p = 0.002; K_z d = 0.05",
         "payload_mass_kg": round(payload_calibration.mass, 4),
-        "sigma_f": _json(free_space_noise_floor.sigma.round(4)),
+        "sigma_f": json_metadata(free_space_noise_floor.sigma.round(4)),
     }
     if sources:
         vs = tables["labels_vs_operator"] = pd.DataFrame(ident.compare_sources(sources))
         meta["labels_vs_operator"] = dg.MetadataValue.md(vs.round(3).to_markdown(index=False))
         stack = lambda name: np.stack([getattr(s, name) for s in sources])  # noqa: E731
-        meta["labels_vs_operator_figure"] = _png(
-            context, storage, "label_validation", "labels_vs_operator.png",
+        meta["labels_vs_operator_figure"] = png_metadata(storage, "label_validation", "labels_vs_operator.png",
             figures.labels_vs_sources(stack("label"), {s: stack(s) for s in ident.SOURCES},
                                       src_manners))
     if skipped:
-        meta["labels_vs_operator_skipped"] = _json(skipped)
+        meta["labels_vs_operator_skipped"] = json_metadata(skipped)
     meta.update(replay_meta)
     if "wrench_rmse_in_contact" in tables:
         meta["wrench_rmse_in_contact"] = dg.MetadataValue.md(
@@ -203,7 +201,10 @@ def noise_floor_below_working_range(compliance_labels: dict[str, ident.Complianc
     sigma = free_space_noise_floor.sigma  # per-axis floor; the contact-frame axes mix base axes, so use the max
     floor = np.full(6, max(sigma[:3]))
     floor[3:] = max(sigma[3:])
-    ok = np.isnan(working) | (floor < NOISE_TO_WORKING_RATIO * working)
-    return dg.AssetCheckResult(passed=bool(np.all(ok) and np.any(~np.isnan(working[:3]))), metadata={
-        "noise_floor": _json(floor.round(4)), "median_label_force": _json(np.round(working, 4)),
-        "ratio_threshold": NOISE_TO_WORKING_RATIO})
+    # An axis without a kept label (NaN median), or a NaN floor, fails: nothing shows the floor is low enough.
+    nan_axes = [AXES[i] for i in range(6) if not (np.isfinite(working[i]) and np.isfinite(floor[i]))]
+    with np.errstate(invalid="ignore"):
+        below = floor < NOISE_TO_WORKING_RATIO * working
+    return dg.AssetCheckResult(passed=bool(np.all(below) and not nan_axes), metadata={
+        "noise_floor": json_metadata(floor.round(4)), "median_label_force": json_metadata(np.round(working, 4)),
+        "ratio_threshold": NOISE_TO_WORKING_RATIO, "axes_without_labels_or_floor": json_metadata(nan_axes)})

@@ -5,6 +5,7 @@ so every run, materialization and figure is visible afterwards in ``dagster dev 
 """
 
 import argparse
+import contextlib
 import os
 import sys
 import time
@@ -31,6 +32,39 @@ def ensure_dagster_home() -> Path:
     if not any(line.startswith("telemetry:") for line in text.splitlines()):
         path.write_text(text + ("" if not text or text.endswith("\n") else "\n") + INSTANCE_YAML)
     return home
+
+
+@contextlib.contextmanager
+def console_to_log(log_path: Path):
+    """Route file descriptors 1 and 2 into ``log_path`` for the duration: what Python code, Python
+    logging and C libraries (video encoders, tokenizers) print lands there. Yields a text stream to
+    the real terminal for the progress bars and the summary."""
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = os.dup(1), os.dup(2)
+    terminal = os.fdopen(os.dup(saved[1]), "w", buffering=1)
+    with open(log_path, "a", buffering=1) as log:
+        os.dup2(log.fileno(), 1)
+        os.dup2(log.fileno(), 2)
+        try:
+            # Also the Python streams, in case they were replaced by objects that bypass the descriptors.
+            with contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+                yield terminal
+        finally:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            for fd in saved:
+                os.close(fd)
+            terminal.close()
+
+
+def _step_errors(result) -> list[str]:
+    """The user-code error of each failed step (Dagster wraps it as the cause)."""
+    return [(e.event_specific_data.error.cause or e.event_specific_data.error).message.strip()
+            for e in result.all_events if e.is_step_failure]
 
 
 def _materialized_partitions(instance, asset_key) -> set[str]:
@@ -112,6 +146,8 @@ def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None 
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("FREE_COMPLIANCE_PROFILE", plan_name)
     os.environ.setdefault("SVT_LOG", "1")  # the AV1 video encoder's banner on every episode: errors only
+    os.environ.setdefault("HF_DATASETS_DISABLE_PROGRESS_BARS", "1")  # datasets' `Map:` bars per episode
+    os.environ.setdefault("TRANSFORMERS_VERBOSITY", "error")
     import dagster as dg
     from tqdm import tqdm
 
@@ -130,29 +166,29 @@ def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None 
     todo = [i for i in ids if i not in done]
     print(f"campaign '{plan_name}': {len(ids)} sessions, {len(todo)} to record "
           f"(rig: {os.environ.get('FREE_COMPLIANCE_RIG', 'mujoco')})", flush=True)
+    log_path = home / "logs" / "demo-console.log"
+    print(f"  library output goes to {log_path}", flush=True)
     started = time.perf_counter()
-    for sid in tqdm(todo, desc="recording sessions", unit="session"):
-        result = job.execute_in_process(instance=instance, partition_key=sid, run_config=QUIET,
-                                        asset_selection=[session_key], raise_on_error=False)
-        if not result.success:
-            print(f"recording {sid} failed; see `dagster dev -w workspace.yaml` (run {result.run_id})",
-                  file=sys.stderr)
-            return 1
-    for stage_keys, partitions in materialization_stages(defs, exclude={session_key}):
-        keys = partitions.get_partition_keys(dynamic_partitions_store=instance) if partitions else [None]
-        if isinstance(partitions, dg.MultiPartitionsDefinition) and "seed" in partitions.partition_dimension_names:
-            keys = [k for k in keys if k.keys_by_dimension["seed"] in seeds]
-        names = ", ".join(k.to_user_string() for k in stage_keys)
-        for key in tqdm(keys, desc=names[:60], unit="partition" if partitions else "run", leave=True):
-            result = job.execute_in_process(instance=instance, asset_selection=stage_keys, partition_key=key,
-                                            run_config=QUIET, raise_on_error=False)
+    with console_to_log(log_path) as term:
+        for sid in tqdm(todo, desc="recording sessions", unit="session", file=term):
+            result = job.execute_in_process(instance=instance, partition_key=sid, run_config=QUIET,
+                                            asset_selection=[session_key], raise_on_error=False)
             if not result.success:
-                print(f"materializing {names} ({key or 'unpartitioned'}) failed; run {result.run_id}",
-                      file=sys.stderr)
-                for event in result.all_events:
-                    if event.is_step_failure:
-                        print(event.event_specific_data.error.message, file=sys.stderr)
+                print(f"recording {sid} failed (run {result.run_id}; `dagster dev -w workspace.yaml` shows it, "
+                      f"{log_path} has the console):", *_step_errors(result), sep="\n", file=term)
                 return 1
+        for stage_keys, partitions in materialization_stages(defs, exclude={session_key}):
+            keys = partitions.get_partition_keys(dynamic_partitions_store=instance) if partitions else [None]
+            if isinstance(partitions, dg.MultiPartitionsDefinition) and "seed" in partitions.partition_dimension_names:
+                keys = [k for k in keys if k.keys_by_dimension["seed"] in seeds]
+            names = ", ".join(k.to_user_string() for k in stage_keys)
+            for key in tqdm(keys, desc=names[:60], unit="partition" if partitions else "run", leave=True, file=term):
+                result = job.execute_in_process(instance=instance, asset_selection=stage_keys, partition_key=key,
+                                                run_config=QUIET, raise_on_error=False)
+                if not result.success:
+                    print(f"materializing {names} ({key or 'unpartitioned'}) failed (run {result.run_id}; "
+                          f"{log_path} has the console):", *_step_errors(result), sep="\n", file=term)
+                    return 1
     tables = storage.artifact_path("evaluation_tables", "tables.md")
     if tables.exists():
         print("\n" + tables.read_text())

@@ -195,6 +195,22 @@ def test_labels_from_recording(demo, labels):
         labels_from_recording(rec, sigma_f=SIGMA_F)
 
 
+def test_labels_from_a_recording_with_skipped_cycles(demo, labels):
+    """A real arm's clock skips the cycles its host missed: labels fit on the uniform grid, indexed back."""
+    rec = _recording(demo)
+    keep = np.ones(rec.n_samples, bool)
+    keep[2000:7000:9] = False  # about 11 % of the cycles lost, in runs of one
+    keep[4000:4003] = False  # and one 4 ms gap
+    jittered = SessionRecording(rec.metadata, rec.t[keep], {k: v[keep] for k, v in rec.channels.items()}, {}, True)
+    lab = labels_from_recording(jittered, sigma_f=SIGMA_F, wrench_source="truth")
+    assert lab.frame_index.max() < jittered.n_samples
+    np.testing.assert_array_equal(lab.t, jittered.t[lab.frame_index])
+    np.testing.assert_allclose(lab.t, labels.t, atol=1e-3)  # the same 30 Hz label times
+    both = lab.mask & labels.mask
+    assert both.sum() > 0.9 * labels.mask.sum()
+    np.testing.assert_allclose(lab.log_k[both], labels.log_k[both], atol=0.05)
+
+
 def test_validation(demo):
     with pytest.raises(ValueError, match=r"wrench: expected shape \(8000, 6\)"):
         extract_labels(demo["t"], demo["x_l"], demo["x_f"], demo["wrench"][:, :3], sigma_f=SIGMA_F)

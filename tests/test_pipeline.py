@@ -240,3 +240,30 @@ def test_project_instance_has_telemetry_off(tmp_path, monkeypatch):
     assert text.count("telemetry:") == 1 and "run_monitoring:" in text
     with dg.DagsterInstance.from_config(str(home)) as instance:
         assert not instance.telemetry_enabled
+
+
+def test_demo_console_keeps_library_output_in_the_log(tmp_path, capfd):
+    import logging
+    import subprocess
+    import sys
+
+    from pipelines.cli import console_to_log
+
+    log = tmp_path / "logs" / "console.log"
+    # A library's log handler, set up at import time on the process's stderr descriptor.
+    library = logging.getLogger("a_library")
+    handler = logging.StreamHandler(open(2, "w", buffering=1, closefd=False))
+    library.addHandler(handler)
+    with console_to_log(log) as term:
+        print("Map: 100%|##########| 40/40")  # Python print (datasets, lerobot)
+        library.warning("Loading the backbone")  # Python logging
+        os.write(2, b"[libsvtav1] encoder banner\n")  # C library on fd 2
+        subprocess.run([sys.executable, "-c", "print('ffmpeg version 7')"], check=True)  # a child process
+        term.write("stage 1/3 100%\n")
+    library.removeHandler(handler)
+    out, err = capfd.readouterr()
+    assert "stage 1/3 100%" in err
+    for chatter in ("Map:", "Loading the backbone", "libsvtav1", "ffmpeg version"):
+        assert chatter not in out + err and chatter in log.read_text()
+    print("after")  # the real console is back
+    assert capfd.readouterr().out == "after\n"

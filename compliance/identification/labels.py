@@ -15,6 +15,7 @@ frame as the standard deviation of independent per-axis noise, ``sqrt(R**2 @ sig
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -93,6 +94,21 @@ class ComplianceLabels:
     def coverage(self) -> np.ndarray:
         """Fraction (6,) of labels kept by the mask."""
         return self.mask.mean(0) if self.mask.shape[0] else np.zeros(6)
+
+    def at_bound(self, tol: float = 1e-6) -> np.ndarray:
+        """(M, 6) bool: log K within ``tol`` of a stiffness bound, outside them, or not finite.
+
+        The fit clips to the bounds, so a label at a bound is a fit that wanted to leave the range.
+        """
+        lo, hi = np.log(self.k_bounds[0]), np.log(self.k_bounds[1])
+        with np.errstate(invalid="ignore"):
+            return ~np.isfinite(self.log_k) | (self.log_k <= lo + tol) | (self.log_k >= hi - tol)
+
+    def masked_out(self, term: str) -> ComplianceLabels:
+        """A copy with every label masked and the failed condition ``term`` recorded in ``mask_terms``
+        (e.g. ``"contact_frame"`` when the session has no contact plane to express the axes in)."""
+        off = np.zeros_like(self.mask, dtype=bool)
+        return dataclasses.replace(self, mask=off, mask_terms={**self.mask_terms, term: off.copy()})
 
     def to_dict(self) -> dict[str, np.ndarray]:
         out = {"t": self.t, "frame_index": self.frame_index, "log_k": self.log_k, "d": self.d,
@@ -230,5 +246,50 @@ def labels_from_recording(
             wrench = estimate_wrench_from_recording(recording, estimator, hold_s=hold_s).final
         else:
             raise ValueError(f"wrench_source: expected 'estimate' or 'truth', found {wrench_source!r}")
-    return extract_labels(recording.t, pose6_from_pose7(recording["leader.pose"]),
-                          pose6_from_pose7(recording["follower.pose"]), wrench, sigma_f=sigma_f, **kwargs)
+    t = np.asarray(recording.t, dtype=float)
+    x_l, x_f = recording["leader.pose"], recording["follower.pose"]
+    grid = uniform_grid(t)
+    if grid is None:
+        return extract_labels(t, pose6_from_pose7(x_l), pose6_from_pose7(x_f), wrench, sigma_f=sigma_f, **kwargs)
+    # A real arm's clock skips cycles the host missed: fit on a uniform grid, then index the recording.
+    labels = extract_labels(grid, pose6_from_pose7(resample_pose7(t, x_l, grid)),
+                            pose6_from_pose7(resample_pose7(t, x_f, grid)), resample_linear(t, wrench, grid),
+                            sigma_f=sigma_f, **kwargs)
+    idx = nearest_index(t, labels.t)
+    return dataclasses.replace(labels, t=t[idx], frame_index=idx.astype(np.int64))
+
+
+def uniform_grid(t: np.ndarray, max_jitter: float = 0.25) -> np.ndarray | None:
+    """None when ``t`` (N,) s is uniform within ``max_jitter`` of its median step; else the uniform
+    grid (M,) at that median step spanning ``t`` (a recording whose clock skipped cycles)."""
+    t = np.asarray(t, dtype=float)
+    if t.ndim != 1 or t.size < 2:
+        raise ValueError(f"t: expected shape (N >= 2,), found {t.shape}")
+    dt = np.diff(t)
+    step = float(np.median(dt))
+    if not step > 0 or np.any(dt <= 0):
+        raise ValueError(f"t: expected increasing times, found steps in [{dt.min():.6g}, {dt.max():.6g}] s")
+    if np.max(np.abs(dt - step)) <= max_jitter * step:
+        return None
+    return t[0] + step * np.arange(int(np.floor((t[-1] - t[0]) / step + 1e-9)) + 1)
+
+
+def resample_linear(t: np.ndarray, x: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """Columns of ``x`` (N, D) sampled at ``t`` (N,), linearly interpolated at ``grid`` (M,)."""
+    x = np.asarray(x, dtype=float)
+    return np.stack([np.interp(grid, t, x[:, j]) for j in range(x.shape[1])], axis=1)
+
+
+def resample_pose7(t: np.ndarray, pose7: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """Poses ``[p, quat xyzw]`` (N, 7) at ``t`` resampled at ``grid`` (M,): positions linearly, rotations by slerp."""
+    from scipy.spatial.transform import Slerp
+
+    pose7 = np.asarray(pose7, dtype=float)
+    rot = Slerp(t, Rotation.from_quat(pose7[:, 3:]))(np.clip(grid, t[0], t[-1]))
+    return np.hstack([resample_linear(t, pose7[:, :3], grid), rot.as_quat()])
+
+
+def nearest_index(t: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """Index (M,) of the sample of ``t`` (N,) nearest each of ``times`` (M,)."""
+    j = np.clip(np.searchsorted(t, times), 1, len(t) - 1)
+    return np.where(np.abs(t[j - 1] - times) <= np.abs(t[j] - times), j - 1, j)
