@@ -10,6 +10,7 @@ from assets.common import ALL_LABELS, ALL_SESSIONS, ALL_WRENCH, json_metadata
 from assets.recording import load_recording
 from compliance import identification as ident
 from compliance.session import SessionRef
+from resources.compute import GPU_STEP_TAGS, limit_torch_threads
 from resources.storage import ProjectStorage
 
 POLICIES = ("fixed_k", "fitted_k", "force_in", "hybrid", "ours")
@@ -77,7 +78,7 @@ def lerobot_dataset(context: dg.AssetExecutionContext, compliance_labels: dict[s
             "episodes": sids}
 
 
-@dg.asset(group_name="learning", partitions_def=policy_seed_partitions, kinds={"pytorch"})
+@dg.asset(group_name="learning", partitions_def=policy_seed_partitions, kinds={"pytorch"}, op_tags=GPU_STEP_TAGS)
 def trained_policies(context: dg.AssetExecutionContext, lerobot_dataset: dict, fitted_stiffness: np.ndarray,
                      training: TrainingConfig, storage: ProjectStorage) -> dict:
     """One trained policy checkpoint per (policy, seed), resumable, with its loss curve."""
@@ -91,11 +92,13 @@ def trained_policies(context: dg.AssetExecutionContext, lerobot_dataset: dict, f
                          profile=training.profile, seed=seed, episodes=lerobot_dataset["split"]["train"],
                          val_episodes=lerobot_dataset["split"].get("val") or None, config_overrides=overrides,
                          device=training.torch_device(), progress=False)
+    threads = limit_torch_threads()  # partitions train side by side: share the cores
     result = train_policy(config, log_fn=context.log.info)
     context.add_output_metadata({
         "checkpoint": dg.MetadataValue.path(str(result.checkpoint_dir)),
         "loss_curve": dg.MetadataValue.path(str(result.loss_curve_png)),
         "steps": result.steps,
+        "torch_threads": threads,
         "final_loss": round(result.final_loss, 5),
         "final_val_loss": round(result.final_val_loss, 5) if result.val_losses else -1.0,
         "losses_csv": dg.MetadataValue.path(str(result.losses_csv)),

@@ -1,0 +1,263 @@
+"""Executors by configuration, and partitions run side by side: the results do not depend on where
+the steps ran (in process, child processes, Dask workers)."""
+
+import json
+import os
+import pickle
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import dagster as dg
+import pytest
+
+from hardware.campaign import CampaignPlan
+from pipelines.campaign import register_plan
+from pipelines.executors import dask_cluster_config, executor_from_env, unmet_requirements
+from resources.compute import DASK_RESOURCE_REQUIREMENTS_KEY, default_concurrency, gpu_step_tags, torch_threads_per_step
+from resources.storage import PROJECT_ROOT, ProjectStorage
+
+QUIET = {"loggers": {"console": {"config": {"log_level": "ERROR"}}}}
+UP_TO_LABELS = [
+    (["recorded_session"], "sessions"),
+    (["payload_calibration", "wrench_dynamics", "rff_bias_model", "free_space_noise_floor"], None),
+    (["session_wrench_bias", "estimated_wrench"], "demos"),
+    (["contact_frames"], None),
+    (["compliance_labels"], "demos"),
+]
+# Smallest campaign the label chain accepts: a calibration, fast and slow sweeps (one of each held
+# out for the noise floor) and two demonstrations.
+PLAN = CampaignPlan(sweeps_per_speed=2, held_out_sweeps_per_speed=1, sweep_duration_s=4.0, operators=("op0",),
+                    episodes_per_cell=1, demonstration_duration_s=10.0, cameras=False)
+
+
+def test_executor_kinds_by_configuration(monkeypatch):
+    monkeypatch.setenv("FREE_COMPLIANCE_CONCURRENCY", "3")
+    monkeypatch.delenv("FREE_COMPLIANCE_EXECUTOR", raising=False)
+    mp = executor_from_env()
+    assert mp.name == "multiprocess"
+    monkeypatch.setenv("FREE_COMPLIANCE_EXECUTOR", "in_process")
+    assert executor_from_env().name == "in_process"
+    monkeypatch.setenv("FREE_COMPLIANCE_EXECUTOR", "dask")
+    monkeypatch.setenv("FREE_COMPLIANCE_DASK", "tcp://10.0.0.5:8786")
+    dask = executor_from_env()
+    assert dask.name == "dask"
+    assert dask_cluster_config() == {"existing": {"address": "tcp://10.0.0.5:8786"}}
+    monkeypatch.setenv("FREE_COMPLIANCE_EXECUTOR", "ray")
+    with pytest.raises(ValueError, match="FREE_COMPLIANCE_EXECUTOR: expected one of .* found 'ray'"):
+        executor_from_env()
+
+
+def test_dask_cluster_settings(monkeypatch):
+    monkeypatch.setenv("FREE_COMPLIANCE_CONCURRENCY", "2")
+    assert dask_cluster_config("local") == {"local": {"n_workers": 2, "threads_per_worker": 1}}
+    monkeypatch.setenv("FREE_COMPLIANCE_SLURM", '{"cores": 8, "memory": "32GB", "job_extra_directives": ["--gres=gpu:1"]}')
+    assert dask_cluster_config("slurm") == {"slurm": {"cores": 8, "memory": "32GB", "job_extra_directives": ["--gres=gpu:1"]}}
+    monkeypatch.setenv("FREE_COMPLIANCE_SLURM", "cores=8")
+    with pytest.raises(ValueError, match="FREE_COMPLIANCE_SLURM: expected a JSON object"):
+        dask_cluster_config("slurm")
+    with pytest.raises(ValueError, match="FREE_COMPLIANCE_DASK: expected 'local', 'slurm' or a scheduler address"):
+        dask_cluster_config("host:8786")
+
+
+def test_concurrency_and_torch_threads(monkeypatch):
+    monkeypatch.setenv("FREE_COMPLIANCE_CONCURRENCY", "0")
+    with pytest.raises(ValueError, match="FREE_COMPLIANCE_CONCURRENCY: expected a positive integer, found '0'"):
+        default_concurrency()
+    monkeypatch.setenv("FREE_COMPLIANCE_CONCURRENCY", str(os.cpu_count() or 1))
+    assert torch_threads_per_step() == 1  # as many steps as cores: one thread each
+    monkeypatch.setenv("FREE_COMPLIANCE_CONCURRENCY", "1")
+    assert torch_threads_per_step() == (os.cpu_count() or 1)
+
+
+def test_gpu_steps_carry_the_dask_requirement(monkeypatch):
+    from dagster_dask.executor import DASK_RESOURCE_REQUIREMENTS_KEY as KEY
+
+    from pipelines.definitions import defs
+
+    assert DASK_RESOURCE_REQUIREMENTS_KEY == KEY
+    node = defs.resolve_asset_graph().get(dg.AssetKey("trained_policies"))
+    assert json.loads(node.assets_def.op.tags[KEY]) == {"GPU": 1}
+    monkeypatch.setenv("FREE_COMPLIANCE_GPU_STEPS", "cpu")
+    assert gpu_step_tags() == {}
+    monkeypatch.setenv("FREE_COMPLIANCE_GPU_STEPS", "yes")
+    with pytest.raises(ValueError, match="FREE_COMPLIANCE_GPU_STEPS: expected 'gpu' or 'cpu', found 'yes'"):
+        gpu_step_tags()
+
+
+def _stage_keys(ids: list[str], which: str | None) -> list[str | None]:
+    if which is None:
+        return [None]
+    return ids if which == "sessions" else [i for i in ids if i.startswith("demo-")]
+
+
+def _results(data: Path, ids: list[str]) -> tuple[dict, dict]:
+    storage = ProjectStorage(base_dir=str(data))
+    recordings = {sid: Path(storage.session_path(sid).path).read_bytes() for sid in ids}
+    labels = {}
+    for sid in ids:
+        if sid.startswith("demo-"):
+            with open(data / "assets" / "compliance_labels" / f"{sid}.pkl", "rb") as fh:
+                labels[sid] = pickle.load(fh)
+    return recordings, labels
+
+
+def _assert_labels_equal(a, b):
+    import numpy as np
+
+    assert a.keys() == b.keys()
+    for sid in a:
+        la, lb = a[sid], b[sid]
+        for name in vars(la):
+            va, vb = getattr(la, name), getattr(lb, name)
+            if isinstance(va, np.ndarray):
+                np.testing.assert_array_equal(va, vb, err_msg=f"{sid}.{name}")
+            else:
+                assert va == vb or repr(va) == repr(vb), f"{sid}.{name}"
+
+
+@pytest.mark.slow
+def test_multiprocess_partitions_give_the_in_process_results(tmp_path, monkeypatch):
+    """The same partitions, in process one by one and side by side in child processes: byte-identical
+    recordings and equal labels."""
+    from pipelines.definitions import build_definitions
+    from pipelines.executors import run_partitions
+    from resources.rig import MujocoRigResource
+
+    # In process.
+    ref = tmp_path / "in_process"
+    job = build_definitions(str(ref), rig=MujocoRigResource()).resolve_implicit_global_asset_job_def()
+    with dg.instance_for_test() as instance:
+        ids = register_plan(PLAN, ProjectStorage(base_dir=str(ref)), instance)
+        for names, which in UP_TO_LABELS:
+            for key in _stage_keys(ids, which):
+                assert job.execute_in_process(instance=instance, partition_key=key, run_config=QUIET,
+                                              asset_selection=[dg.AssetKey(n) for n in names]).success, (names, key)
+    # Multiprocess executor, two partitions at once; children build their Definitions from the environment.
+    data = tmp_path / "multiprocess"
+    monkeypatch.setenv("FREE_COMPLIANCE_DATA", str(data))
+    monkeypatch.setenv("FREE_COMPLIANCE_RIG", "mujoco")
+    monkeypatch.setenv("FREE_COMPLIANCE_EXECUTOR", "multiprocess")
+    with dg.instance_for_test() as instance:
+        assert register_plan(PLAN, ProjectStorage(base_dir=str(data)), instance) == ids
+        for names, which in UP_TO_LABELS:
+            runs = run_partitions([dg.AssetKey(n) for n in names], _stage_keys(ids, which), instance,
+                                  max_concurrent=2, run_config=QUIET)
+            assert all(r.success for r in runs), [(r.partition_key, r.errors) for r in runs]
+            pids = {ev.pid for r in runs for ev in instance.all_logs(r.run_id) if ev.dagster_event
+                    and ev.dagster_event.is_step_start}
+            assert os.getpid() not in pids  # the steps ran in child processes
+    rec_ref, lab_ref = _results(ref, ids)
+    rec, lab = _results(data, ids)
+    assert rec.keys() == rec_ref.keys()
+    for sid in ids:
+        assert rec[sid] == rec_ref[sid], f"{sid}: recording differs between executors"
+    _assert_labels_equal(lab, lab_ref)
+
+
+DASK_DRIVER = textwrap.dedent("""
+    import json, os, sys
+    import dagster as dg
+    from pipelines.executors import run_partitions
+
+    def main():
+        stages, home = json.loads(sys.argv[1]), sys.argv[2]
+        out = []
+        with dg.DagsterInstance.from_config(home) as instance:
+            for names, keys in stages:
+                runs = run_partitions([dg.AssetKey(n) for n in names], keys, instance, max_concurrent=2)
+                for r in runs:
+                    pids = sorted({ev.pid for ev in instance.all_logs(r.run_id)
+                                   if ev.dagster_event and ev.dagster_event.is_step_start})
+                    out.append({"key": r.partition_key, "names": names, "success": r.success, "errors": r.errors,
+                                "pids": pids, "run_id": r.run_id})
+        print("RESULT " + json.dumps(out))
+
+    if __name__ == "__main__":
+        main()
+""")
+
+
+def _dask_env(data: Path, address: str) -> dict:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FREE_COMPLIANCE_")}
+    env.update(FREE_COMPLIANCE_DATA=str(data), FREE_COMPLIANCE_RIG="mujoco", FREE_COMPLIANCE_EXECUTOR="dask",
+               FREE_COMPLIANCE_DASK=address, HF_HUB_OFFLINE="1", MUJOCO_GL="egl",
+               PYTHONPATH=str(PROJECT_ROOT) + os.pathsep + env.get("PYTHONPATH", ""))
+    return env
+
+
+def _drive(tmp_path: Path, data: Path, address: str, stages: list, timeout: float):
+    home = tmp_path / "dagster_home"
+    home.mkdir(exist_ok=True)
+    (home / "dagster.yaml").write_text("telemetry:\n  enabled: false\n")
+    driver = tmp_path / "drive.py"
+    driver.write_text(DASK_DRIVER)
+    return subprocess.Popen([sys.executable, str(driver), json.dumps(stages), str(home)], cwd=PROJECT_ROOT,
+                            env=_dask_env(data, address), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _finish(proc, timeout: float) -> list[dict]:
+    out, err = proc.communicate(timeout=timeout)
+    assert proc.returncode == 0, err[-4000:]
+    line = [ln for ln in out.splitlines() if ln.startswith("RESULT ")]
+    assert line, err[-4000:]
+    return json.loads(line[-1][len("RESULT "):])
+
+
+@pytest.fixture()
+def dask_cluster():
+    from distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        yield cluster, client
+
+
+@pytest.mark.slow
+def test_campaign_on_a_dask_cluster_matches_in_process(tmp_path, dask_cluster):
+    """A calibration, sweeps and two demonstrations with their labels, through dagster-dask on a
+    two-worker LocalCluster: the partitions spread over both workers and the results equal in-process ones."""
+    from pipelines.definitions import build_definitions
+    from resources.rig import MujocoRigResource
+
+    cluster, client = dask_cluster
+    worker_pids = client.run(os.getpid)  # address -> pid
+    data = tmp_path / "dask"
+    home = tmp_path / "dagster_home"
+    home.mkdir()
+    (home / "dagster.yaml").write_text("telemetry:\n  enabled: false\n")
+    with dg.DagsterInstance.from_config(str(home)) as instance:
+        ids = register_plan(PLAN, ProjectStorage(base_dir=str(data)), instance)
+    stages = [[names, _stage_keys(ids, which)] for names, which in UP_TO_LABELS]
+    results = _finish(_drive(tmp_path, data, cluster.scheduler_address, stages, 1200), 1200)
+    assert all(r["success"] for r in results), [(r["key"], r["errors"]) for r in results if not r["success"]]
+    by_worker: dict[str, list] = {}
+    pid_to_worker = {pid: addr for addr, pid in worker_pids.items()}
+    for r in results:
+        for pid in r["pids"]:
+            by_worker.setdefault(pid_to_worker.get(pid, f"pid {pid}"), []).append(f"{'+'.join(r['names'])}[{r['key']}]")
+    (tmp_path / "steps_by_worker.json").write_text(json.dumps(by_worker, indent=1))
+    print("steps by Dask worker:", json.dumps(by_worker, indent=1))
+    assert set(by_worker) == set(worker_pids), by_worker  # both workers took steps, nothing ran elsewhere
+
+    ref = tmp_path / "in_process"
+    job = build_definitions(str(ref), rig=MujocoRigResource()).resolve_implicit_global_asset_job_def()
+    with dg.instance_for_test() as instance:
+        register_plan(PLAN, ProjectStorage(base_dir=str(ref)), instance)
+        for names, which in UP_TO_LABELS:
+            for key in _stage_keys(ids, which):
+                assert job.execute_in_process(instance=instance, partition_key=key, run_config=QUIET,
+                                              asset_selection=[dg.AssetKey(n) for n in names]).success
+    rec_ref, lab_ref = _results(ref, ids)
+    rec, lab = _results(data, ids)
+    for sid in ids:
+        assert rec[sid] == rec_ref[sid], f"{sid}: recording differs between Dask and in-process"
+    _assert_labels_equal(lab, lab_ref)
+
+
+def test_unmet_gpu_requirement_is_named(dask_cluster):
+    cluster, _ = dask_cluster
+    lines = unmet_requirements(cluster.scheduler_address, {"trained_policies": {"GPU": 1}, "recorded_session": {}})
+    assert len(lines) == 1 and "step trained_policies needs a Dask worker with resources GPU=1" in lines[0]
+    assert "none of the 2 workers" in lines[0] and "--resources GPU=1" in lines[0]
