@@ -2,6 +2,9 @@
 
 Runs go through the persistent Dagster instance at ``$DAGSTER_HOME`` (default ``data/dagster_home``),
 so every run, materialization and figure is visible afterwards in ``dagster dev -w workspace.yaml``.
+Partitions run side by side, one run each, through the executor ``$FREE_COMPLIANCE_EXECUTOR`` names
+(multiprocess by default, at most ``$FREE_COMPLIANCE_CONCURRENCY`` = the number of cores at once; see
+``pipelines.executors``).
 """
 
 import argparse
@@ -59,12 +62,6 @@ def console_to_log(log_path: Path):
             for fd in saved:
                 os.close(fd)
             terminal.close()
-
-
-def _step_errors(result) -> list[str]:
-    """The user-code error of each failed step (Dagster wraps it as the cause)."""
-    return [(e.event_specific_data.error.cause or e.event_specific_data.error).message.strip()
-            for e in result.all_events if e.is_step_failure]
 
 
 def _materialized_partitions(instance, asset_key) -> set[str]:
@@ -154,40 +151,46 @@ def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None 
     from hardware.campaign import PLANS
     from pipelines.campaign import register_plan
     from pipelines.definitions import defs
+    from pipelines.executors import run_partitions
+    from resources.compute import default_concurrency
     from resources.storage import ProjectStorage
 
     instance = dg.DagsterInstance.get()
     storage = ProjectStorage(base_dir=default_data_dir())
     plan = PLANS[plan_name]
     ids = register_plan(plan, storage, instance)
-    job = defs.resolve_implicit_global_asset_job_def()
     session_key = dg.AssetKey("recorded_session")
     done = set() if force else _materialized_partitions(instance, session_key)
     todo = [i for i in ids if i not in done]
     print(f"campaign '{plan_name}': {len(ids)} sessions, {len(todo)} to record "
-          f"(rig: {os.environ.get('FREE_COMPLIANCE_RIG', 'mujoco')})", flush=True)
+          f"(rig: {os.environ.get('FREE_COMPLIANCE_RIG', 'mujoco')}; executor: "
+          f"{os.environ.get('FREE_COMPLIANCE_EXECUTOR', 'multiprocess')}, {default_concurrency()} partitions at once)",
+          flush=True)
     log_path = home / "logs" / "demo-console.log"
     print(f"  library output goes to {log_path}", flush=True)
     started = time.perf_counter()
     with console_to_log(log_path) as term:
-        for sid in tqdm(todo, desc="recording sessions", unit="session", file=term):
-            result = job.execute_in_process(instance=instance, partition_key=sid, run_config=QUIET,
-                                            asset_selection=[session_key], raise_on_error=False)
-            if not result.success:
-                print(f"recording {sid} failed (run {result.run_id}; `dagster dev -w workspace.yaml` shows it, "
-                      f"{log_path} has the console):", *_step_errors(result), sep="\n", file=term)
+        # Partitions run side by side, one Dagster run each, steps in child processes (or on Dask
+        # workers): FREE_COMPLIANCE_EXECUTOR and FREE_COMPLIANCE_CONCURRENCY (pipelines.executors).
+        with tqdm(total=len(todo), desc="recording sessions", unit="session", file=term) as bar:
+            runs = run_partitions([session_key], todo, instance, run_config=QUIET, on_done=lambda r: bar.update())
+        for r in runs:
+            if not r.success:
+                print(f"recording {r.partition_key} failed (run {r.run_id}; `dagster dev -w workspace.yaml` shows it, "
+                      f"{log_path} has the console):", *r.errors, sep="\n", file=term)
                 return 1
         for stage_keys, partitions in materialization_stages(defs, exclude={session_key}):
             keys = partitions.get_partition_keys(dynamic_partitions_store=instance) if partitions else [None]
             if isinstance(partitions, dg.MultiPartitionsDefinition) and "seed" in partitions.partition_dimension_names:
                 keys = [k for k in keys if k.keys_by_dimension["seed"] in seeds]
             names = ", ".join(k.to_user_string() for k in stage_keys)
-            for key in tqdm(keys, desc=names[:60], unit="partition" if partitions else "run", leave=True, file=term):
-                result = job.execute_in_process(instance=instance, asset_selection=stage_keys, partition_key=key,
-                                                run_config=QUIET, raise_on_error=False)
-                if not result.success:
-                    print(f"materializing {names} ({key or 'unpartitioned'}) failed (run {result.run_id}; "
-                          f"{log_path} has the console):", *_step_errors(result), sep="\n", file=term)
+            with tqdm(total=len(keys), desc=names[:60], unit="partition" if partitions else "run", leave=True,
+                      file=term) as bar:
+                runs = run_partitions(stage_keys, keys, instance, run_config=QUIET, on_done=lambda r: bar.update())
+            for r in runs:
+                if not r.success:
+                    print(f"materializing {names} ({r.partition_key or 'unpartitioned'}) failed (run {r.run_id}; "
+                          f"{log_path} has the console):", *r.errors, sep="\n", file=term)
                     return 1
     tables = storage.artifact_path("evaluation_tables", "tables.md")
     if tables.exists():
