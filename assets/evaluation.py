@@ -17,6 +17,7 @@ from assets.learning import policy_seed_partitions
 from compliance import identification as ident
 from compliance.evaluation import figures
 from compliance.session import SessionRef
+from resources.compute import GPU_STEP_TAGS
 from resources.rig import RigResource
 from resources.storage import ProjectStorage, publish_file
 
@@ -176,7 +177,7 @@ def _run_cells(context, sim, cells, make_policy, *, name: str, seed: int, profil
     return rows, meta
 
 
-@dg.asset(group_name="evaluation", partitions_def=policy_seed_partitions, kinds={"mujoco"})
+@dg.asset(group_name="evaluation", partitions_def=policy_seed_partitions, kinds={"mujoco"}, op_tags=GPU_STEP_TAGS)
 def policy_rollouts(context: dg.AssetExecutionContext, trained_policies: dict, fitted_stiffness: np.ndarray,
                     payload_calibration: ident.PayloadEstimate, wrench_dynamics: ident.WrenchDynamicsModel,
                     rff_bias_model: ident.RffRidge, free_space_noise_floor: ident.NoiseFloor,
