@@ -51,13 +51,17 @@ DYNAMICS_METHODS = ("observer", "rnea")
 class DynamicsConfig:
     """How the rigid-body dynamics are removed.
 
-    ``method`` ``"observer"`` or ``"rnea"``; ``observer_gain`` K (1/s) of the momentum observer
-    (50 /s: an 8 Hz bandwidth, above the wiping strokes' 0.5-2 Hz and below the 1 kHz sensor
-    noise); ``cutoff_hz`` of the ``"rnea"`` acceleration filter; ``dt`` the sample period (s).
+    ``method`` ``"observer"`` or ``"rnea"``; ``observer_gain`` K (1/s) of the momentum observer:
+    100 /s, a 10 ms time constant (16 Hz), a thirtieth of the 300 ms label window. Measured on the
+    simulated rig (two demonstrations, in-contact RMSE fx fy fz against the true wrench, and the
+    held-out free-space RMS): K = 50: 0.95 0.56 0.94 N, 0.25 0.23 0.20 N; K = 100: 0.88 0.50 0.92,
+    0.26 0.23 0.21; K = 200: 0.82 0.47 0.89, 0.27 0.24 0.22. A faster observer follows the stroke
+    reversals better and lets more sensor noise through. ``cutoff_hz`` of the ``"rnea"``
+    acceleration filter; ``dt`` the sample period (s).
     """
 
     method: str = "observer"
-    observer_gain: float = 50.0
+    observer_gain: float = 100.0
     cutoff_hz: float = 10.0
     dt: float = 1e-3
 
