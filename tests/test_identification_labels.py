@@ -66,7 +66,8 @@ def demo():
 
 @pytest.fixture(scope="module")
 def labels(demo):
-    return extract_labels(demo["t"], demo["x_l"], demo["x_f"], demo["wrench"], sigma_f=SIGMA_F)
+    # a pure spring: the stroke-reversal reason (a friction effect) is tested on its own below
+    return extract_labels(demo["t"], demo["x_l"], demo["x_f"], demo["wrench"], sigma_f=SIGMA_F, reversal_speed=None)
 
 
 def test_pose_error_convention():
@@ -99,7 +100,8 @@ def test_contact_frame_recovered(labels):
 @pytest.fixture(scope="module")
 def labels_true_frame(demo):
     fr = ContactFrame(R_CB, ORIGIN, 0.0, np.ones(3), 1)
-    return extract_labels(demo["t"], demo["x_l"], demo["x_f"], demo["wrench"], sigma_f=SIGMA_F, contact_frame=fr)
+    return extract_labels(demo["t"], demo["x_l"], demo["x_f"], demo["wrench"], sigma_f=SIGMA_F, contact_frame=fr,
+                          reversal_speed=None)
 
 
 def _segments(t, win=0.3):
@@ -186,7 +188,7 @@ def _recording(demo):
 
 def test_labels_from_recording(demo, labels):
     rec = _recording(demo)
-    lab = labels_from_recording(rec, sigma_f=SIGMA_F, wrench_source="truth")
+    lab = labels_from_recording(rec, sigma_f=SIGMA_F, wrench_source="truth", reversal_speed=None)
     np.testing.assert_allclose(lab.log_k, labels.log_k, atol=1e-9)
     np.testing.assert_array_equal(lab.mask, labels.mask)
     lab2 = labels_from_recording(rec, sigma_f=SIGMA_F, wrench=demo["wrench"], damping="free")
@@ -202,7 +204,7 @@ def test_labels_from_a_recording_with_skipped_cycles(demo, labels):
     keep[2000:7000:9] = False  # about 11 % of the cycles lost, in runs of one
     keep[4000:4003] = False  # and one 4 ms gap
     jittered = SessionRecording(rec.metadata, rec.t[keep], {k: v[keep] for k, v in rec.channels.items()}, {}, True)
-    lab = labels_from_recording(jittered, sigma_f=SIGMA_F, wrench_source="truth")
+    lab = labels_from_recording(jittered, sigma_f=SIGMA_F, wrench_source="truth", reversal_speed=None)
     assert lab.frame_index.max() < jittered.n_samples
     np.testing.assert_array_equal(lab.t, jittered.t[lab.frame_index])
     np.testing.assert_allclose(lab.t, labels.t, atol=1e-3)  # the same 30 Hz label times
@@ -241,3 +243,24 @@ def test_fake_rig_demonstration_end_to_end():
     wiping = rec["phase"][lab.frame_index, 0] == Phase.WIPING
     assert not lab.mask[rec["phase"][lab.frame_index, 0] <= Phase.PRE_CONTACT].any()
     assert lab.mask_terms["contact"][wiping].mean() > 0.9
+
+
+def test_stroke_reversal_masks_exactly_the_windows_that_straddle_one(demo):
+    from compliance.identification.mask import stroke_reversal
+
+    fr = ContactFrame(R_CB, ORIGIN, 0.0, np.ones(3), 1)
+    with_rev = extract_labels(demo["t"], demo["x_l"], demo["x_f"], demo["wrench"], sigma_f=SIGMA_F, contact_frame=fr)
+    without = extract_labels(demo["t"], demo["x_l"], demo["x_f"], demo["wrench"], sigma_f=SIGMA_F, contact_frame=fr,
+                             reversal_speed=None)
+    v_c = np.gradient(demo["x_f"][:, :3], 1 / FS, axis=0) @ R_CB.T
+    end, w = with_rev.frame_index, int(round(0.3 * FS))
+    # slow reference: a window straddles a reversal when it moves faster than 5 mm/s both ways
+    ref = np.zeros((end.size, 6), bool)
+    for i, e in enumerate(end):
+        seg = v_c[e - w + 1:e + 1]
+        for a in (0, 1):
+            ref[i, a] = (seg[:, a] > 0.005).any() and (seg[:, a] < -0.005).any()
+    np.testing.assert_array_equal(stroke_reversal(v_c, end, w), ref)
+    assert ref[:, 0].any() and not ref[:, 2:].any()
+    np.testing.assert_array_equal(with_rev.mask, without.mask & ~ref)
+    np.testing.assert_array_equal(with_rev.mask_terms["no_reversal"], ~ref)

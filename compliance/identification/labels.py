@@ -24,7 +24,7 @@ from scipy.spatial.transform import Rotation
 
 from compliance.control.rotations import pose6_from_pose7
 from compliance.identification.contact_frame import ContactFrame, fit_contact_frame, rotate_wrench
-from compliance.identification.mask import SIGMA_E_DEFAULT, contact_fraction, identifiability_mask
+from compliance.identification.mask import SIGMA_E_DEFAULT, contact_fraction, identifiability_mask, stroke_reversal
 from compliance.identification.stiffness import fit_stiffness
 
 __all__ = [
@@ -160,6 +160,7 @@ def extract_labels(
     contact_min_frac: float = 0.8,
     firm_force: float = 8.0,
     max_planarity: float = 0.15,
+    reversal_speed: float | None = 0.005,
 ) -> ComplianceLabels:
     """Labels of one demonstration from arrays.
 
@@ -170,6 +171,8 @@ def extract_labels(
         sigma_f: per-axis force noise floor (6,) (N x3, N m x3), in ``sigma_f_frame``
             (``"base"``: rotated into the contact frame; ``"contact"``: used as is).
         contact_frame: a frame fitted elsewhere (e.g. pooled over a session); None fits one.
+        reversal_speed: mask out in-plane labels whose window straddles a stroke reversal faster
+            than this both ways (m/s, :func:`stroke_reversal`); None keeps the paper's mask.
         Others: see :func:`fit_stiffness`, :func:`identifiability_mask`, :func:`fit_contact_frame`.
 
     Raises:
@@ -207,15 +210,20 @@ def extract_labels(
                         lam=lam, k_prior=k_prior, damping=damping)
     end = fit.end_index
     frac = contact_fraction(np.linalg.norm(w[:, :3], axis=1), end, fit.window, contact_force=contact_force)
+    reversal = None
+    if reversal_speed is not None:
+        v_c = np.gradient(xf[:, :3], 1.0 / rate, axis=0) @ R.T
+        reversal = stroke_reversal(v_c, end, fit.window, speed=reversal_speed)
     im = identifiability_mask(fit.cond, e_c[end], f_c[end], frac, sigma_e=sigma_e, sigma_f=sf_c,
-                              cond_max=cond_max, contact_min_frac=contact_min_frac)
+                              cond_max=cond_max, contact_min_frac=contact_min_frac, reversal=reversal)
     lo, hi = k_bounds
     kb = np.stack([np.broadcast_to(np.asarray(lo, float), (6,)), np.broadcast_to(np.asarray(hi, float), (6,))])
     return ComplianceLabels(
         t=t[end], frame_index=end.astype(np.int64), log_k=fit.log_k, d=fit.d, cond=fit.cond, mask=im.mask,
         contact_R_base=R.copy(), contact_origin=np.asarray(contact_frame.origin, float).copy(),
         planarity=float(contact_frame.planarity), sigma_f=sf_c, k_bounds=kb, damping=damping,
-        mask_terms={"cond_ok": im.cond_ok, "e_ok": im.e_ok, "f_ok": im.f_ok, "contact": im.contact})
+        mask_terms={"cond_ok": im.cond_ok, "e_ok": im.e_ok, "f_ok": im.f_ok, "contact": im.contact,
+                    **({} if im.no_reversal is None else {"no_reversal": im.no_reversal})})
 
 
 def labels_from_recording(
