@@ -29,7 +29,7 @@ UP_TO_LABELS = [
 # Smallest campaign the label chain accepts: a calibration, fast and slow sweeps (one of each held
 # out for the noise floor) and two demonstrations.
 PLAN = CampaignPlan(sweeps_per_speed=2, held_out_sweeps_per_speed=1, sweep_duration_s=4.0, operators=("op0",),
-                    episodes_per_cell=1, demonstration_duration_s=10.0, cameras=False)
+                    episodes_per_cell=1, demonstration_duration_s=12.0, cameras=False)
 
 
 def test_executor_kinds_by_configuration(monkeypatch):
@@ -117,16 +117,10 @@ def _assert_labels_equal(a, b):
                 assert va == vb or repr(va) == repr(vb), f"{sid}.{name}"
 
 
-@pytest.mark.slow
-def test_multiprocess_partitions_give_the_in_process_results(tmp_path, monkeypatch):
-    """The same partitions, in process one by one and side by side in child processes: byte-identical
-    recordings and equal labels."""
-    from pipelines.definitions import build_definitions
-    from pipelines.executors import run_partitions
-    from resources.rig import MujocoRigResource
-
-    # In process.
-    ref = tmp_path / "in_process"
+@pytest.fixture(scope="module")
+def in_process_reference(tmp_path_factory):
+    """The small campaign up to its labels, in process one partition at a time: (ids, recordings, labels)."""
+    ref = tmp_path_factory.mktemp("in_process")
     job = build_definitions(str(ref), rig=MujocoRigResource()).resolve_implicit_global_asset_job_def()
     with dg.instance_for_test() as instance:
         ids = register_plan(PLAN, ProjectStorage(base_dir=str(ref)), instance)
@@ -134,6 +128,16 @@ def test_multiprocess_partitions_give_the_in_process_results(tmp_path, monkeypat
             for key in _stage_keys(ids, which):
                 assert job.execute_in_process(instance=instance, partition_key=key, run_config=QUIET,
                                               asset_selection=[dg.AssetKey(n) for n in names]).success, (names, key)
+    return (ids, *_results(ref, ids))
+
+
+@pytest.mark.slow
+def test_multiprocess_partitions_give_the_in_process_results(tmp_path, monkeypatch, in_process_reference):
+    """The same partitions, in process one by one and side by side in child processes: byte-identical
+    recordings and equal labels."""
+    from pipelines.executors import run_partitions
+
+    ids, rec_ref, lab_ref = in_process_reference
     # Multiprocess executor, two partitions at once; children build their Definitions from the environment.
     data = tmp_path / "multiprocess"
     monkeypatch.setenv("FREE_COMPLIANCE_DATA", str(data))
@@ -148,7 +152,6 @@ def test_multiprocess_partitions_give_the_in_process_results(tmp_path, monkeypat
             pids = {ev.pid for r in runs for ev in instance.all_logs(r.run_id) if ev.dagster_event
                     and ev.dagster_event.is_step_start}
             assert os.getpid() not in pids  # the steps ran in child processes
-    rec_ref, lab_ref = _results(ref, ids)
     rec, lab = _results(data, ids)
     assert rec.keys() == rec_ref.keys()
     for sid in ids:
@@ -215,20 +218,18 @@ def dask_cluster():
 
 
 @pytest.mark.slow
-def test_campaign_on_a_dask_cluster_matches_in_process(tmp_path, dask_cluster):
+def test_campaign_on_a_dask_cluster_matches_in_process(tmp_path, dask_cluster, in_process_reference):
     """A calibration, sweeps and two demonstrations with their labels, through dagster-dask on a
     two-worker LocalCluster: the partitions spread over both workers and the results equal in-process ones."""
-    from pipelines.definitions import build_definitions
-    from resources.rig import MujocoRigResource
-
     cluster, client = dask_cluster
     worker_pids = client.run(os.getpid)  # address -> pid
     data = tmp_path / "dask"
     home = tmp_path / "dagster_home"
     home.mkdir()
     (home / "dagster.yaml").write_text("telemetry:\n  enabled: false\n")
+    ids, rec_ref, lab_ref = in_process_reference
     with dg.DagsterInstance.from_config(str(home)) as instance:
-        ids = register_plan(PLAN, ProjectStorage(base_dir=str(data)), instance)
+        assert register_plan(PLAN, ProjectStorage(base_dir=str(data)), instance) == ids
     stages = [[names, _stage_keys(ids, which)] for names, which in UP_TO_LABELS]
     results = _finish(_drive(tmp_path, data, cluster.scheduler_address, stages, 1200), 1200)
     assert all(r["success"] for r in results), [(r["key"], r["errors"]) for r in results if not r["success"]]
@@ -241,15 +242,6 @@ def test_campaign_on_a_dask_cluster_matches_in_process(tmp_path, dask_cluster):
     print("steps by Dask worker:", json.dumps(by_worker, indent=1))
     assert set(by_worker) == set(worker_pids), by_worker  # both workers took steps, nothing ran elsewhere
 
-    ref = tmp_path / "in_process"
-    job = build_definitions(str(ref), rig=MujocoRigResource()).resolve_implicit_global_asset_job_def()
-    with dg.instance_for_test() as instance:
-        register_plan(PLAN, ProjectStorage(base_dir=str(ref)), instance)
-        for names, which in UP_TO_LABELS:
-            for key in _stage_keys(ids, which):
-                assert job.execute_in_process(instance=instance, partition_key=key, run_config=QUIET,
-                                              asset_selection=[dg.AssetKey(n) for n in names]).success
-    rec_ref, lab_ref = _results(ref, ids)
     rec, lab = _results(data, ids)
     for sid in ids:
         assert rec[sid] == rec_ref[sid], f"{sid}: recording differs between Dask and in-process"
@@ -261,3 +253,63 @@ def test_unmet_gpu_requirement_is_named(dask_cluster):
     lines = unmet_requirements(cluster.scheduler_address, {"trained_policies": {"GPU": 1}, "recorded_session": {}})
     assert len(lines) == 1 and "step trained_policies needs a Dask worker with resources GPU=1" in lines[0]
     assert "none of the 2 workers" in lines[0] and "--resources GPU=1" in lines[0]
+
+
+def test_gpu_step_waits_on_cpu_only_workers(dask_cluster):
+    """What dagster-dask submits for a GPU step (``resources={"GPU": 1}``) is held by the scheduler,
+    not run on a CPU worker, until a worker declaring a GPU joins."""
+    import time
+
+    cluster, client = dask_cluster
+    fut = client.submit(os.getpid, resources={"GPU": 1}, key="trained_policies-probe", pure=False)
+    time.sleep(2.0)
+    assert fut.status == "pending"
+    states = client.run_on_scheduler(lambda dask_scheduler: {k: t.state for k, t in dask_scheduler.tasks.items()})
+    assert states["trained_policies-probe"] == "no-worker"
+    fut.cancel()
+
+
+@pytest.mark.slow
+def test_worker_killed_mid_recording_retries_on_the_other(tmp_path, dask_cluster):
+    """SIGKILL the worker recording a session: Dask reruns the step on the other worker; the recording
+    at its storage path is absent until the rerun publishes a complete one."""
+    import signal
+    import time
+
+    from hardware.recording import read_session
+
+    cluster, client = dask_cluster
+    worker_pids = client.run(os.getpid)
+    data = tmp_path / "dask"
+    home = tmp_path / "dagster_home"
+    home.mkdir()
+    (home / "dagster.yaml").write_text("telemetry:\n  enabled: false\n")
+    plan = CampaignPlan(calibration_sessions=0, sweeps_per_speed=0, held_out_sweeps_per_speed=0, operators=("op0",),
+                        demonstration_duration_s=12.0, cameras=False)
+    storage = ProjectStorage(base_dir=str(data))
+    with dg.DagsterInstance.from_config(str(home)) as instance:
+        sid = register_plan(plan, storage, instance)[0]
+    dest = Path(storage.session_path(sid).path)
+    proc = _drive(tmp_path, data, cluster.scheduler_address, [[["recorded_session"], [sid]]], 900)
+    victim = None
+    deadline = time.monotonic() + 600
+    while victim is None and time.monotonic() < deadline and proc.poll() is None:
+        with dg.DagsterInstance.from_config(str(home)) as instance:
+            for run in instance.get_runs():
+                starts = [ev for ev in instance.all_logs(run.run_id) if ev.dagster_event and ev.dagster_event.is_step_start]
+                if starts:
+                    victim = starts[0].pid
+        time.sleep(0.5)
+    assert victim in worker_pids.values(), (victim, worker_pids)
+    time.sleep(3.0)  # well into the 12 s session
+    os.kill(victim, signal.SIGKILL)
+    assert not dest.exists()  # nothing half-written where readers look
+    results = _finish(proc, 900)
+    assert results[0]["success"], results[0]["errors"]
+    survivor = [pid for pid in worker_pids.values() if pid != victim]
+    assert results[0]["pids"] == sorted([victim, *survivor]), (results[0]["pids"], worker_pids)
+    rec = read_session(dest)
+    assert rec.complete and rec.n_samples > 10000
+    leftovers = [p.name for p in dest.parent.iterdir() if p.name != dest.name]
+    assert not leftovers, leftovers
+    print(f"worker pid {victim} killed mid-recording; the step reran on pid {survivor[0]}; recording complete")
