@@ -6,7 +6,7 @@ and the scene-camera pixel score between a board-only frame before and after the
 evaluation's :class:`SceneScorer`, >= 50 % pixel removal counts as success). Cameras are recorded
 as the plan records them; ``--no-cameras`` skips them (faster, same physics).
 
-    MUJOCO_GL=egl python benchmarks/bench_demonstrations.py [--plan demo] [--json out.json]
+    MUJOCO_GL=egl python benchmarks/bench_demonstrations.py [--plan demo] [--time-limit S] [--json out.json]
 """
 
 from __future__ import annotations
@@ -36,9 +36,12 @@ def main() -> None:
     ap.add_argument("--plan", default="demo", choices=sorted(PLANS))
     ap.add_argument("--operators", default=None, help="comma-separated subset of the plan's operators")
     ap.add_argument("--no-cameras", action="store_true")
+    ap.add_argument("--time-limit", type=float, default=None, help="override the plan's demonstration duration (s)")
     ap.add_argument("--json", default=None, help="write the rows here")
     args = ap.parse_args()
     plan = PLANS[args.plan]
+    if args.time_limit is not None:
+        plan = dataclasses.replace(plan, demonstration_duration_s=args.time_limit)
     ops = set(args.operators.split(",")) if args.operators else set(plan.operators)
     specs = [s for s in plan.sessions() if s.kind is SessionKind.DEMONSTRATION and s.operator in ops]
     if args.no_cameras:
