@@ -10,6 +10,7 @@ import pytest
 
 from hardware.campaign import CampaignPlan
 from pipelines.campaign import register_plan
+from pipelines.cli import QUIET
 from pipelines.definitions import build_definitions, defs
 from resources.rig import FakeRigResource
 from resources.storage import ProjectStorage
@@ -267,3 +268,47 @@ def test_demo_console_keeps_library_output_in_the_log(tmp_path, capfd):
         assert chatter not in out + err and chatter in log.read_text()
     print("after")  # the real console is back
     assert capfd.readouterr().out == "after\n"
+
+
+class _NoContactFakeRig(FakeRigResource):
+    """The fake rig with its synthetic contact force off: demonstrations never touch anything."""
+
+    def build_rig(self, spec=None):
+        from hardware.fake import FakeRig, FakeRigConfig
+
+        return FakeRig(FakeRigConfig(cameras=self.cameras(spec), contact_force_n={"normally": 0.0, "firmly": 0.0},
+                                     friction_coefficient=0.0))
+
+
+@pytest.mark.slow
+def test_demonstrations_without_contact_get_fully_masked_labels_saying_why(tmp_path, instance):
+    data = tmp_path / "data"
+    d = build_definitions(str(data), rig=_NoContactFakeRig())
+    plan = CampaignPlan(sweeps_per_speed=2, held_out_sweeps_per_speed=1, sweep_duration_s=4.0, operators=("op0",),
+                        demonstration_duration_s=4.0, cameras=False)
+    ids = register_plan(plan, ProjectStorage(base_dir=str(data)), instance)
+    job = d.resolve_implicit_global_asset_job_def()
+    demos = [i for i in ids if i.startswith("demo-")][:2]
+    for sid in [i for i in ids if not i.startswith("demo-")] + demos:
+        assert job.execute_in_process(instance=instance, partition_key=sid, run_config=QUIET,
+                                      asset_selection=[dg.AssetKey("recorded_session")]).success
+    stages = [(["payload_calibration", "wrench_dynamics", "rff_bias_model", "free_space_noise_floor"], [None]),
+              (["session_wrench_bias", "estimated_wrench"], demos), (["contact_frames"], [None]),
+              (["compliance_labels"], demos)]
+    because = {}
+    for names, keys in stages:
+        for key in keys:
+            assert job.execute_in_process(instance=instance, partition_key=key, run_config=QUIET,
+                                          asset_selection=[dg.AssetKey(n) for n in names]).success, (names, key)
+            if names == ["compliance_labels"]:
+                ev = instance.get_latest_materialization_event(dg.AssetKey("compliance_labels"))
+                because[key] = ev.asset_materialization.metadata["masked_because"].value
+    frames = instance.get_latest_materialization_event(dg.AssetKey("contact_frames")).asset_materialization
+    assert frames.metadata["sessions_without_frame"].value == 2
+    import pickle
+
+    for sid in demos:
+        lab = pickle.loads((data / "assets" / "compliance_labels" / f"{sid}.pkl").read_bytes())
+        assert lab.mask.shape[0] > 50 and not lab.mask.any()
+        assert not lab.mask_terms["contact_frame"].any()
+        assert sid in because[sid] and "no contact frame" in because[sid] and "firm contact" in because[sid]
