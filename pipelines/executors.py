@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -61,10 +62,16 @@ def dask_cluster_config(spec: str | None = None) -> dict:
 
 
 class WaitingDaskExecutor(DaskExecutor):
-    """dagster-dask's executor that first says which steps no worker can take (resource requirements,
-    e.g. ``GPU=1``), then submits as usual: Dask holds those steps until such a worker joins."""
+    """dagster-dask's executor with two changes: it first says which steps no worker can take
+    (resource requirements such as ``GPU=1``; Dask holds those steps until such a worker joins), and
+    it hands each step's arguments to Dask as one pickled payload. Dask walks the arguments of a
+    task looking for futures, and this Dagster's records (a partition subset in the known state of
+    a partitioned run) refuse iteration, so dagster-dask's own submission fails on partitioned runs.
+    """
 
     def execute(self, plan_context, execution_plan):
+        import dask.distributed
+
         needs = {
             step.key: req
             for level in execution_plan.get_steps_to_execute_by_level()
@@ -74,7 +81,42 @@ class WaitingDaskExecutor(DaskExecutor):
         if needs and self.cluster_type == "existing":
             for line in unmet_requirements(self.cluster_configuration["address"], needs):
                 plan_context.log.warning(line)
-        yield from super().execute(plan_context, execution_plan)
+        cluster = self._cluster(plan_context.job_name)
+        instance_ref = plan_context.instance.get_ref()
+        with dask.distributed.Client(cluster) as client:
+            futures = {}
+            for level in execution_plan.get_steps_to_execute_by_level():
+                for step in level:
+                    deps = [futures[k] for step_input in step.step_inputs for k in step_input.dependency_keys]
+                    payload = pickle.dumps((plan_context.reconstructable_job, plan_context.dagster_run,
+                                            plan_context.run_config, [step.key], instance_ref,
+                                            execution_plan.known_state))
+                    futures[step.key] = client.submit(
+                        _step_on_worker, deps, payload, key=f"{plan_context.job_name}.{step.key}.{plan_context.run_id}",
+                        resources=get_dask_resource_requirements(step.tags), pure=False,
+                    )
+            for _, events in dask.distributed.as_completed(list(futures.values()), with_results=True):
+                yield from events
+
+    def _cluster(self, job_name: str):
+        if self.cluster_type == "existing":
+            return self.cluster_configuration["address"]
+        if self.cluster_type == "local":
+            from distributed import LocalCluster
+
+            return LocalCluster(**self.build_dict(job_name))
+        if self.cluster_type == "slurm":
+            from dask_jobqueue import SLURMCluster
+
+            return SLURMCluster(**self.build_dict(job_name))
+        raise ValueError(f"dask executor: cluster type {self.cluster_type!r}: expected 'existing', 'local' or 'slurm'")
+
+
+def _step_on_worker(dependencies, payload: bytes):
+    """Run one step on a Dask worker (``dependencies`` only order the tasks); returns its events."""
+    from dagster_dask.executor import query_on_dask_worker
+
+    return query_on_dask_worker(dependencies, *pickle.loads(payload))
 
 
 def unmet_requirements(address: str, needs: dict[str, dict]) -> list[str]:
@@ -111,7 +153,12 @@ def executor_from_env() -> dg.ExecutorDefinition:
     """The executor ``FREE_COMPLIANCE_EXECUTOR`` names (module docstring), configured."""
     kind = os.environ.get(EXECUTOR_ENV, "multiprocess")
     if kind == "multiprocess":
-        return dg.multiprocess_executor.configured({"max_concurrent": default_concurrency()})
+        # Children fork from a server that has imported the code location once: a spawned child
+        # would import torch, lerobot and mujoco again for every step (seconds each).
+        return dg.multiprocess_executor.configured({
+            "max_concurrent": default_concurrency(),
+            "start_method": {"forkserver": {"preload_modules": ["pipelines.definitions"]}},
+        })
     if kind == "in_process":
         return dg.in_process_executor
     if kind == "dask":
@@ -170,6 +217,11 @@ def run_partitions(
             # The user-code error of each failed step (Dagster wraps it as the cause).
             errors = [(ev.event_specific_data.error.cause or ev.event_specific_data.error).message.strip()
                       for ev in result.all_events if ev.is_step_failure]
+            if not result.success and not errors:  # the run failed outside any step (executor, config)
+                for ev in instance.all_logs(result.run_id):
+                    info = ev.dagster_event and getattr(ev.dagster_event.event_specific_data, "error", None)
+                    if ev.dagster_event and (ev.dagster_event.is_run_failure or info):
+                        errors.append(ev.message + (f"\n{info.message.strip()}" if info else ""))
             out = PartitionRun(key, result.run_id, result.success, errors)
         if on_done is not None:
             with lock:

@@ -149,7 +149,7 @@ def test_multiprocess_partitions_give_the_in_process_results(tmp_path, monkeypat
             runs = run_partitions([dg.AssetKey(n) for n in names], _stage_keys(ids, which), instance,
                                   max_concurrent=2, run_config=QUIET)
             assert all(r.success for r in runs), [(r.partition_key, r.errors) for r in runs]
-            pids = {ev.pid for r in runs for ev in instance.all_logs(r.run_id) if ev.dagster_event
+            pids = {ev.dagster_event.pid for r in runs for ev in instance.all_logs(r.run_id) if ev.dagster_event
                     and ev.dagster_event.is_step_start}
             assert os.getpid() not in pids  # the steps ran in child processes
     rec, lab = _results(data, ids)
@@ -171,7 +171,7 @@ DASK_DRIVER = textwrap.dedent("""
             for names, keys in stages:
                 runs = run_partitions([dg.AssetKey(n) for n in names], keys, instance, max_concurrent=2)
                 for r in runs:
-                    pids = sorted({ev.pid for ev in instance.all_logs(r.run_id)
+                    pids = sorted({ev.dagster_event.pid for ev in instance.all_logs(r.run_id)
                                    if ev.dagster_event and ev.dagster_event.is_step_start})
                     out.append({"key": r.partition_key, "names": names, "success": r.success, "errors": r.errors,
                                 "pids": pids, "run_id": r.run_id})
@@ -209,9 +209,14 @@ def _finish(proc, timeout: float) -> list[dict]:
 
 
 @pytest.fixture()
-def dask_cluster():
+def dask_cluster(tmp_path, monkeypatch):
+    """Two worker processes on loopback, started with the configuration a cluster's workers would
+    have (storage under ``tmp_path / "dask"``, the MuJoCo rig)."""
     from distributed import Client, LocalCluster
 
+    for k, v in _dask_env(tmp_path / "dask", "").items():
+        if k.startswith("FREE_COMPLIANCE_") and k != "FREE_COMPLIANCE_DASK":
+            monkeypatch.setenv(k, v)
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                       dashboard_address=None) as cluster, Client(cluster) as client:
         yield cluster, client
@@ -298,8 +303,10 @@ def test_worker_killed_mid_recording_retries_on_the_other(tmp_path, dask_cluster
             for run in instance.get_runs():
                 starts = [ev for ev in instance.all_logs(run.run_id) if ev.dagster_event and ev.dagster_event.is_step_start]
                 if starts:
-                    victim = starts[0].pid
+                    victim = starts[0].dagster_event.pid
         time.sleep(0.5)
+    if victim is None:
+        pytest.fail(f"no step started: {_finish(proc, 60) if proc.poll() is not None else 'timed out'}")
     assert victim in worker_pids.values(), (victim, worker_pids)
     time.sleep(3.0)  # well into the 12 s session
     os.kill(victim, signal.SIGKILL)
