@@ -160,7 +160,7 @@ def label_validation(context: dg.AssetExecutionContext, compliance_labels: dict[
         "sigma_f": json_metadata(free_space_noise_floor.sigma.round(4)),
     }
     if sources:
-        vs = tables["labels_vs_operator"] = pd.DataFrame(ident.compare_sources(sources))
+        vs = tables["labels_vs_operator"] = pd.DataFrame(ident.compare_sources(sources, groups=src_manners))
         meta["labels_vs_operator"] = dg.MetadataValue.md(vs.round(3).to_markdown(index=False))
         stack = lambda name: np.stack([getattr(s, name) for s in sources])  # noqa: E731
         meta["labels_vs_operator_figure"] = png_metadata(storage, "label_validation", "labels_vs_operator.png",
@@ -190,17 +190,9 @@ def noise_floor_below_working_range(compliance_labels: dict[str, ident.Complianc
                                     free_space_noise_floor: ident.NoiseFloor, label_validation):
     """sigma_f,i < 0.25 x median |f_i| over the masked labels of axis i (contact frame)."""
     del label_validation
-    mags = [[] for _ in range(6)]
-    for sid, lab in compliance_labels.items():
-        if sid not in estimated_wrench:
-            continue
-        f = ident.rotate_wrench(lab.contact_R_base, estimated_wrench[sid].final[lab.frame_index])
-        for i in range(6):
-            mags[i].append(np.abs(f[lab.mask[:, i], i]))
-    working = np.array([np.median(np.concatenate(m)) if m and np.concatenate(m).size else np.nan for m in mags])
-    sigma = free_space_noise_floor.sigma  # per-axis floor; the contact-frame axes mix base axes, so use the max
-    floor = np.full(6, max(sigma[:3]))
-    floor[3:] = max(sigma[3:])
+    working = ident.label_force_median((lab.mask, lab.contact_R_base, estimated_wrench[sid].final[lab.frame_index])
+                                       for sid, lab in compliance_labels.items() if sid in estimated_wrench)
+    floor = ident.contact_noise_floor(free_space_noise_floor.sigma)
     # An axis without a kept label (NaN median), or a NaN floor, fails: nothing shows the floor is low enough.
     nan_axes = [AXES[i] for i in range(6) if not (np.isfinite(working[i]) and np.isfinite(floor[i]))]
     with np.errstate(invalid="ignore"):

@@ -9,11 +9,13 @@ from compliance.identification.validation import (
     EpisodeSources,
     compare_sources,
     contact_coverage,
+    contact_noise_floor,
     coupling_stiffness,
     episode_sources,
     episode_stiffness,
     hand_stiffness_matrix,
     in_phases,
+    label_force_median,
     manner_signal,
     pooled_stage_rmse,
     rotate_stiffness,
@@ -222,3 +224,38 @@ def test_labels_vs_sources_figure_draws_a_row_per_source_and_manner_colours():
     assert near(one, red) > 200 and near(one, blue) == 0
     assert near(two, red) > 200 and near(two, blue) > 200
     assert two.shape[0] > 1.6 * one.shape[0]  # one row of axes per source
+
+
+def test_within_group_correlation_removes_what_the_groups_share():
+    """Across manners label and hand rise together; within each manner the label moves against the hand."""
+    hand = np.exp([0.0, 1.0, 2.0, 3.0, 0.5, 2.5])
+    label = np.exp([0.2, 0.0, 2.2, 2.0, 0.1, 2.1])
+    manners = ["normally", "normally", "firmly", "firmly", "normally", "firmly"]
+    eps = [EpisodeSources(label=np.full(6, lk), hand=np.full(6, h), coupling=np.full(6, 1e3), series=np.full(6, h))
+           for lk, h in zip(label, hand)]
+    x = compare_sources(eps, groups=manners)[0]
+    assert x["corr_hand"] > 0.85
+    assert x["corr_hand_within"] == pytest.approx(-1.0)
+    assert np.isnan(x["corr_coupling_within"])
+    assert "corr_hand_within" not in compare_sources(eps)[0]
+    assert np.isnan(compare_sources(eps[:3], groups=manners[:3])[0]["corr_hand_within"])  # 3 - 2 groups < 2
+    with pytest.raises(ValueError, match="groups"):
+        compare_sources(eps, groups=manners[:2])
+
+
+def test_label_force_median_in_the_contact_frame():
+    R = _rot_z(-np.pi / 2)  # contact x = base y
+    w1 = np.array([[0.0, 2.0, -5.0, 0, 0, 0], [0.0, -4.0, 7.0, 0, 0, 0], [0.0, 100.0, 1.0, 0, 0, 0]])
+    m1 = np.zeros((3, 6), bool)
+    m1[:2, 0] = m1[:, 2] = True
+    w2 = np.array([[0.0, 6.0, 3.0, 0, 0, 0]])
+    m2 = np.zeros((1, 6), bool)
+    m2[0, 0] = True
+    med = label_force_median([(m1, R, w1), (m2, R, w2)])
+    assert med[0] == pytest.approx(4.0)  # |2|, |-4|, |6|; the unmasked 100 N is left out
+    assert med[2] == pytest.approx(5.0)  # |-5|, |7|, |1|
+    assert np.isnan(med[[1, 3, 4, 5]]).all()
+    assert np.isnan(label_force_median([])).all()
+    with pytest.raises(ValueError, match="mask"):
+        label_force_median([(m1[:2], R, w1)])
+    np.testing.assert_array_equal(contact_noise_floor([0.7, 0.4, 0.5, 0.3, 0.4, 0.2]), [0.7] * 3 + [0.4] * 3)

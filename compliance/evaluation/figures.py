@@ -270,6 +270,8 @@ def labels_vs_sources(label: np.ndarray, sources: Mapping[str, np.ndarray], mann
     e.g. hand, series), log-log with the identity line; ``label`` and each source (E, 6), coloured by
     ``manners`` (E,)."""
     plt = _plt()
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
     label = np.asarray(label, float)
     names = list(sources)
     fig, axes = plt.subplots(len(names), 6, figsize=(17, 2.9 * len(names)), squeeze=False)
@@ -290,6 +292,12 @@ def labels_vs_sources(label: np.ndarray, sources: Mapping[str, np.ndarray], mann
                 ax.plot([lo, hi], [lo, hi], color="#999999", lw=0.8, ls="--", zorder=0)
                 ax.set_xscale("log")
                 ax.set_yscale("log")
+                ax.set_xlim(lo, hi)
+                ax.set_ylim(lo, hi)
+                for axis in (ax.xaxis, ax.yaxis):  # 1-2-5 labels: matplotlib's minor log labels overlap
+                    axis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+                    axis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+                    axis.set_minor_formatter(NullFormatter())
             unit = "N/m" if i < 3 else "N m/rad"
             ax.set_xlabel(f"{name} K_{AXES[i]} ({unit})", fontsize=8)
             if i == 0:

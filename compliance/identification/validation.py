@@ -21,13 +21,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from compliance.identification.benchmark import AXES
+from compliance.identification.contact_frame import rotate_wrench
 from compliance.identification.stats import contrast
 from compliance.identification.wrench import STAGES, WrenchStages, stage_rmse
 from compliance.session import MANNERS, Phase
 
 __all__ = [
-    "CONTACT_PHASES", "EpisodeSources", "SOURCES", "compare_sources", "contact_coverage", "coupling_stiffness",
-    "episode_sources", "episode_stiffness", "hand_stiffness_matrix", "in_phases", "manner_signal",
+    "CONTACT_PHASES", "EpisodeSources", "SOURCES", "compare_sources", "contact_coverage", "contact_noise_floor",
+    "coupling_stiffness", "episode_sources", "episode_stiffness", "hand_stiffness_matrix", "in_phases",
+    "label_force_median", "manner_signal",
     "pooled_stage_rmse", "rotate_stiffness", "series_stiffness", "tcp_jacobians",
 ]
 
@@ -118,6 +120,35 @@ def pooled_stage_rmse(items: Iterable[tuple[WrenchStages, np.ndarray, np.ndarray
             total[s] += k * r ** 2
         n += k
     return {s: np.sqrt(v / n) for s, v in total.items()} if n else None
+
+
+def label_force_median(items: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> np.ndarray:
+    """Median |f_i| (6,) over the masked-in labels of each axis, pooled over sessions, in the contact
+    frame (N, N m); NaN where no label is kept. ``items``: ``(mask (M, 6), contact_R_base (3, 3),
+    wrench (M, 6) base frame at the label samples)`` per session."""
+    mags: list[list[np.ndarray]] = [[] for _ in range(6)]
+    for mask, contact_R_base, wrench in items:
+        f = rotate_wrench(contact_R_base, wrench)
+        m = np.asarray(mask, dtype=bool)
+        if m.shape != f.shape:
+            raise ValueError(f"mask: expected shape {f.shape} like the wrench, found {m.shape}")
+        for i in range(6):
+            mags[i].append(np.abs(f[m[:, i], i]))
+    out = np.full(6, np.nan)
+    for i, parts in enumerate(mags):
+        v = np.concatenate(parts) if parts else np.zeros(0)
+        if v.size:
+            out[i] = float(np.median(v))
+    return out
+
+
+def contact_noise_floor(sigma) -> np.ndarray:
+    """A noise floor (6,) for contact-frame axes from the base-frame one ``sigma`` (6,): the contact
+    axes mix the base axes, so each block takes its largest value."""
+    s = np.asarray(sigma, dtype=float).reshape(-1)
+    if s.shape != (6,):
+        raise ValueError(f"sigma: expected 6 values (N x3, N m x3), found {s.shape}")
+    return np.r_[np.full(3, s[:3].max()), np.full(3, s[3:].max())]
 
 
 # -- stiffness matrices ------------------------------------------------------------------------------
@@ -226,7 +257,15 @@ def _slope(x: np.ndarray, y: np.ndarray) -> float:
     return float(np.polyfit(x, y, 1)[0])
 
 
-def compare_sources(episodes: Sequence[EpisodeSources]) -> list[dict]:
+def _within(x: np.ndarray, groups: np.ndarray) -> np.ndarray:
+    out = x.copy()
+    for g in set(groups.tolist()):
+        sel = groups == g
+        out[sel] -= x[sel].mean()
+    return out
+
+
+def compare_sources(episodes: Sequence[EpisodeSources], groups: Sequence | None = None) -> list[dict]:
     """Per axis over episodes: which stiffness the labels follow.
 
     One row per axis: ``n`` episodes with a finite positive label and references; geometric means
@@ -234,11 +273,18 @@ def compare_sources(episodes: Sequence[EpisodeSources]) -> list[dict]:
     (Pearson correlation over episodes of the log per-episode values, NaN under 3 episodes or
     without spread), ``slope_<s>`` (least-squares slope of log label on log source: 1 when the
     labels follow the source one to one, 0 when they ignore it) and ``ratio_<s>`` (geometric mean
-    over episodes of label / source)."""
+    over episodes of label / source). With ``groups`` (E,) (e.g. the manner of each episode) also
+    ``corr_<s>_within``: the correlation after removing each group's mean log, i.e. whether the
+    labels follow the source beyond what the groups share (NaN without 2 residual degrees of freedom)."""
     if not episodes:
         raise ValueError("episodes: expected at least one EpisodeSources, found none")
     arrays = {f: np.stack([np.asarray(getattr(e, f), float).reshape(6) for e in episodes])
               for f in ("label", *SOURCES)}
+    grp = None
+    if groups is not None:
+        grp = np.asarray([str(g) for g in groups], dtype=object)
+        if grp.shape != (len(episodes),):
+            raise ValueError(f"groups: expected {len(episodes)} values like episodes, found {grp.shape}")
     rows = []
     for i, a in enumerate(AXES):
         cols = {f: v[:, i] for f, v in arrays.items()}
@@ -251,5 +297,10 @@ def compare_sources(episodes: Sequence[EpisodeSources]) -> list[dict]:
             row[f"corr_{s}"] = _pearson(logs[s], logs["label"])
             row[f"slope_{s}"] = _slope(logs[s], logs["label"])
             row[f"ratio_{s}"] = float(np.exp((logs["label"] - logs[s]).mean())) if ok.any() else float("nan")
+            if grp is not None:
+                g = grp[ok]
+                enough = ok.sum() - len(set(g.tolist())) >= 2
+                row[f"corr_{s}_within"] = (_pearson(_within(logs[s], g), _within(logs["label"], g)) if enough
+                                           else float("nan"))
         rows.append(row)
     return rows
