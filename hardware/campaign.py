@@ -100,7 +100,7 @@ FULL_PLAN = CampaignPlan(sweeps_per_speed=4, held_out_sweeps_per_speed=1, sweep_
                          operators=("op0", "op1", "op2", "op3"), episodes_per_cell=3,
                          demonstration_duration_s=45.0)
 #: The reproduction plan on 2 CPU cores: 4 operators x 2x2 cells x 3 episodes = 48 demonstrations, 64 px
-#: cameras (the tiny backbone's input size), a time limit well above the slowest clean wipe (~31 s).
+#: cameras (the tiny backbone's input size), a time limit above the slowest clean wipe (37.7 s of 48).
 REPRO_PLAN = CampaignPlan(sweeps_per_speed=3, held_out_sweeps_per_speed=1, sweep_duration_s=20.0,
                           operators=("op0", "op1", "op2", "op3"), episodes_per_cell=3,
                           demonstration_duration_s=45.0, camera_px=64)
