@@ -397,7 +397,8 @@ def free_space_sweep_program(spec: SessionSpec, scene: SceneConfig, fr3: Fr3Mode
 
 
 def demonstration_program(spec: SessionSpec, scene: SceneConfig, fr3: Fr3Model, postures: Postures, dt: float) -> SessionProgram:
-    """The operator wipes ``spec.referent`` ``spec.manner``; begins with a 1 s still hold."""
+    """The operator wipes ``spec.referent`` ``spec.manner`` until the mark is clean, within the time
+    limit ``spec.duration_s``; begins with a 1 s still hold."""
     from scipy.spatial.transform import Rotation
 
     style = OperatorStyle.from_name(spec.operator or "")
