@@ -14,6 +14,7 @@ import pandas as pd
 
 from assets.common import ALL_LABELS, ALL_SESSIONS, json_metadata, png_metadata
 from assets.learning import policy_seed_partitions
+from assets.recording import load_recording
 from compliance import identification as ident
 from compliance.evaluation import figures
 from compliance.session import SessionRef
