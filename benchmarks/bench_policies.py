@@ -15,6 +15,7 @@ import os
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -24,7 +25,7 @@ import torch
 
 from compliance.learning.dataset import export_lerobot_dataset
 from compliance.learning.episode import synthetic_episode
-from compliance.learning.training import PROFILES, TrainConfig, TrainProfile, train_policy
+from compliance.learning.training import PROFILES, TrainConfig, train_policy
 
 REPO = "local/bench_policies"
 POLICIES = ("ours", "hybrid", "force_in", "fixed_k", "fitted_k")
@@ -45,11 +46,11 @@ def main(train_steps: int = 30, latency_reps: int = 10) -> None:
               f"({summary.minutes * 60:.0f} s), {summary.size_bytes / 1e6:.2f} MB -> "
               f"{summary.mb_per_minute:.2f} MB per minute of demonstration (64x64 px); export {export_s:.1f} s")
         demo = PROFILES["demo"]
-        prof = TrainProfile(steps=train_steps, batch_size=demo.batch_size, save_every=train_steps,
-                            log_every=train_steps, val_every=train_steps)
+        prof = replace(demo, steps=train_steps, save_every=train_steps, log_every=train_steps, val_every=train_steps)
         device = "cuda" if torch.cuda.is_available() else "cpu"
-        print(f"training (device {device}, batch {prof.batch_size}, {train_steps} steps each; demo = {demo.steps} steps), "
-              "steps/s decoding every step -> with the feature cache:")
+        threads = prof.cpu_threads if device == "cpu" and prof.cpu_threads else torch.get_num_threads()
+        print(f"training (device {device}, {threads} thread(s), batch {prof.batch_size}, {train_steps} steps each; "
+              f"demo = {demo.steps} steps), steps/s decoding every step -> with the feature cache:")
         from compliance.learning.inference import ChunkPredictor
 
         for name in POLICIES:

@@ -160,9 +160,17 @@ def test_validation_loss_is_logged_written_and_plotted(dataset, tmp_path):
 
     _, root = dataset
     prof = TrainProfile(steps=4, batch_size=4, save_every=4, log_every=4, val_every=2, val_frames=8,
-                        config_overrides={"num_steps": 2})
-    lines = []
-    res = train("fixed_k", root, tmp_path / "val", prof, seed=0, episodes=[0, 1], val_episodes=[2], log_fn=lines.append)
+                        config_overrides={"num_steps": 2}, cpu_threads=1)
+    lines, threads = [], []
+    before = torch.get_num_threads()
+
+    def log(line):
+        lines.append(line)
+        threads.append(torch.get_num_threads())
+
+    res = train("fixed_k", root, tmp_path / "val", prof, seed=0, episodes=[0, 1], val_episodes=[2], log_fn=log,
+                device="cpu")
+    assert set(threads) == {1} and torch.get_num_threads() == before  # the profile's threads, then restored
     assert [s for s, _ in res.val_losses] == [0, 2, 4] and all(np.isfinite(v) for _, v in res.val_losses)
     assert res.final_val_loss == res.val_losses[-1][1]
     assert sum("validation loss" in ln and "8 held-out frames" in ln for ln in lines) == 3

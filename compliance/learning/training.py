@@ -62,6 +62,10 @@ class TrainProfile:
     # most ``val_frames`` frames spread evenly over them, with noise and flow time fixed per frame.
     val_every: int = 50
     val_frames: int = 256
+    # Torch intra-op threads while training on the CPU (None: leave torch's setting). The tiny
+    # backbone gains little from more, and on a shared 2-core machine two spinning OpenMP threads
+    # ran a step 10x slower than one (570-770 vs 17-90 ms, loaded).
+    cpu_threads: int | None = None
 
 
 PROFILES: dict[str, TrainProfile] = {
@@ -70,10 +74,12 @@ PROFILES: dict[str, TrainProfile] = {
                          val_every=100),
     # The reproduction plan on 2 CPU cores: tiny backbone at 64 px, batch 16; the step count is read
     # off the validation loss curve (held-out sessions), where it stops falling.
-    "repro": TrainProfile(steps=3000, batch_size=16, backbone="tiny", save_every=500, log_every=100, val_every=100),
+    "repro": TrainProfile(steps=3000, batch_size=16, backbone="tiny", save_every=500, log_every=100, val_every=100,
+                          cpu_threads=1),
     # A CPU-sized profile: tiny random SmolVLM at 64 px, a few minutes per policy on 2 cores.
     "demo": TrainProfile(
         steps=200, batch_size=8, backbone="tiny", save_every=50, log_every=10, num_workers=0, val_every=25,
+        cpu_threads=1,
     ),
 }
 
@@ -153,6 +159,8 @@ class TrainConfig:
             prof = replace(prof, steps=int(self.steps))
         if self.batch_size is not None:
             prof = replace(prof, batch_size=int(self.batch_size))
+        if prof.cpu_threads is not None and prof.cpu_threads < 1:
+            raise ValueError(f"TrainConfig.profile.cpu_threads: expected None or >= 1, found {prof.cpu_threads}")
         if prof.steps < 1 or prof.batch_size < 1 or prof.val_every < 1 or prof.val_frames < 1:
             raise ValueError(
                 "TrainConfig.profile: expected steps, batch_size, val_every and val_frames >= 1, found "
@@ -414,15 +422,27 @@ def train_policy(config: TrainConfig, log_fn: Callable[[str], None] | None = Non
 
     log_fn receives one line per ``log_every`` steps (step, loss, steps/s, ETA) and one per
     validation (the validation loss). Writes ``losses.csv`` (step, loss, val_loss) and
-    ``loss_curve.png`` into ``out_dir``.
+    ``loss_curve.png`` into ``out_dir``. On the CPU, torch's intra-op thread count is the
+    profile's ``cpu_threads`` for the duration of the call.
     """
+    if not isinstance(config, TrainConfig):
+        raise TypeError(f"config: expected a TrainConfig, found {type(config).__name__}")
+    prof = config.resolved_profile()
+    on_cpu = (config.device or ("cuda" if torch.cuda.is_available() else "cpu")) == "cpu"
+    threads = torch.get_num_threads()
+    if on_cpu and prof.cpu_threads is not None:
+        torch.set_num_threads(prof.cpu_threads)
+    try:
+        return _train(config, prof, log_fn)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(config: TrainConfig, prof: TrainProfile, log_fn: Callable[[str], None] | None) -> TrainResult:
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm.auto import tqdm
 
-    if not isinstance(config, TrainConfig):
-        raise TypeError(f"config: expected a TrainConfig, found {type(config).__name__}")
-    prof = config.resolved_profile()
     policy_name, seed = config.policy_name, int(config.seed)
     policy_type, overrides = resolve_policy_name(policy_name)
     overrides = {
