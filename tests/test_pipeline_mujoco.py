@@ -102,6 +102,17 @@ def test_label_replay_reproduces_the_demonstrated_force(materialized):
     assert (replay["rms_error_N"] < 3.0).all()
 
 
+def test_labels_are_compared_with_the_operator_and_the_coupling(materialized):
+    meta, _, data = materialized
+    vs = pd.read_parquet(f"{data}/artifacts/label_validation/labels_vs_operator.parquet").set_index("axis")
+    assert list(vs.index) == ["x", "y", "z", "rx", "ry", "rz"] and (vs["n"] == 4).all()
+    assert "labels_vs_operator_figure" in meta["label_validation"]
+    # measured on a 32-episode campaign: in-plane labels at 0.2x the hand and 0.04x the coupling's Cartesian
+    # stiffness (about 3 kN/m along the stroke): the coupling's joint damping, not its spring, sets the lag
+    assert vs.loc["x", "coupling"] > 1500.0 and vs.loc["x", "ratio_coupling"] < 0.15
+    assert vs.loc["x", "ratio_hand"] < 0.6 and vs.loc["x", "ratio_series"] < 1.0
+
+
 def test_noise_floor_check_sees_every_axis(materialized):
     _, checks, _ = materialized
     (m,) = checks["noise_floor_below_working_range.metadata"]
