@@ -40,6 +40,7 @@ EXECUTOR_ENV = "FREE_COMPLIANCE_EXECUTOR"
 DASK_ENV = "FREE_COMPLIANCE_DASK"
 SLURM_ENV = "FREE_COMPLIANCE_SLURM"
 EXECUTOR_KINDS = ("multiprocess", "in_process", "dask")
+FORKSERVER_PRELOAD = ("pipelines.definitions",)
 
 
 def dask_cluster_config(spec: str | None = None) -> dict:
@@ -157,7 +158,7 @@ def executor_from_env() -> dg.ExecutorDefinition:
         # would import torch, lerobot and mujoco again for every step (seconds each).
         return dg.multiprocess_executor.configured({
             "max_concurrent": default_concurrency(),
-            "start_method": {"forkserver": {"preload_modules": ["pipelines.definitions"]}},
+            "start_method": {"forkserver": {"preload_modules": list(FORKSERVER_PRELOAD)}},
         })
     if kind == "in_process":
         return dg.in_process_executor
@@ -188,6 +189,17 @@ def asset_job_pointer():
     return repo.get_reconstructable_job("__ASSET_JOB")
 
 
+def _start_forkserver() -> None:
+    """Start the multiprocess executor's fork server from this (main) thread: started lazily by
+    runs launched from several threads at once, it hangs them."""
+    import multiprocessing
+    import multiprocessing.forkserver
+
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["dagster._core.executor.multiprocess", *FORKSERVER_PRELOAD])
+    multiprocessing.forkserver.ensure_running()
+
+
 def run_partitions(
     asset_keys: Sequence[dg.AssetKey],
     partition_keys: Sequence[str | dg.MultiPartitionKey | None],
@@ -204,6 +216,9 @@ def run_partitions(
     Dask workers), so this process only orchestrates. ``on_done`` is called as runs finish.
     """
     recon = asset_job_pointer()
+    recon.get_definition()  # import the code location here: imports racing in the run threads can hang
+    if os.environ.get(EXECUTOR_ENV, "multiprocess") == "multiprocess":
+        _start_forkserver()
     lock = threading.Lock()
 
     def one(key: str | None) -> PartitionRun:
@@ -231,5 +246,13 @@ def run_partitions(
     n = max_concurrent or default_concurrency()
     if n == 1 or len(partition_keys) <= 1:
         return [one(k) for k in partition_keys]
-    with ThreadPoolExecutor(max_workers=n, thread_name_prefix="partition-run") as pool:
-        return list(pool.map(one, partition_keys))
+    # Each run builds its log manager with the instance's YAML log handlers through
+    # logging.config.dictConfig, which takes every handler's lock: beside another run's logging
+    # that deadlocks. Build them once here and hand the same handlers to every run.
+    handlers = list(instance.get_yaml_python_handlers())
+    instance.get_yaml_python_handlers = lambda: handlers
+    try:
+        with ThreadPoolExecutor(max_workers=n, thread_name_prefix="partition-run") as pool:
+            return list(pool.map(one, partition_keys))
+    finally:
+        del instance.get_yaml_python_handlers
