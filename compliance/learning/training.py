@@ -14,8 +14,9 @@ Checkpoint layout under ``out_dir``::
   loss_curve.png                              training loss per step and its running mean, validation loss
 
 The validation loss is the mean per-frame loss on held-out episodes (``TrainConfig.val_episodes``)
-with flow noise and time fixed per frame and no force augmentation, so its curve moves only with the
-weights; the number of training steps is chosen from it. Training batches come from a
+with flow noise and time fixed per frame and no force augmentation (no token dropout, no bias), so
+its curve moves only with the weights and can lie below the training loss, which has both; the
+number of training steps is chosen from it. Training batches come from a
 ``FrameFeatureCache`` (the frozen VLM's image and instruction features computed once per frame)
 when it is available: the same batches and losses as decoding the videos at every step.
 
@@ -287,7 +288,7 @@ def _save_loss_curve(losses: list[tuple[int, float]], val_losses: list[tuple[int
             ax.plot(steps[k - 1 :], smooth, lw=2.0, color="C0", label=f"training, mean of {k}")
     if val_losses:
         steps, values = zip(*val_losses, strict=True)
-        ax.plot(steps, values, "o-", lw=1.5, ms=3, color="C3", label="validation (held-out episodes)")
+        ax.plot(steps, values, "o-", lw=1.5, ms=3, color="C3", label="validation (held-out episodes, no augmentation)")
     ax.set_xlabel("step")
     ax.set_ylabel("loss")
     ax.set_yscale("log")
