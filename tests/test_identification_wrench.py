@@ -137,7 +137,8 @@ def test_stages_recover_wrench_payload_and_bias(model):
     dpay = est.wrench_from_torque(Jt, np.einsum("nij,j->ni", gravity_regressor(model, q[:50]), THETA))
     np.testing.assert_allclose(st.raw[:50] - st.payload[:50], dpay, atol=1e-10)
     assert np.abs(st.raw - w).max() > 1.0
-    assert st.applied == {"payload": True, "session_bias": True, "rff": False}
+    assert st.applied == {"variant": "paper", "payload": True, "session_bias": True, "dynamics": False,
+                          "friction": False, "rff": False}
     np.testing.assert_array_equal(st.rff, st.session_bias)
     r = stage_rmse(st, w)
     assert r["raw"].mean() > r["payload"].mean() > r["session_bias"].mean()
