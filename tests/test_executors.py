@@ -120,6 +120,9 @@ def _assert_labels_equal(a, b):
 @pytest.fixture(scope="module")
 def in_process_reference(tmp_path_factory):
     """The small campaign up to its labels, in process one partition at a time: (ids, recordings, labels)."""
+    from pipelines.definitions import build_definitions
+    from resources.rig import MujocoRigResource
+
     ref = tmp_path_factory.mktemp("in_process")
     job = build_definitions(str(ref), rig=MujocoRigResource()).resolve_implicit_global_asset_job_def()
     with dg.instance_for_test() as instance:
