@@ -47,10 +47,6 @@ def _payload_truth(recording):
     return None if truth is None else truth.payload
 
 
-def _estimator(recording, payload, rff) -> ident.WrenchEstimator:
-    return ident.WrenchEstimator(Fr3Model(tcp_offset=_tcp_offset(recording)), payload=payload, rff=rff)
-
-
 @dg.asset(group_name="identification", ins={"recorded_session": ALL_SESSIONS})
 def payload_calibration(context: dg.AssetExecutionContext, recorded_session: dict[str, SessionRef]
                         ) -> ident.PayloadEstimate:
@@ -234,14 +230,16 @@ def free_space_noise_floor(context: dg.AssetExecutionContext, recorded_session: 
 
 @dg.asset(group_name="identification", partitions_def=demonstrations_partitions, ins={"recorded_session": SAME_SESSION})
 def session_wrench_bias(context: dg.AssetExecutionContext, recorded_session: SessionRef,
-                        payload_calibration: ident.PayloadEstimate) -> np.ndarray:
-    """Constant wrench offset (6,) of one demonstration, averaged over its initial 1 s still hold."""
+                        payload_calibration: ident.PayloadEstimate, wrench_dynamics: ident.WrenchDynamicsModel,
+                        rff_bias_model: ident.RffRidge, free_space_noise_floor: ident.NoiseFloor) -> np.ndarray:
+    """Constant wrench offset (6,) of one demonstration: its estimated wrench averaged over the initial 1 s still hold."""
     rec = load_recording(recorded_session)
     with session_errors(recorded_session.session_id, "initial still hold"):
         hold = ident.initial_hold_mask(rec["phase"], rec.t)
-    stages = _estimator(rec, payload_calibration, None).estimate(rec["follower.q"][hold], rec["follower.dq"][hold],
-                                                                 rec["follower.tau_J"][hold])
-    bias = stages.payload.mean(0)
+    est = wrench_dynamics.estimator(Fr3Model(tcp_offset=_tcp_offset(rec)), payload_calibration, rff_bias_model,
+                                    free_space_noise_floor.used_corrected)
+    stages = est.estimate(rec["follower.q"][hold], rec["follower.dq"][hold], rec["follower.tau_J"][hold])
+    bias = stages.final.mean(0)
     context.add_output_metadata({"bias": json_metadata(bias.round(4)), "hold_samples": int(hold.sum())})
     return bias
 

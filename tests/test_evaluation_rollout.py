@@ -106,7 +106,7 @@ def test_rollout_force_history_equals_the_training_episodes(rig):
     hold = initial_hold_mask(rec["phase"], rec.t)
     n_hold = int(hold.sum())
     assert hold[:n_hold].all()  # the demonstration's hold is its first second
-    bias = est.estimate(q[hold], dq[hold], tau[hold]).payload.mean(0)  # the session_wrench_bias asset
+    bias = est.estimate(q[hold], dq[hold], tau[hold]).final.mean(0)  # the session_wrench_bias asset
     offline = est.estimate(q, dq, tau, bias=bias).final  # the estimated_wrench asset
     n = q.shape[0]
     f_est = np.zeros((n, 6))

@@ -6,7 +6,9 @@ the wrench BY the tool ON the environment):
 * ``raw``: ``(J^T)^+ (tau_J - g_0(q))`` with ``J`` the TCP Jacobian (rows [v; w]) and a damped
   pseudo-inverse ``(J J^T + mu^2 I)^-1 J``;
 * ``payload``: the identified payload's gravity torque also removed from ``tau_J``;
-* ``session_bias``: minus the mean of the ``payload`` stage over the session's initial still hold;
+* ``session_bias``: minus the session bias, the mean of the fully corrected estimate over the
+  session's initial still hold (so the final estimate reads zero at rest); every later stage
+  has it removed too;
 * ``dynamics``: the nominal rigid-body dynamics ``M qdd + C dq`` (with the payload) removed by a
   generalized-momentum observer (or filtered RNEA), :mod:`compliance.identification.dynamics`;
 * ``friction``: minus the identified joint friction (viscous + smooth Coulomb);
@@ -397,8 +399,8 @@ class WrenchEstimator:
                  bias: np.ndarray | None = None, rff_axes: np.ndarray | None = None) -> WrenchStages:
         """All stages for a recording: ``q``, ``dq``, ``tau_J`` (N, 7), consecutive 1 kHz samples.
 
-        The session bias is ``bias`` (6,) when given, else the mean ``payload`` stage over the
-        samples selected by ``hold`` (bool (N,) or indices), else zero. ``rff_axes`` (6,) bool
+        The session bias is ``bias`` (6,) when given, else the mean of the fully corrected estimate
+        (before any bias) over the samples selected by ``hold`` (bool (N,) or indices), else zero. ``rff_axes`` (6,) bool
         overrides ``stage_axes["rff"]``: the axes where the RFF correction measurably helped on
         held-out sweeps (the paper's Eq. 7 rule). The dynamics stages are causal filters over the
         samples in order (the observer starts at rest).
@@ -423,11 +425,9 @@ class WrenchEstimator:
             b = np.asarray(bias, dtype=float)
             if b.shape != (6,):
                 raise ValueError(f"bias: expected shape (6,), found {b.shape}")
-        elif hold is not None:
-            b = session_bias(pay, hold)
-        else:
+        else:  # from the hold: set below, once the fully corrected estimate is known
             b = np.zeros(6)
-            applied["session_bias"] = False
+            applied["session_bias"] = hold is not None
         sb = pay - b
         dyn = fric = None
         prev = sb
@@ -454,6 +454,14 @@ class WrenchEstimator:
             applied["rff_axes"] = axes.tolist()
         else:
             rff = prev
+        if bias is None and hold is not None:
+            # the paper's session bias: the mean estimated wrench over the still hold, here the fully
+            # corrected one, so the estimate reads zero at rest; every stage after payload loses it
+            b = session_bias(rff, hold)
+            sb = sb - b
+            dyn = None if dyn is None else dyn - b
+            fric = None if fric is None else fric - b
+            rff = rff - b
         return WrenchStages(raw=raw, payload=pay, session_bias=sb, rff=rff, bias=b, applied=applied,
                             dynamics=dyn, friction=fric)
 
@@ -467,8 +475,8 @@ class OnlineWrenchEstimator:
 
     ``update(q, dq, tau_J)`` returns the final stage (6,) for that sample: the same numbers as the
     offline :meth:`WrenchEstimator.estimate` over the same sequence (tested). The session bias is
-    ``bias`` or, when None, set later with :meth:`set_bias` (e.g. the mean of :attr:`payload_stage`
-    over an initial hold). Only the ``"observer"`` dynamics run online (``"rnea"``'s acceleration
+    ``bias`` or, when None, set later with :meth:`set_bias`: the mean of :meth:`update`'s output over
+    an initial hold while no bias was set, as the offline estimate defines it. Only the ``"observer"`` dynamics run online (``"rnea"``'s acceleration
     filter is the rejected alternative).
     """
 

@@ -29,7 +29,7 @@ def compliance_step_fn(model: Fr3Model, target: Target, *, state: BilateralState
     function and the loop (its ``last`` holds the applied K, tank energy and stop flag).
 
     ``estimator``: the project's wrench estimator (the one the training data were labelled with),
-    run online each cycle with the real period; its session bias is the mean payload stage over the
+    run online each cycle with the real period; its session bias is its mean estimate over the
     first ``bias_hold_s``, after which the estimate feeds the loop's protective stop. The step
     function then exposes ``step_fn.estimate`` (6,) and ``step_fn.fr3_estimate`` (6,), the arm's
     own ``O_F_ext_hat_K`` (or residual) wrench from the state, as a second opinion.
@@ -54,7 +54,7 @@ def compliance_step_fn(model: Fr3Model, target: Target, *, state: BilateralState
             w = online.update(f.q, f.dq, f.tau_J, dt=dt)
             if not mon["biased"]:
                 if s.t - mon["t0"] < bias_hold_s:
-                    mon["acc"] += online.payload_stage
+                    mon["acc"] += w
                     mon["n"] += 1
                 else:
                     online.set_bias(mon["acc"] / max(mon["n"], 1))

@@ -6,7 +6,7 @@ One rollout (:func:`run_rollout`), at the 1 kHz control rate:
    ``N(0, start_jitter_rad)`` from ``seed``, so repeated rollouts of a deterministic policy differ)
    and take a scoring frame of the untouched board;
 2. session bias: hold still for ``bias_hold_s`` (the paper's 1 s) and average the estimated
-   wrench (payload stage); it is subtracted from then on, and from the hold's samples of the
+   wrench; it is subtracted from then on, and from the hold's samples of the
    force history, as the training episodes' whole-session correction does;
 3. policy phase: :class:`~compliance.control.PolicyRunner` queries ``policy_fn(observation)`` every
    ``replan_every`` (3) executed action steps at 30 Hz; the chunk lands ``latency_cycles`` control
@@ -529,8 +529,7 @@ class _LoopEnd:
 
 class RolloutForceEstimate:
     """The rollout's wrench estimate, cycle by cycle: ``estimator`` run online (as the training data
-    were estimated offline), the session bias the mean payload stage over the first ``n_hold``
-    cycles, subtracted from then on and from the hold's samples already in ``f_est`` (n_max, 6), so
+    were estimated offline), the session bias the mean estimate over the first ``n_hold`` cycles, subtracted from then on and from the hold's samples already in ``f_est`` (n_max, 6), so
     the first force history is corrected like the training episodes' whole-session correction."""
 
     def __init__(self, estimator: WrenchEstimator, n_hold: int, f_est: np.ndarray) -> None:
@@ -544,7 +543,7 @@ class RolloutForceEstimate:
         """Estimate (6,) of cycle ``k`` (consecutive cycles from 0), also written to ``f_est[k]``."""
         w = self.online.update(q, dq, tau_J)
         if k < self.n_hold:
-            self._acc += self.online.payload_stage
+            self._acc += w
         elif k == self.n_hold:
             self.bias = self._acc / max(1, self.n_hold)
             self.online.set_bias(self.bias)
