@@ -103,18 +103,37 @@ def _results(data: Path, ids: list[str]) -> tuple[dict, dict]:
     return recordings, labels
 
 
-def _assert_labels_equal(a, b):
+def _assert_same(a, b, path: str) -> None:
+    """Exact equality of nested label values: arrays (NaN equal to NaN), mappings, sequences, objects."""
+    import dataclasses
+
     import numpy as np
 
+    if isinstance(a, np.ndarray):
+        np.testing.assert_array_equal(a, b, err_msg=path)
+    elif isinstance(a, dict):
+        assert a.keys() == b.keys(), path
+        for k in a:
+            _assert_same(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _assert_same(x, y, f"{path}[{i}]")
+    elif dataclasses.is_dataclass(a) or hasattr(a, "__dict__"):
+        assert type(a) is type(b), path
+        fields = [f.name for f in dataclasses.fields(a)] if dataclasses.is_dataclass(a) else list(vars(a))
+        for name in fields:
+            _assert_same(getattr(a, name), getattr(b, name), f"{path}.{name}")
+    elif isinstance(a, float) and a != a:
+        assert b != b, path
+    else:
+        assert a == b, path
+
+
+def _assert_labels_equal(a, b):
     assert a.keys() == b.keys()
     for sid in a:
-        la, lb = a[sid], b[sid]
-        for name in vars(la):
-            va, vb = getattr(la, name), getattr(lb, name)
-            if isinstance(va, np.ndarray):
-                np.testing.assert_array_equal(va, vb, err_msg=f"{sid}.{name}")
-            else:
-                assert va == vb or repr(va) == repr(vb), f"{sid}.{name}"
+        _assert_same(a[sid], b[sid], sid)
 
 
 @pytest.fixture(scope="module")
