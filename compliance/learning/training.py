@@ -75,7 +75,10 @@ PROFILES: dict[str, TrainProfile] = {
                          val_every=100),
     # The reproduction plan on 2 CPU cores: tiny backbone at 64 px, batch 16; the step count is read
     # off the validation loss curve (held-out sessions), where it stops falling.
-    "repro": TrainProfile(steps=3000, batch_size=16, backbone="tiny", save_every=500, log_every=100, val_every=100,
+    # Measured on the demo dataset (6 training, 2 held-out episodes; ours, seed 0): validation loss
+    # 1.55 at step 0, 0.95 at 3000, 0.70 at 10000, 0.65 at 19400, with the training loss below it
+    # from about 15000; 10000 steps take about 5 min per policy with the feature cache (loaded).
+    "repro": TrainProfile(steps=10000, batch_size=16, backbone="tiny", save_every=1000, log_every=250, val_every=250,
                           cpu_threads=1),
     # A CPU-sized profile: tiny random SmolVLM at 64 px, a few minutes per policy on 2 cores.
     "demo": TrainProfile(
