@@ -80,9 +80,11 @@ PROFILES: dict[str, TrainProfile] = {
     # from about 15000; 10000 steps take about 5 min per policy with the feature cache (loaded).
     "repro": TrainProfile(steps=10000, batch_size=16, backbone="tiny", save_every=1000, log_every=250, val_every=250,
                           cpu_threads=1),
-    # A CPU-sized profile: tiny random SmolVLM at 64 px, a few minutes per policy on 2 cores.
+    # A CPU-sized profile: tiny random SmolVLM at 64 px, about 30 s per policy on 2 cores with the
+    # feature cache (the 200 steps it had before the cache took as long). On the demo dataset the
+    # validation loss goes 1.55 -> 1.45 at 200 steps -> 1.15 at 2000, still falling.
     "demo": TrainProfile(
-        steps=200, batch_size=8, backbone="tiny", save_every=50, log_every=10, num_workers=0, val_every=25,
+        steps=2000, batch_size=8, backbone="tiny", save_every=500, log_every=100, num_workers=0, val_every=250,
         cpu_threads=1,
     ),
 }
