@@ -65,6 +65,38 @@ def chain(model, payload, dynamics, train, held):
     return dyn.estimator(model, payload, rff, nf.used_corrected), nf, dyn
 
 
+def label_metrics(rig, demos, est, sigma_f, replay: bool):
+    """Labels from ``est``'s wrench: coverage in contact, fraction of masked-in labels at a bound,
+    and of those the share whose window straddles a stroke reversal; label replay RMS error."""
+    from compliance.session import Phase
+    from hardware.mujoco_fr3.evaluation.replay import replay_labels
+
+    frame = ident.fit_contact_frame(np.concatenate([r["follower.pose"][:, :3] for r in demos]),
+                                    np.concatenate([est.estimate(*inputs(r)[:3], hold=inputs(r)[3]).final[:, :3]
+                                                    for r in demos]))
+    cov, at_bound, at_rev, rms = [], [], [], []
+    for rec in demos:
+        wrench = est.estimate(*inputs(rec)[:3], hold=inputs(rec)[3]).final
+        lab = ident.labels_from_recording(rec, sigma_f=sigma_f, wrench=wrench, contact_frame=frame)
+        phase = np.rint(rec["phase"][lab.frame_index, 0])
+        contact = np.isin(phase, (int(Phase.CONTACT), int(Phase.WIPING)))
+        cov.append(lab.mask[contact].mean(0))
+        lo, hi = np.log(lab.k_bounds[0]), np.log(lab.k_bounds[1])
+        bound = (np.abs(lab.log_k - lo) < 1e-3) | (np.abs(lab.log_k - hi) < 1e-3)
+        at_bound.append(np.where(lab.mask.sum(0) > 0, (bound & lab.mask).sum(0) / np.maximum(lab.mask.sum(0), 1), 0.0))
+        # a stroke reversal inside a label's 300 ms window: the in-plane follower velocity changes sign
+        v = np.gradient(rec["follower.pose"][:, :3] @ lab.contact_R_base[0], rec.t)
+        sgn = np.sign(v)
+        flips = np.concatenate([[0], np.cumsum(np.abs(np.diff(sgn)) > 0)])
+        end = lab.frame_index
+        straddle = flips[end] - flips[np.maximum(end - 300, 0)] > 0
+        b0 = bound[:, 0] & lab.mask[:, 0]
+        at_rev.append(float((b0 & straddle).sum() / max(b0.sum(), 1)))
+        if replay:
+            rms.append(replay_labels(rig, rec, lab).rms_error)
+    return np.mean(cov, 0), np.mean(at_bound, 0), float(np.mean(at_rev)), (float(np.mean(rms)) if rms else None)
+
+
 def mean_10ms(x):
     n = x.shape[0] // 10 * 10
     return x[:n].reshape(-1, 10, x.shape[1]).mean(1)
@@ -121,7 +153,13 @@ def main() -> int:
                 f"{k} " + " ".join(f"{v:.3f}" for v in r[:3]) for k, r in dyn.alternatives.items()))
         print("RFF axes      " + " ".join(a for a, on in zip(AXES, nf.used_corrected) if on))
     rmse, rmse10, nf, dyn, est = results["dynamic (chosen)"]
-    prmse, _, pnf, _, _ = results["paper (static)"]
+    prmse, _, pnf, _, pest = results["paper (static)"]
+    print("\n== labels (contact frame x y z rx ry rz): coverage in contact, masked-in labels at a bound, "
+          "at-bound K_x labels whose window straddles a stroke reversal, label replay RMS error")
+    for name, e, sig in (("paper (static)", pest, pnf.sigma), ("dynamic (chosen)", est, nf.sigma)):
+        cov, bound, rev, rep = label_metrics(rig, demos, e, sig, replay=True)
+        print(f"{name:17s} coverage " + " ".join(f"{v:.2f}" for v in cov) + "  at bound "
+              + " ".join(f"{v:.2f}" for v in bound) + f"  reversal share {rev:.2f}  replay RMS {rep:.2f} N")
     print("\nratios paper / chosen (final stage, in contact): " + " ".join(
         f"{a} {p / c:.2f}x" for a, p, c in zip(AXES[:3], prmse["rff"][:3], rmse["rff"][:3])))
     print("noise floor paper / chosen: " + " ".join(f"{a} {p / c:.2f}x" for a, p, c in zip(AXES[:3], pnf.sigma[:3],
