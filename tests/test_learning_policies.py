@@ -299,7 +299,7 @@ def test_masked_and_constant_log_k_axes_keep_inputs_and_loss_bounded(data):
     """Synthetic labels: rotations all masked, x and y constant (ln 150) with filler 0 where masked."""
     from compliance.learning.training import LOG_K_STD_FLOOR
 
-    meta, stats, _, _ = data
+    _, stats, _, _ = data
     std = np.asarray(stats["action"]["std"])[6:12]
     mean = np.asarray(stats["action"]["mean"])[6:12]
     assert std[0] == pytest.approx(LOG_K_STD_FLOOR) and std[1] == pytest.approx(LOG_K_STD_FLOOR)  # constant axes

@@ -7,7 +7,12 @@ import torch
 from compliance.learning.dataset import export_lerobot_dataset, open_dataset
 from compliance.learning.episode import synthetic_episode
 from compliance.learning.inference import ChunkPredictor
-from compliance.learning.training import TrainConfig, TrainProfile, resolve_policy_name, train_policy
+from compliance.learning.training import (
+    TrainConfig,
+    TrainProfile,
+    resolve_policy_name,
+    train_policy,
+)
 
 REPO = "local/compliance_training"
 TINY = TrainProfile(steps=6, batch_size=4, save_every=3, log_every=2, config_overrides={"num_steps": 2})
@@ -125,11 +130,15 @@ def test_feature_cache_trains_exactly_like_decoding_every_step(dataset, tmp_path
 
 
 def test_cache_batch_equals_the_preprocessed_dataset_items(dataset):
-    from compliance.learning.dataset import chunk_delta_timestamps
-    from compliance.learning.frame_cache import FeatureCacheUnavailable, FrameFeatureCache
-    from compliance.learning.training import build_policy, prepare_batch, training_stats
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from compliance.learning.dataset import chunk_delta_timestamps
+    from compliance.learning.frame_cache import (
+        FeatureCacheUnavailable,
+        FrameFeatureCache,
+    )
+    from compliance.learning.training import build_policy, prepare_batch, training_stats
 
     _, root = dataset
     meta = LeRobotDatasetMetadata(REPO, root=root)
@@ -174,7 +183,8 @@ def test_validation_loss_is_logged_written_and_plotted(dataset, tmp_path):
     assert [s for s, _ in res.val_losses] == [0, 2, 4] and all(np.isfinite(v) for _, v in res.val_losses)
     assert res.final_val_loss == res.val_losses[-1][1]
     assert sum("validation loss" in ln and "8 held-out frames" in ln for ln in lines) == 3
-    rows = list(csv.DictReader(open(res.losses_csv)))
+    with open(res.losses_csv) as f:
+        rows = list(csv.DictReader(f))
     assert [r["step"] for r in rows] == ["1", "2", "3", "4"]
     assert [r["val_loss"] != "" for r in rows] == [False, True, False, True]
     assert float(rows[3]["val_loss"]) == pytest.approx(res.final_val_loss)

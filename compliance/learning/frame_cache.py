@@ -25,7 +25,12 @@ import torch
 from torch import Tensor
 
 from .dataset import ACTION_KEY, FORCE_KEY, MASK_KEY, STATE_KEY, VIDEO_BACKEND
-from .policies.modeling_compliance_smolvla import IMAGE_EMBS_KEY, IMAGE_PAD_KEY, LANG_EMBS_KEY, LANG_PAD_KEY
+from .policies.modeling_compliance_smolvla import (
+    IMAGE_EMBS_KEY,
+    IMAGE_PAD_KEY,
+    LANG_EMBS_KEY,
+    LANG_PAD_KEY,
+)
 
 # A guard against caching a large backbone's image tokens for a large dataset in host memory.
 DEFAULT_MAX_BYTES = 8 * 1024**3

@@ -39,7 +39,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .dataset import ACTION_KEY, FORCE_KEY, MASK_KEY, VIDEO_BACKEND, chunk_delta_timestamps, load_log_k_stats
+from .dataset import (
+    ACTION_KEY,
+    FORCE_KEY,
+    MASK_KEY,
+    VIDEO_BACKEND,
+    chunk_delta_timestamps,
+    load_log_k_stats,
+)
 from .frame_cache import FeatureCacheUnavailable, FrameFeatureCache, evenly_spaced_rows
 from .policies import PAPER_POLICIES, POLICY_TYPES
 
