@@ -97,7 +97,7 @@ class WaitingDaskExecutor(DaskExecutor):
                         resources=get_dask_resource_requirements(step.tags), pure=False,
                     )
             for _, events in dask.distributed.as_completed(list(futures.values()), with_results=True):
-                yield from events
+                yield from pickle.loads(events)
 
     def _cluster(self, job_name: str):
         if self.cluster_type == "existing":
@@ -114,10 +114,11 @@ class WaitingDaskExecutor(DaskExecutor):
 
 
 def _step_on_worker(dependencies, payload: bytes):
-    """Run one step on a Dask worker (``dependencies`` only order the tasks); returns its events."""
+    """Run one step on a Dask worker (``dependencies`` only order the tasks); returns its events,
+    pickled (Dask would otherwise walk the event records to size them)."""
     from dagster_dask.executor import query_on_dask_worker
 
-    return query_on_dask_worker(dependencies, *pickle.loads(payload))
+    return pickle.dumps(query_on_dask_worker(dependencies, *pickle.loads(payload)))
 
 
 def unmet_requirements(address: str, needs: dict[str, dict]) -> list[str]:

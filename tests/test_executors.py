@@ -103,37 +103,42 @@ def _results(data: Path, ids: list[str]) -> tuple[dict, dict]:
     return recordings, labels
 
 
-def _assert_same(a, b, path: str) -> None:
-    """Exact equality of nested label values: arrays (NaN equal to NaN), mappings, sequences, objects."""
+def _assert_same(a, b, path: str, rtol: float = 0.0) -> None:
+    """Equality of nested label values (arrays: NaN equal to NaN, within ``rtol``), mappings, sequences, objects."""
     import dataclasses
 
     import numpy as np
 
     if isinstance(a, np.ndarray):
-        np.testing.assert_array_equal(a, b, err_msg=path)
+        if rtol and a.dtype.kind == "f":
+            np.testing.assert_allclose(a, b, rtol=rtol, atol=0.0, err_msg=path)
+        else:
+            np.testing.assert_array_equal(a, b, err_msg=path)
     elif isinstance(a, dict):
         assert a.keys() == b.keys(), path
         for k in a:
-            _assert_same(a[k], b[k], f"{path}.{k}")
+            _assert_same(a[k], b[k], f"{path}.{k}", rtol)
     elif isinstance(a, (list, tuple)):
         assert len(a) == len(b), path
         for i, (x, y) in enumerate(zip(a, b)):
-            _assert_same(x, y, f"{path}[{i}]")
+            _assert_same(x, y, f"{path}[{i}]", rtol)
     elif dataclasses.is_dataclass(a) or hasattr(a, "__dict__"):
         assert type(a) is type(b), path
         fields = [f.name for f in dataclasses.fields(a)] if dataclasses.is_dataclass(a) else list(vars(a))
         for name in fields:
-            _assert_same(getattr(a, name), getattr(b, name), f"{path}.{name}")
+            _assert_same(getattr(a, name), getattr(b, name), f"{path}.{name}", rtol)
     elif isinstance(a, float) and a != a:
         assert b != b, path
+    elif isinstance(a, float) and rtol:
+        assert abs(a - b) <= rtol * abs(b), path
     else:
         assert a == b, path
 
 
-def _assert_labels_equal(a, b):
+def _assert_labels_equal(a, b, rtol: float = 0.0):
     assert a.keys() == b.keys()
     for sid in a:
-        _assert_same(a[sid], b[sid], sid)
+        _assert_same(a[sid], b[sid], sid, rtol)
 
 
 @pytest.fixture(scope="module")
@@ -239,6 +244,8 @@ def dask_cluster(tmp_path, monkeypatch):
     for k, v in _dask_env(tmp_path / "dask", "").items():
         if k.startswith("FREE_COMPLIANCE_") and k != "FREE_COMPLIANCE_DASK":
             monkeypatch.setenv(k, v)
+    (tmp_path / "worker_tmp").mkdir()
+    monkeypatch.setenv("TMPDIR", str(tmp_path / "worker_tmp"))  # where the workers' recordings are written first
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                       dashboard_address=None) as cluster, Client(cluster) as client:
         yield cluster, client
@@ -272,7 +279,9 @@ def test_campaign_on_a_dask_cluster_matches_in_process(tmp_path, dask_cluster, i
     rec, lab = _results(data, ids)
     for sid in ids:
         assert rec[sid] == rec_ref[sid], f"{sid}: recording differs between Dask and in-process"
-    _assert_labels_equal(lab, lab_ref)
+    # Dask's nanny starts workers with OMP/MKL/OPENBLAS_NUM_THREADS=1 (distributed.nanny.pre-spawn-environ):
+    # BLAS sums in another order than this process, so labels agree to rounding (measured: 4e-15 relative).
+    _assert_labels_equal(lab, lab_ref, rtol=1e-12)
 
 
 def test_unmet_gpu_requirement_is_named(dask_cluster):
@@ -312,25 +321,27 @@ def test_worker_killed_mid_recording_retries_on_the_other(tmp_path, dask_cluster
     home.mkdir()
     (home / "dagster.yaml").write_text("telemetry:\n  enabled: false\n")
     plan = CampaignPlan(calibration_sessions=0, sweeps_per_speed=0, held_out_sweeps_per_speed=0, operators=("op0",),
-                        demonstration_duration_s=12.0, cameras=False)
+                        demonstration_duration_s=30.0, cameras=False)
     storage = ProjectStorage(base_dir=str(data))
     with dg.DagsterInstance.from_config(str(home)) as instance:
         sid = register_plan(plan, storage, instance)[0]
     dest = Path(storage.session_path(sid).path)
     proc = _drive(tmp_path, data, cluster.scheduler_address, [[["recorded_session"], [sid]]], 900)
-    victim = None
+    # Kill the worker once its recording is under way: a .partial MCAP of some size in its temp dir.
+    partial = []
     deadline = time.monotonic() + 600
-    while victim is None and time.monotonic() < deadline and proc.poll() is None:
-        with dg.DagsterInstance.from_config(str(home)) as instance:
-            for run in instance.get_runs():
-                starts = [ev for ev in instance.all_logs(run.run_id) if ev.dagster_event and ev.dagster_event.is_step_start]
-                if starts:
-                    victim = starts[0].dagster_event.pid
-        time.sleep(0.5)
-    if victim is None:
-        pytest.fail(f"no step started: {_finish(proc, 60) if proc.poll() is not None else 'timed out'}")
+    while time.monotonic() < deadline and proc.poll() is None:
+        partial = [p for p in (tmp_path / "worker_tmp").rglob("*.mcap.partial") if p.stat().st_size > 200_000]
+        if partial:
+            break
+        time.sleep(0.05)
+    if not partial:
+        pytest.fail(f"no recording started: {_finish(proc, 60) if proc.poll() is not None else 'timed out'}")
+    with dg.DagsterInstance.from_config(str(home)) as instance:
+        (run,) = instance.get_runs()
+        victim = next(ev.dagster_event.pid for ev in instance.all_logs(run.run_id)
+                      if ev.dagster_event and ev.dagster_event.is_step_start)
     assert victim in worker_pids.values(), (victim, worker_pids)
-    time.sleep(3.0)  # well into the 12 s session
     os.kill(victim, signal.SIGKILL)
     assert not dest.exists()  # nothing half-written where readers look
     results = _finish(proc, 900)
@@ -338,7 +349,7 @@ def test_worker_killed_mid_recording_retries_on_the_other(tmp_path, dask_cluster
     survivor = [pid for pid in worker_pids.values() if pid != victim]
     assert results[0]["pids"] == sorted([victim, *survivor]), (results[0]["pids"], worker_pids)
     rec = read_session(dest)
-    assert rec.complete and rec.n_samples > 10000
+    assert rec.complete and rec.n_samples > 25000
     leftovers = [p.name for p in dest.parent.iterdir() if p.name != dest.name]
     assert not leftovers, leftovers
     print(f"worker pid {victim} killed mid-recording; the step reran on pid {survivor[0]}; recording complete")
