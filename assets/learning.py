@@ -92,7 +92,8 @@ def trained_policies(context: dg.AssetExecutionContext, lerobot_dataset: dict, f
                          profile=training.profile, seed=seed, episodes=lerobot_dataset["split"]["train"],
                          val_episodes=lerobot_dataset["split"].get("val") or None, config_overrides=overrides,
                          device=training.torch_device(), progress=False)
-    threads = limit_torch_threads()  # partitions train side by side: share the cores
+    # Partitions train side by side: share the cores (a profile's own cpu_threads takes precedence on the CPU).
+    threads = config.resolved_profile().cpu_threads or limit_torch_threads()
     result = train_policy(config, log_fn=context.log.info)
     context.add_output_metadata({
         "checkpoint": dg.MetadataValue.path(str(result.checkpoint_dir)),
