@@ -135,10 +135,6 @@ def test_dataset_fails_naming_the_session_without_cameras(chain):
     assert message != "ok" and "cameras" in message and any(sid in message for sid in demos), message
 
 
-@pytest.mark.xfail(strict=True, reason="the estimate reads contact on franky-sim, which has none: the RFF stage adds "
-                   "+1.1 N (fx) and +1.6 N (fz) at rest (the session bias is taken before the RFF correction), "
-                   "at the 2 N contact threshold; and a 16 N transient while the coupling pulls the follower "
-                   "to the leader (1.4 rad/s) gives a contact frame")
 def test_no_contact_means_every_label_masked(chain):
     outcome, _, data, demos = chain
     for sid in demos:
