@@ -54,7 +54,8 @@ def chain(model, payload, dynamics, train, held):
     est0 = dyn.estimator(model, payload)
     q, dq, w = [], [], []
     for r in train:
-        st = est0.estimate(*inputs(r)[:3], hold=inputs(r)[3])
+        q_r, dq_r, tau_r, hold_r = inputs(r)
+        st = est0.estimate(q_r, dq_r, tau_r, hold=hold_r)
         q.append(r["follower.q"])
         dq.append(r["follower.dq"])
         w.append(st.friction)
@@ -71,12 +72,14 @@ def label_metrics(rig, demos, est, sigma_f, replay: bool):
     from compliance.session import Phase
     from hardware.mujoco_fr3.evaluation.replay import replay_labels
 
+    wrenches = []
+    for r in demos:
+        q, dq, tau, hold = inputs(r)
+        wrenches.append(est.estimate(q, dq, tau, hold=hold).final)
     frame = ident.fit_contact_frame(np.concatenate([r["follower.pose"][:, :3] for r in demos]),
-                                    np.concatenate([est.estimate(*inputs(r)[:3], hold=inputs(r)[3]).final[:, :3]
-                                                    for r in demos]))
+                                    np.concatenate([w[:, :3] for w in wrenches]))
     cov, at_bound, at_rev, rms = [], [], [], []
-    for rec in demos:
-        wrench = est.estimate(*inputs(rec)[:3], hold=inputs(rec)[3]).final
+    for rec, wrench in zip(demos, wrenches):
         lab = ident.labels_from_recording(rec, sigma_f=sigma_f, wrench=wrench, contact_frame=frame)
         phase = np.rint(rec["phase"][lab.frame_index, 0])
         contact = np.isin(phase, (int(Phase.CONTACT), int(Phase.WIPING)))
