@@ -98,8 +98,10 @@ def test_profiles():
     cells = list(evaluation_cells(PROFILES["demo"], ["fixed_k", "ours"], [0]))
     assert len(cells) == 4 * (1 + 2)  # ours also frozen
     assert len({c["seed"] for c in cells}) == 4
+    assert len(list(evaluation_cells(PROFILES["repro"], ["hybrid", "ours"], [0]))) == 4 * 4 * (1 + 2)
     full = list(evaluation_cells(PROFILES["full"], ["ours"], [0, 1, 2], frozen_policies=()))
     assert len(full) == 2 * 4 * 3  # 8 per seed over the 2x2 grid, 24 per policy
+    assert len(list(evaluation_cells(PROFILES["full"], ["force_in", "hybrid"], [0]))) == 2 * 4 * 2 * 2
 
 
 def test_force_traces_draw_each_manner_in_its_colour():

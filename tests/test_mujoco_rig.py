@@ -376,3 +376,33 @@ def test_cameras_render_scene_and_wrist():
     assert summary["frames"] == {"scene": 20, "wrist": 20}
     assert [f[0] for f in sink.frames[:2]] == ["scene", "wrist"]
     rig_.disconnect()
+
+
+def test_hidden_leader_meshes_change_no_session_camera_pixel():
+    """The leader's visual meshes are out of every session camera's view: drawing them changes no
+    pixel (at the start posture and in contact), so hiding them only saves render time."""
+    from hardware.mujoco_fr3.scene import LEADER_VISUAL_GROUP
+
+    try:
+        rig_ = MujocoRig(MujocoRigConfig(cameras=[CameraConfig("scene", 96, 96), CameraConfig("wrist", 96, 96)]))
+        rig_.connect()
+    except Exception as exc:  # pragma: no cover - machines without EGL/OSMesa
+        pytest.skip(f"offscreen rendering unavailable: {exc}")
+    m = rig_.model
+    leader = [i for i in range(m.ngeom) if m.body(m.geom_bodyid[i]).name.startswith("leader/")
+              and m.geom_group[i] == LEADER_VISUAL_GROUP]
+    assert len(leader) >= 8 and all(m.geom_type[i] == mujoco.mjtGeom.mjGEOM_MESH for i in leader)
+    renderer = mujoco.Renderer(m, 96, 96)
+    shown, hidden = mujoco.MjvOption(), mujoco.MjvOption()
+    shown.geomgroup[LEADER_VISUAL_GROUP] = 1
+    assert hidden.geomgroup[LEADER_VISUAL_GROUP] == 0  # MuJoCo's default hides it
+    for q in (rig_.postures.start, rig_.postures.null):
+        rig_.reset_posture(q, q, seed=0)
+        for cam in range(m.ncam):
+            imgs = []
+            for opt in (shown, hidden):
+                renderer.update_scene(rig_.data, camera=cam, scene_option=opt)
+                imgs.append(renderer.render().copy())
+            assert np.array_equal(imgs[0], imgs[1]), m.camera(cam).name
+    renderer.close()
+    rig_.disconnect()

@@ -3,8 +3,8 @@
 ``"full"``: 2 rollouts per instruction cell per training seed, i.e. 8 per seed and 24 per policy over 3
 seeds, as DESIGN.md reads the paper (its "n = 8 per cell" and "24 per policy" cannot both hold), 43.5 s
 each (or longer, see below); ``"repro"``: 4 per cell, the reproduction plan on 2 CPU cores; ``"demo"``:
-n = 1 per cell, 64 x 64 policy cameras, so 5 policies x 4 cells plus the frozen-force variants run in
-minutes on 2 CPU cores.
+n = 1 per cell, 64 x 64 policy cameras, so 5 policies x 4 cells plus Ours' frozen-force variant run
+on 2 CPU cores in well under an hour.
 
 Rollout length is never shorter than what the demonstrations of a cell needed: per cell, the latest
 end of wiping over its demonstrations, counted from the end of their initial hold, plus
@@ -38,12 +38,16 @@ class EvalProfile:
     bias_hold_s: float = 1.0
     margin_s: float = 3.0
     """Added to the demonstrations' latest end of wiping (s)."""
+    frozen_policies: tuple[str, ...] = FORCE_POLICIES
+    """Policies also rolled out with a frozen force history (the ablation)."""
 
 
 PROFILES = {
     "full": EvalProfile("full", n_per_cell=2, duration_s=43.5, camera_size=224),
-    "repro": EvalProfile("repro", n_per_cell=4, duration_s=None, camera_size=64),
-    "demo": EvalProfile("demo", n_per_cell=1, duration_s=None, camera_size=64),
+    # On 2 CPU cores the ablation is run for Ours only (what the paper's claim needs); "full" keeps
+    # every force-reading policy.
+    "repro": EvalProfile("repro", n_per_cell=4, duration_s=None, camera_size=64, frozen_policies=("ours",)),
+    "demo": EvalProfile("demo", n_per_cell=1, duration_s=None, camera_size=64, frozen_policies=("ours",)),
 }
 
 
@@ -65,12 +69,15 @@ def cell_durations(demonstrations: Sequence[dict], profile: EvalProfile) -> dict
 
 
 def evaluation_cells(profile: EvalProfile, policies: Sequence[str], seeds: Sequence[int],
-                     frozen_policies: Sequence[str] = FORCE_POLICIES) -> Iterator[dict]:
+                     frozen_policies: Sequence[str] | None = None) -> Iterator[dict]:
     """Every rollout of a campaign: dicts of policy, train seed, referent, manner, frozen, rollout seed.
 
     Rollout seeds are distinct per (train seed, cell, repetition) and shared across policies, so
-    every policy meets the same start postures and sensor noise.
+    every policy meets the same start postures and sensor noise. ``frozen_policies`` (default the
+    profile's) also run with a frozen force history.
     """
+    if frozen_policies is None:
+        frozen_policies = profile.frozen_policies
     for train_seed in seeds:
         for ci, (ref, man) in enumerate(CELLS):
             for rep in range(profile.n_per_cell):

@@ -26,6 +26,13 @@ from compliance.robot_model import fr3_mjcf_path
 from hardware.rig import CameraConfig
 
 ARMS = ("follower", "leader")
+
+#: MuJoCo geom group of the arms' visual meshes.
+ARM_VISUAL_GROUP = 2
+#: The leader's visual meshes: a group MuJoCo's default view options hide. The leader stands
+#: behind the follower, out of every session camera's view, yet its ~230k mesh triangles would
+#: still be rasterized on each CPU render (about 40 % of a 64 px frame's cost).
+LEADER_VISUAL_GROUP = 4
 N_JOINTS = 7
 TIMESTEP = 0.001
 #: Flange (``link8``) position on joint 7's axis (m), as in franka_description.
@@ -301,6 +308,8 @@ def _arm_spec(role: str, mismatch: ModelMismatch, scene: SceneConfig) -> mujoco.
         if g.contype or g.conaffinity:  # collision meshes: only the follower's touch the board
             g.contype = _BIT_LINKS if role == "follower" else 0
             g.conaffinity = 0
+        elif role == "leader" and g.group == ARM_VISUAL_GROUP:
+            g.group = LEADER_VISUAL_GROUP
 
     link7 = spec.body("fr3_link7")
     flange = link7.add_body(name="flange", pos=[0.0, 0.0, FLANGE_Z])
