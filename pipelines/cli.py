@@ -13,9 +13,9 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 from resources.storage import PROJECT_ROOT, default_data_dir
-
 
 # Progress bars speak on the console; Dagster's event log (in the UI) keeps every event.
 QUIET = {"loggers": {"console": {"config": {"log_level": "ERROR"}}}}
@@ -68,33 +68,101 @@ def _materialized_partitions(instance, asset_key) -> set[str]:
     return set(instance.get_materialized_partitions(asset_key))
 
 
-def materialization_stages(defs, exclude=frozenset()):
-    """Assets in dependency order, grouped into runs: consecutive assets sharing a partitions
-    definition (or all unpartitioned) go into one run per partition key. Yields (keys, partitions_def|None)."""
+class Stage(NamedTuple):
+    """One or more Dagster runs: ``keys`` materialized together, once per partition key of
+    ``partitions`` (None: one unpartitioned run), after the stages whose indices are in ``after``."""
+
+    keys: list
+    partitions: object
+    after: frozenset
+
+
+def materialization_stages(defs, exclude=frozenset()) -> list[Stage]:
+    """Assets in dependency order, grouped into stages (a run orders its own steps).
+
+    An asset joins an earlier stage of its partitions definition when that adds no dependency on
+    another stage; an asset that no other member of its stage needs, and that some dependent stage
+    does not need either, gets a stage of its own so that it does not hold that stage back. Stages
+    whose ``after`` sets allow it run side by side; the list is in a valid sequential order.
+    """
     from graphlib import TopologicalSorter
 
     graph = defs.resolve_asset_graph()
     keys = [k for k in graph.get_all_asset_keys() if k not in exclude and graph.get(k).is_materializable]
-    order = TopologicalSorter({k: [p for p in graph.get(k).parent_keys if p in keys] for k in keys})
+    parents = {k: {p for p in graph.get(k).parent_keys if p in keys} for k in keys}
+    children = {k: {c for c in keys if k in parents[c]} for k in keys}
+
+    def descendants(k) -> set:
+        out, todo = set(), [k]
+        while todo:
+            for c in children[todo.pop()]:
+                if c not in out:
+                    out.add(c)
+                    todo.append(c)
+        return out
+
+    groups: list[tuple[list, object]] = []
+
+    def deps(i: int) -> set[int]:
+        mine = set(groups[i][0])
+        return {j for j, (g, _) in enumerate(groups) if j != i and any(parents[k] & set(g) for k in mine)}
+
+    def upstream(i: int) -> set[int]:
+        seen, todo = set(), [i]
+        while todo:
+            for j in deps(todo.pop()):
+                if j not in seen:
+                    seen.add(j)
+                    todo.append(j)
+        return seen
+
+    order = TopologicalSorter({k: sorted(parents[k], key=str) for k in keys})
     order.prepare()
-    stages: list[tuple[list, object]] = []
     while order.is_active():
         ready = sorted(order.get_ready(), key=lambda k: k.to_user_string())
-        by_partitions: dict = {}
         for k in ready:
-            by_partitions.setdefault(graph.get(k).partitions_def, []).append(k)
-        for name, group in by_partitions.items():
-            if stages and stages[-1][1] == name:
-                stages[-1][0].extend(group)  # one run may hold a dependency chain
+            part = graph.get(k).partitions_def
+            need = {i for i, (g, _) in enumerate(groups) if parents[k] & set(g)}
+            home = next((i for i in reversed(range(len(groups)))
+                         if groups[i][1] == part and need <= {i} | upstream(i)), None)
+            if home is None:
+                groups.append(([k], part))
             else:
-                stages.append((group, name))
+                groups[home][0].append(k)
         order.done(*ready)
-    yield from stages
+
+    split = True
+    while split:
+        split = False
+        for i, (g, part) in enumerate(groups):
+            dependents = [j for j in range(len(groups)) if i in deps(j)]
+            for k in g:
+                if len(g) > 1 and not children[k] & set(g) and any(
+                        not descendants(k) & set(groups[j][0]) for j in dependents):
+                    g.remove(k)
+                    groups.insert(i + 1, ([k], part))
+                    split = True
+                    break
+            if split:
+                break
+    return [Stage(g, part, frozenset(deps(i))) for i, (g, part) in enumerate(groups)]
 
 
-def write_report(storage, report_dir: Path, plan_name: str, wall_s: float) -> Path:
+def campaign_started(instance, session_ids) -> float | None:
+    """Unix time of the first recording of ``session_ids`` in ``instance`` (its materialization);
+    None if none is recorded."""
+    import dagster as dg
+
+    recs = instance.fetch_materializations(dg.AssetKey("recorded_session"), limit=10_000).records
+    ts = [r.timestamp for r in recs if r.partition_key in set(session_ids)]
+    return min(ts) if ts else None
+
+
+def write_report(storage, report_dir: Path, plan_name: str, wall_s: float, campaign_wall_s: float | None = None) -> Path:
     """Copy the evaluation's tables, figures and summary.json into ``report_dir`` (e.g.
-    ``docs/results/repro``), with the plan, commit, machine and wall time that made them."""
+    ``docs/results/repro``), with the plan, commit, machine and wall time that made them:
+    ``wall_s`` of this command and ``campaign_wall_s`` since the campaign's first recording (they
+    differ when an earlier command recorded the sessions)."""
     import json
     import platform
     import shutil
@@ -120,7 +188,9 @@ def write_report(storage, report_dir: Path, plan_name: str, wall_s: float) -> Pa
     except ImportError:
         pass
     summary = json.loads(Path(src).read_text())
-    summary.update({"plan": plan_name, "commit": commit, "wall_s": round(wall_s, 1), "machine": machine})
+    campaign_wall_s = wall_s if campaign_wall_s is None else max(wall_s, campaign_wall_s)
+    summary.update({"plan": plan_name, "commit": commit, "wall_s": round(campaign_wall_s, 1),
+                    "command_wall_s": round(wall_s, 1), "machine": machine})
     report_dir.mkdir(parents=True, exist_ok=True)
     art = Path(str(src)).parent
     for f in sorted(art.iterdir()):
@@ -132,9 +202,62 @@ def write_report(storage, report_dir: Path, plan_name: str, wall_s: float) -> Pa
     cmd = f"python -m pipelines.cli demo --plan {plan_name} --report {report_dir}"
     (report_dir / "README.md").write_text(
         f"# Evaluation report: plan `{plan_name}`\n\nMade by `{cmd}` at commit `{commit}` on {machine}, "
-        f"{wall_s / 60:.1f} min wall.\n\n- [tables](tables.md)\n- [summary.json](summary.json)\n"
+        f"{campaign_wall_s / 60:.1f} min wall from the first recording to the report "
+        f"({wall_s / 60:.1f} min in the last command).\n\n- [tables](tables.md)\n- [summary.json](summary.json)\n"
         + "".join(f"- ![{f.stem}]({f.name})\n" for f in sorted(report_dir.glob("*.png"))))
     return report_dir
+
+
+def run_stages(stages: list[Stage], instance, seeds: list[str], term, log_path: Path) -> bool:
+    """Materialize ``stages``, each as soon as the stages it comes after have succeeded (stages
+    without a mutual dependency run side by side, each with its own progress bar). Returns False
+    after printing the errors of the first failed run; stages not yet started are then skipped."""
+    import threading
+    from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+
+    import dagster as dg
+    from tqdm import tqdm
+
+    from pipelines.executors import run_partitions, shared_log_handlers
+
+    print_lock = threading.Lock()
+
+    def one(i: int, stage: Stage) -> bool:
+        part = stage.partitions
+        keys = part.get_partition_keys(dynamic_partitions_store=instance) if part else [None]
+        if isinstance(part, dg.MultiPartitionsDefinition) and "seed" in part.partition_dimension_names:
+            keys = [k for k in keys if k.keys_by_dimension["seed"] in seeds]
+        names = ", ".join(k.to_user_string() for k in stage.keys)
+        with tqdm(total=len(keys), desc=names[:60], unit="partition" if part else "run", leave=True,
+                  file=term) as bar:
+            runs = run_partitions(stage.keys, keys, instance, run_config=QUIET, on_done=lambda r: bar.update())
+        failed = [r for r in runs if not r.success]
+        with print_lock:
+            for r in failed[:1]:
+                print(f"materializing {names} ({r.partition_key or 'unpartitioned'}) failed (run {r.run_id}; "
+                      f"{log_path} has the console):", *r.errors, sep="\n", file=term)
+        return not failed
+
+    done: set[int] = set()
+    ok = True
+    with shared_log_handlers(instance), ThreadPoolExecutor(max_workers=len(stages) or 1,
+                                                           thread_name_prefix="stage") as pool:
+        running: dict = {}
+        while True:
+            if ok:
+                for i, st in enumerate(stages):
+                    if i not in done and i not in running.values() and st.after <= done:
+                        running[pool.submit(one, i, st)] = i
+            if not running:
+                break
+            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                i = running.pop(fut)
+                if fut.result():
+                    done.add(i)
+                else:
+                    ok = False
+    return ok and len(done) == len(stages)
 
 
 def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None = None) -> int:
@@ -179,25 +302,16 @@ def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None 
                 print(f"recording {r.partition_key} failed (run {r.run_id}; `dagster dev -w workspace.yaml` shows it, "
                       f"{log_path} has the console):", *r.errors, sep="\n", file=term)
                 return 1
-        for stage_keys, partitions in materialization_stages(defs, exclude={session_key}):
-            keys = partitions.get_partition_keys(dynamic_partitions_store=instance) if partitions else [None]
-            if isinstance(partitions, dg.MultiPartitionsDefinition) and "seed" in partitions.partition_dimension_names:
-                keys = [k for k in keys if k.keys_by_dimension["seed"] in seeds]
-            names = ", ".join(k.to_user_string() for k in stage_keys)
-            with tqdm(total=len(keys), desc=names[:60], unit="partition" if partitions else "run", leave=True,
-                      file=term) as bar:
-                runs = run_partitions(stage_keys, keys, instance, run_config=QUIET, on_done=lambda r: bar.update())
-            for r in runs:
-                if not r.success:
-                    print(f"materializing {names} ({r.partition_key or 'unpartitioned'}) failed (run {r.run_id}; "
-                          f"{log_path} has the console):", *r.errors, sep="\n", file=term)
-                    return 1
+        if not run_stages(materialization_stages(defs, exclude={session_key}), instance, seeds, term, log_path):
+            return 1
     tables = storage.artifact_path("evaluation_tables", "tables.md")
     if tables.exists():
         print("\n" + tables.read_text())
     wall = time.perf_counter() - started
     if report is not None:
-        print(f"  report:                              {write_report(storage, report, plan_name, wall)}")
+        first = campaign_started(instance, ids)
+        span = None if first is None else time.time() - first
+        print(f"  report:                              {write_report(storage, report, plan_name, wall, span)}")
     print(f"\ndone in {wall:.0f} s")
     print(f"  recordings (MCAP, open in Foxglove): {storage.root / 'sessions'}")
     print(f"  figures and tables:                  {storage.root / 'artifacts'}")

@@ -23,6 +23,7 @@ declares one, wait (the run's event log says so) instead of running on a CPU.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import pickle
@@ -245,15 +246,33 @@ def run_partitions(
         return out
 
     n = max_concurrent or default_concurrency()
-    if n == 1 or len(partition_keys) <= 1:
-        return [one(k) for k in partition_keys]
-    # Each run builds its log manager with the instance's YAML log handlers through
-    # logging.config.dictConfig, which takes every handler's lock: beside another run's logging
-    # that deadlocks. Build them once here and hand the same handlers to every run.
-    handlers = list(instance.get_yaml_python_handlers())
-    instance.get_yaml_python_handlers = lambda: handlers
-    try:
+    with shared_log_handlers(instance):
+        if n == 1 or len(partition_keys) <= 1:
+            return [one(k) for k in partition_keys]
         with ThreadPoolExecutor(max_workers=n, thread_name_prefix="partition-run") as pool:
             return list(pool.map(one, partition_keys))
+
+
+_handlers_lock = threading.Lock()
+_handlers_users: dict[int, int] = {}
+
+
+@contextlib.contextmanager
+def shared_log_handlers(instance: dg.DagsterInstance):
+    """While open (re-entrant, from any thread), every run on ``instance`` gets the same YAML log
+    handlers. Each run builds its log manager with them through logging.config.dictConfig, which
+    takes every handler's lock: beside another run's logging that deadlocks."""
+    with _handlers_lock:
+        users = _handlers_users.get(id(instance), 0)
+        if users == 0:
+            handlers = list(instance.get_yaml_python_handlers())
+            instance.get_yaml_python_handlers = lambda: handlers
+        _handlers_users[id(instance)] = users + 1
+    try:
+        yield
     finally:
-        del instance.get_yaml_python_handlers
+        with _handlers_lock:
+            _handlers_users[id(instance)] -= 1
+            if _handlers_users[id(instance)] == 0:
+                del _handlers_users[id(instance)]
+                del instance.get_yaml_python_handlers

@@ -1,5 +1,6 @@
 """The Dagster code location: graph shape, campaign registration, one partition end to end."""
 
+import contextlib
 import json
 import os
 from pathlib import Path
@@ -185,17 +186,35 @@ def test_demo_stages_follow_dependencies_and_group_by_partitions():
     from pipelines.cli import materialization_stages
 
     graph = defs.resolve_asset_graph()
-    stages = list(materialization_stages(defs, exclude={dg.AssetKey("recorded_session")}))
+    stages = materialization_stages(defs, exclude={dg.AssetKey("recorded_session")})
     seen: set = {dg.AssetKey("recorded_session")}
-    for keys, partitions in stages:
-        for k in keys:
+    stage_of = {k: i for i, st in enumerate(stages) for k in st.keys}
+
+    def upstream(i):
+        out, todo = set(), [i]
+        while todo:
+            for j in stages[todo.pop()].after:
+                out.add(j)
+                todo.append(j)
+        return out
+
+    for i, st in enumerate(stages):
+        assert all(j < i for j in st.after), i  # the list itself is a valid sequential order
+        for k in st.keys:
             node = graph.get(k)
-            assert node.partitions_def == partitions, k
-            # every parent ran in an earlier stage or earlier in this one (a run orders its own steps)
-            assert set(node.parent_keys) <= seen | set(keys), k
-        seen |= set(keys)
+            assert node.partitions_def == st.partitions, k
+            # every parent ran in a stage this one waits for, or earlier in this one (a run orders its steps)
+            assert set(node.parent_keys) <= seen | set(st.keys), k
+            for p in node.parent_keys:
+                if p in stage_of:
+                    assert stage_of[p] == i or stage_of[p] in upstream(i), (k, p)
+        seen |= set(st.keys)
     assert seen == set(graph.get_all_asset_keys())
-    assert dg.AssetKey("payload_calibration") in stages[0][0] and stages[0][1] is None
+    assert any(dg.AssetKey("payload_calibration") in st.keys and st.partitions is None and not st.after
+               for st in stages)
+    # the reference rollouts do not hold the training back, nor the training them
+    ref, train = stage_of[dg.AssetKey("reference_rollouts")], stage_of[dg.AssetKey("trained_policies")]
+    assert ref != train and ref not in upstream(train) and train not in upstream(ref)
 
 
 def test_each_recording_is_decoded_once_until_rewritten(tmp_path):
@@ -312,3 +331,47 @@ def test_demonstrations_without_contact_get_fully_masked_labels_saying_why(tmp_p
         assert lab.mask.shape[0] > 50 and not lab.mask.any()
         assert not lab.mask_terms["contact_frame"].any()
         assert sid in because[sid] and "no contact frame" in because[sid] and "firm contact" in because[sid]
+
+
+def test_run_stages_waits_for_dependencies_runs_independent_stages_together_and_stops_on_failure(monkeypatch, tmp_path):
+    import io
+    import threading
+    import time as _time
+
+    import pipelines.executors as ex
+    from pipelines.cli import Stage, run_stages
+
+    log, active, peak = [], set(), [0]
+    lock = threading.Lock()
+
+    def fake_run_partitions(keys, partition_keys, instance, run_config=None, on_done=None):
+        name = keys[0].to_user_string()
+        with lock:
+            log.append(("start", name))
+            active.add(name)
+            peak[0] = max(peak[0], len(active))
+        _time.sleep(0.2)
+        with lock:
+            active.discard(name)
+            log.append(("end", name))
+        ok = name != "bad"
+        return [ex.PartitionRun(None, f"run-{name}", ok, [] if ok else ["boom"])]
+
+    monkeypatch.setattr(ex, "run_partitions", fake_run_partitions)
+    monkeypatch.setattr(ex, "shared_log_handlers", lambda instance: contextlib.nullcontext())
+    K = dg.AssetKey
+    stages = [Stage([K("a")], None, frozenset()), Stage([K("b")], None, frozenset({0})),
+              Stage([K("c")], None, frozenset({0})), Stage([K("d")], None, frozenset({1, 2}))]
+    assert run_stages(stages, None, ["0"], io.StringIO(), tmp_path / "log")
+    pos = {e: i for i, e in enumerate(log)}
+    assert pos[("end", "a")] < pos[("start", "b")] and pos[("end", "a")] < pos[("start", "c")]
+    assert pos[("end", "b")] < pos[("start", "d")] and pos[("end", "c")] < pos[("start", "d")]
+    assert peak[0] == 2  # b and c side by side
+
+    log.clear()
+    out = io.StringIO()
+    stages = [Stage([K("bad")], None, frozenset()), Stage([K("after_bad")], None, frozenset({0})),
+              Stage([K("free")], None, frozenset())]
+    assert not run_stages(stages, None, ["0"], out, tmp_path / "log")
+    assert ("start", "after_bad") not in log and ("end", "free") in log
+    assert "materializing bad (unpartitioned) failed" in out.getvalue() and "boom" in out.getvalue()
