@@ -23,6 +23,7 @@ from resources.rig import RigResource
 from resources.storage import ProjectStorage, publish_file
 
 ALL_ROLLOUTS = dg.AssetIn("policy_rollouts", metadata={"allow_missing_partitions": True})
+ALL_TRAINED = dg.AssetIn("trained_policies", metadata={"allow_missing_partitions": True})
 POLICY_ORDER = ("replay", "replay_fixed_k", "fixed_k", "fitted_k", "force_in", "hybrid", "ours")
 
 
@@ -256,11 +257,12 @@ def reference_rollouts(context: dg.AssetExecutionContext, recorded_session: dict
 
 
 @dg.asset(group_name="evaluation", ins={"policy_rollouts": ALL_ROLLOUTS, "compliance_labels": ALL_LABELS,
-                                        "recorded_session": ALL_SESSIONS})
+                                        "recorded_session": ALL_SESSIONS, "trained_policies": ALL_TRAINED})
 def evaluation_tables(context: dg.AssetExecutionContext, policy_rollouts: dict[str, list[dict]],
                       reference_rollouts: list[dict], evaluation_protocol: dict,
                       compliance_labels: dict[str, ident.ComplianceLabels],
-                      recorded_session: dict[str, SessionRef], storage: ProjectStorage) -> dict[str, pd.DataFrame]:
+                      recorded_session: dict[str, SessionRef], trained_policies: dict[str, dict],
+                      storage: ProjectStorage) -> dict[str, pd.DataFrame]:
     """The paper's tables (task performance, the instruction chain, manner vs force, frozen-force ablation) with the
     Replay reference rows, a simulator-truth table, figures and summary.json."""
     from compliance.evaluation import report, tables
@@ -273,19 +275,29 @@ def evaluation_tables(context: dg.AssetExecutionContext, policy_rollouts: dict[s
     episodes = [{"manner": recorded_session[sid].spec.manner, "log_k": lab.log_k, "mask": lab.mask}
                 for sid, lab in compliance_labels.items()]
     demonstrated = tables.demonstrated_kx(episodes)
+    by_cell = tables.demonstrated_kx_by_cell(
+        [{**e, "referent": recorded_session[sid].spec.referent} for sid, e in zip(compliance_labels, episodes)])
+    trained = sorted(trained_policies.values(), key=lambda t: (POLICY_ORDER.index(t["policy"])
+                                                                if t["policy"] in POLICY_ORDER else 99, t["seed"]))
     out = {
         "e1_task_performance": tables.table_e1(flat, policies),
         "chain": tables.table_chain(flat, demonstrated, policies),
         "manner_vs_force": tables.table_manner_force(flat, policies),
         "frozen_force_ablation": tables.table_frozen(flat, policies),
         "simulator_truth": tables.table_truth(flat, policies),
+        "per_instruction": tables.table_cells(flat, by_cell, policies),
+        "training": tables.table_training(trained),
         "demonstrations": pd.DataFrame(evaluation_protocol["demonstrations"]),
         "rollouts": tables.results_frame(flat),
     }
     notes = {"e1_task_performance": f"Protective stops (`stops`) counted post hoc: peak estimated force > "
                                     f"{tables.STOP_FORCE_N:.0f} N; `live_stops`: rollouts a live stop ended.",
              "simulator_truth": "From the simulator: ink-grid removal, true contact force and in-contact fraction "
-                                "(|f| > 2 N, 10 ms means) against the estimate's."}
+                                "(|f| > 2 N, 10 ms means) against the estimate's.",
+             "per_instruction": "Live rollouts per instruction cell; `demo_k_x`: the cell's demonstrations (geometric "
+                                "mean of per-episode K_x), `grid_other_pct`: ink removed from the other mark.",
+             "training": "Validation loss on held-out demonstrations; `still_falling`: its minimum is in the last "
+                         "tenth of training (more steps would help)."}
     md = []
     for name, df in out.items():
         storage.write_artifact("evaluation_tables", f"{name}.parquet", df.to_parquet(index=False))
@@ -294,10 +306,14 @@ def evaluation_tables(context: dg.AssetExecutionContext, policy_rollouts: dict[s
     report_md = "\n".join(md)
     storage.write_artifact("evaluation_tables", "tables.md", report_md.encode())
     pngs = report.figures_for(rows, policies)
+    curves = {f"{t['policy']} s{t['seed']}": t.get("val_losses") or [] for t in trained}
+    if any(curves.values()):
+        pngs["validation_loss.png"] = figures.validation_loss_curves(curves)
     meta = {"tables": dg.MetadataValue.md(report_md), "rollouts": len(rows)}
     for fname, png in pngs.items():
         meta[fname.removesuffix(".png")] = png_metadata(storage, "evaluation_tables", fname, png)
     summary = report.summary(flat, demonstrated, policies, plan=evaluation_protocol.get("profile", ""))
+    summary["training"] = out["training"].to_dict(orient="records")
     storage.write_artifact("evaluation_tables", "summary.json", report.dumps(summary).encode())
     context.add_output_metadata(meta)
     return out

@@ -214,3 +214,25 @@ def test_replay_policy_follows_the_demonstration_in_time():
     late = pol({"t": 10.0})
     np.testing.assert_allclose(late["x_eq"][:, 0], t[-1])  # held at the end
     assert "log_k" not in replay_policy(Rec(), None, fallback_log_k=np.zeros(6))({"t": 0.0})
+
+
+def test_cells_and_training_tables_by_hand():
+    from compliance.evaluation.figures import validation_loss_curves
+    from compliance.evaluation.tables import table_cells, table_training
+
+    rows, force, kx = _rows()
+    rows = [{**r, "rms_true": r["rms_est"] - 1.0, "grid_mean_removal": 0.5, "grid_removal_other": 0.0} for r in rows]
+    t = table_cells(rows, {("left", "firmly"): [200.0, 50.0]})
+    assert list(zip(t["referent"], t["manner"])) == [("left", "firmly"), ("left", "normally")]  # frozen left out
+    firm = t.iloc[0]
+    assert firm["n"] == 3 and firm["success_pct"] == pytest.approx(100 * 2 / 3)
+    assert firm["cmd_k_x"] == pytest.approx(np.exp(np.mean(np.log(kx["firmly"]))))
+    assert firm["demo_k_x"] == pytest.approx(100.0)  # geometric mean of 200 and 50
+    assert np.isnan(t.iloc[1]["demo_k_x"]) and firm["rms_true_n"] == pytest.approx(np.mean(force["firmly"]) - 1)
+
+    tr = table_training([{"policy": "ours", "seed": 0, "steps": 1000, "val_losses": [[0, 2.0], [500, 1.0], [1000, 1.2]]},
+                         {"policy": "hybrid", "seed": 0, "steps": 1000, "val_losses": [[0, 2.0], [1000, 0.9]]},
+                         {"policy": "fixed_k", "seed": 0, "steps": 10, "val_losses": []}])
+    assert tr.iloc[0][["val_first", "val_best", "best_step", "val_last"]].tolist() == [2.0, 1.0, 500, 1.2]
+    assert not tr.iloc[0]["still_falling"] and tr.iloc[1]["still_falling"] and np.isnan(tr.iloc[2]["val_best"])
+    assert validation_loss_curves({"ours": [[0, 2.0], [500, 1.0]]})[:4] == b"\x89PNG"

@@ -139,6 +139,22 @@ def grouped_bars(values: Mapping[str, Sequence[float]], labels: Sequence[str], *
     return _png(fig)
 
 
+def validation_loss_curves(curves: Mapping[str, Sequence[Sequence[float]]], *, title: str = "") -> bytes:
+    """Validation loss against training step: ``curves[name]`` a list of (step, loss)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 3.4))
+    for name, c in curves.items():
+        c = np.asarray(c, float).reshape(-1, 2)
+        if c.shape[0]:
+            ax.plot(c[:, 0], c[:, 1], lw=1.2, marker=".", ms=3, label=name)
+    ax.set_xlabel("training step")
+    ax.set_ylabel("validation loss")
+    ax.set_yscale("log")
+    ax.legend()
+    ax.set_title(title or "validation loss (held-out episodes)")
+    return _png(fig)
+
+
 def replay_force(t: np.ndarray, demonstrated: np.ndarray, replayed: np.ndarray, *, title: str = "") -> bytes:
     """Normal contact force of a demonstration and of its label replay through the controller."""
     plt = _plt()

@@ -16,7 +16,11 @@ Input: rollout results (:class:`~hardware.mujoco_fr3.evaluation.rollout.RolloutR
 * :func:`table_frozen`: success live vs frozen force history for the force-taking policies;
 * :func:`table_truth` (beyond the paper): what the simulator knows: ink-grid removal of the
   instructed and of the wrong mark, true RMS contact force and in-contact fraction against the
-  estimated one, contacts of other follower geoms and joint-limit engagement.
+  estimated one, contacts of other follower geoms and joint-limit engagement;
+* :func:`table_cells` (diagnosis): per policy and instruction cell, success, removal of the
+  instructed and of the other mark, commanded against demonstrated K_x, estimated and true force;
+* :func:`table_training`: per trained policy, the validation loss at the start, its best (and at
+  which step) and at the end.
 
 Protective stops are counted as the paper does, post hoc (``peak_est`` > 40 N, column
 ``stops``); ``live_stops`` counts the rollouts a live stop ended (``stopped``), when that
@@ -35,7 +39,8 @@ from compliance.identification.stats import contrast
 from compliance.identification.validation import episode_stiffness
 
 __all__ = ["results_frame", "table_e1", "table_chain", "table_manner_force", "table_frozen", "table_truth",
-           "to_markdown", "contrast", "demonstrated_kx", "STOP_FORCE_N"]
+           "table_cells", "table_training", "to_markdown", "contrast", "demonstrated_kx", "demonstrated_kx_by_cell",
+           "STOP_FORCE_N"]
 
 #: The paper's protective-stop proxy: a rollout whose peak estimated contact force exceeds this (N).
 STOP_FORCE_N = 40.0
@@ -99,6 +104,65 @@ def demonstrated_kx(episodes: Iterable[Mapping[str, Any]], axis: int = 0) -> dic
         if np.isfinite(k):
             out[e["manner"]].append(float(k))
     return out
+
+
+def demonstrated_kx_by_cell(episodes: Iterable[Mapping[str, Any]], axis: int = 0) -> dict[tuple[str, str], list[float]]:
+    """Per-episode demonstrated K of ``axis`` by (referent, manner); ``episodes`` as in
+    :func:`demonstrated_kx` plus ``referent``."""
+    out: dict[tuple[str, str], list[float]] = {}
+    for e in episodes:
+        k = episode_stiffness(e["log_k"], e["mask"])[axis]
+        if np.isfinite(k):
+            out.setdefault((e["referent"], e["manner"]), []).append(float(k))
+    return out
+
+
+def _geo(v) -> float:
+    v = np.asarray(v, float)
+    v = v[np.isfinite(v) & (v > 0)]
+    return float(np.exp(np.log(v).mean())) if v.size else float("nan")
+
+
+def table_cells(results, demonstrated: Mapping[tuple[str, str], Sequence[float]] | None = None,
+                policies: Sequence[str] | None = None) -> pd.DataFrame:
+    """Per policy and (referent, manner) cell, live rollouts: n, success (%), camera and ink-grid
+    removal of the instructed mark and grid removal of the other mark (%), commanded K_x (geometric
+    mean over rollouts) beside the demonstrations' K_x of the cell, RMS estimated and true force (N)."""
+    df = results_frame(results)
+    df = df[~df["frozen"]]
+    demonstrated = demonstrated or {}
+    rows = []
+    for p in _order(policies, df):
+        g = df[df["policy"] == p]
+        for (ref, man), c in g.groupby(["referent", "manner"], sort=True):
+            rows.append({
+                "policy": p, "referent": ref, "manner": man, "n": len(c),
+                "success_pct": 100 * float(c["success"].mean()),
+                "removal_pct": 100 * float(c["removal"].mean()),
+                "grid_removal_pct": 100 * float(c["grid_mean_removal"].mean()) if "grid_mean_removal" in c else np.nan,
+                "grid_other_pct": 100 * float(c["grid_removal_other"].mean()) if "grid_removal_other" in c else np.nan,
+                "cmd_k_x": _geo(c["cmd_k_x"]) if "cmd_k_x" in c else np.nan,
+                "demo_k_x": _geo(demonstrated.get((ref, man), [])),
+                "rms_est_n": float(c["rms_est"].mean()),
+                "rms_true_n": float(c["rms_true"].mean()) if "rms_true" in c else np.nan,
+            })
+    return pd.DataFrame(rows)
+
+
+def table_training(trained: Iterable[Mapping[str, Any]]) -> pd.DataFrame:
+    """Per trained policy (mappings with ``policy``, ``seed``, ``steps``, ``val_losses`` [[step, loss]]):
+    the validation loss at its first and last evaluation, its minimum and the step of it, and
+    ``still_falling`` (the minimum is in the last tenth of training)."""
+    rows = []
+    for t in trained:
+        v = np.asarray(t.get("val_losses") or [], float).reshape(-1, 2)
+        row = {"policy": t["policy"], "seed": int(t["seed"]), "steps": int(t["steps"])}
+        if v.shape[0]:
+            best = int(np.argmin(v[:, 1]))
+            row.update({"val_first": float(v[0, 1]), "val_best": float(v[best, 1]), "best_step": int(v[best, 0]),
+                        "val_last": float(v[-1, 1]), "still_falling": bool(v[best, 0] >= 0.9 * v[-1, 0])})
+        rows.append(row)
+    return pd.DataFrame(rows)
 
 
 def table_chain(results, demonstrated: Mapping[str, Sequence[float]] | None = None,
