@@ -127,3 +127,28 @@ def test_loop_diagonal_gains_and_dropped_fraction_match_reference(fr3):
         d, frac = diagonal_gains(contact_to_base_stiffness(k, R))
         np.testing.assert_allclose(loop.last.K_base, d, rtol=1e-12)
         assert loop.last.dropped_fraction == pytest.approx(frac, rel=1e-9)
+
+
+def test_loop_full_mode_matches_the_generic_controller_path(fr3):
+    """The full mode's rotated-diagonal K and D (no eigensolve) give the torque of the generic
+    compute(): K = R diag(k) R^T per block, D = 2 zeta sqrtm(K), on moving, off-target states."""
+    from compliance.control import CartesianImpedanceController, contact_to_base_stiffness, diagonal_gains
+
+    rng = np.random.default_rng(31)
+    loop = VariableImpedanceLoop(fr3, stiffness_mode="full")
+    ref = CartesianImpedanceController(fr3)
+    R = pin.exp3(rng.normal(size=3))
+    k = rng.uniform([50] * 3 + [5] * 3, [1500] * 3 + [100] * 3)
+    x0 = fr3.tcp_pose(Q_HOME)
+    loop.reset(Q_HOME, k0=k, base_R_contact=R, x_eq=x0)
+    ref.reset(Q_HOME)
+    for i in range(20):
+        q = Q_HOME + rng.normal(0, 0.02, 7)
+        dq = rng.normal(0, 0.1, 7)
+        x_eq = x0 + np.r_[rng.normal(0, 0.003, 3), rng.normal(0, 0.01, 3)]
+        tau = loop.step(q, dq, x_eq, k)
+        K = contact_to_base_stiffness(loop.last.k_applied, R)
+        np.testing.assert_allclose(loop.last.K_base, K, atol=1e-9)
+        tau_ref = ref.compute(q, dq, loop.last.gate.x_eq, K)
+        np.testing.assert_allclose(tau, tau_ref, rtol=1e-9, atol=1e-9)
+        assert loop.last.dropped_fraction == pytest.approx(diagonal_gains(K)[1], rel=1e-9)

@@ -261,23 +261,30 @@ class CartesianImpedanceController:
         R_eq: np.ndarray,
         K: np.ndarray,
         xd_eq: np.ndarray | None = None,
+        D: np.ndarray | None = None,
     ) -> np.ndarray:
         """:meth:`compute` for an equilibrium already split and checked: position (3,) m, rotation (3, 3).
 
         For callers that hold a validated target (the safety gate of
         :class:`~compliance.control.loop.VariableImpedanceLoop`): it skips the pose parsing and the
-        exp/log round trip. ``q``, ``dq`` and ``K`` (6,) diagonal >= 0 are still checked.
+        exp/log round trip. ``q``, ``dq`` and ``K`` (6,) diagonal >= 0 are still checked. A full
+        ``K`` (6, 6) comes with its damping ``D`` (6, 6) = 2 zeta sqrt(K), both symmetric by the
+        caller's construction (e.g. rotated diagonals): only finiteness is checked, no eigensolve.
         """
         q = np.asarray(q, dtype=float)
         dq = np.asarray(dq, dtype=float)
         if q.shape != (N_JOINTS,) or dq.shape != (N_JOINTS,) or not math.isfinite(q @ q + dq @ dq):
             self._check_joint_vector(q, "q")
             self._check_joint_vector(dq, "dq")
+        if D is not None:
+            if K.shape != (6, 6) or D.shape != (6, 6) or not math.isfinite(float(K.sum() + D.sum())):
+                raise ValueError(f"K, D: expected finite (6, 6) matrices, found shapes {K.shape}, {D.shape}")
+            return self._law(q, dq, p_eq, R_eq, K, True, xd_eq, D)
         if K.shape != (6,) or not (K.min() >= 0 and math.isfinite(K @ K)):
             raise ValueError(f"K: expected (6,) finite stiffnesses >= 0, found {K}")
         return self._law(q, dq, p_eq, R_eq, K, False, xd_eq)
 
-    def _law(self, q, dq, p_eq, R_eq, K, full, xd_eq) -> np.ndarray:
+    def _law(self, q, dq, p_eq, R_eq, K, full, xd_eq, D=None) -> np.ndarray:
         """The control law on checked inputs (module docstring); one pass per pinocchio call."""
         c = self.config
         J = pin.computeFrameJacobian(self._model, self._data, q, self._fid, _LWA)  # also updates oMf[tcp]
@@ -310,7 +317,7 @@ class CartesianImpedanceController:
         xd = J @ dq
         ed = -xd if xd_eq is None else self._check_6(xd_eq, "xd_eq") - xd
         if full:
-            wrench = K @ e + damping_from_stiffness(K, c.damping_ratio) @ ed
+            wrench = K @ e + (damping_from_stiffness(K, c.damping_ratio) if D is None else D) @ ed
         else:
             wrench = K * e + (2.0 * c.damping_ratio) * np.sqrt(K) * ed
         tau_task = J.T @ wrench

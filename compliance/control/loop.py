@@ -31,8 +31,6 @@ from compliance.control.safety import GateDecision, SafetyConfig, SafetyGate
 from compliance.control.shaping import (
     ShapingConfig,
     StiffnessShaper,
-    contact_from_base,
-    contact_to_base_stiffness,
 )
 from compliance.robot_model import Fr3Model
 
@@ -139,11 +137,21 @@ class VariableImpedanceLoop:
             p_eq, R_eq = self.gate.held_position_rotation
             tau = self.controller.compute_validated(q, dq, p_eq, R_eq, K, xd_eq)
         else:
-            K = contact_to_base_stiffness(k, self._R)
+            # K = blockdiag(R diag(k) R^T) and its damping 2 zeta sqrt(K) = blockdiag(R diag(2 zeta sqrt(k)) R^T):
+            # the rotation was checked once (set_contact_frame), so no eigensolve and no symmetry test per cycle.
+            R = self._R
+            K = np.zeros((6, 6))
+            K[:3, :3] = (R * k[:3]) @ R.T
+            K[3:, 3:] = (R * k[3:]) @ R.T
+            s = (2.0 * self.controller.config.damping_ratio) * np.sqrt(k)
+            D = np.zeros((6, 6))
+            D[:3, :3] = (R * s[:3]) @ R.T
+            D[3:, 3:] = (R * s[3:]) @ R.T
             d = np.diag(K)
-            total = float(np.sum(K * K))
+            total = float(k @ k)  # ||K||_F^2 = sum k^2 (R orthonormal)
             frac = math.sqrt(max(total - float(d @ d), 0.0) / total) if total > 0 else 0.0
-            tau = self.controller.compute(q, dq, decision.x_eq, K, xd_eq)
+            p_eq, R_eq = self.gate.held_position_rotation
+            tau = self.controller.compute_validated(q, dq, p_eq, R_eq, K, xd_eq, D=D)
         stopped = self.gate.check_force(f_est) if f_est is not None else self.gate.stopped
         self.last = LoopStep(tau, k, K, frac, decision, stopped)
         return tau
