@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
+from scipy.linalg.lapack import dposv
 from scipy.signal import lfilter
 
 from compliance.identification.dynamics import (
@@ -502,6 +503,7 @@ class OnlineWrenchEstimator:
         if dyn is not None:
             self._k, self._k_dt, self._a = dyn.observer_gain, dyn.observer_gain * dyn.dt, 1.0 - dyn.observer_gain * dyn.dt
             self._dt = dyn.dt
+        self._B = np.zeros((N_JOINTS, 1 + self._dyn_on + self._fric_on), order="F")
         self.reset()
 
     def reset(self) -> None:
@@ -530,7 +532,8 @@ class OnlineWrenchEstimator:
         pin.updateFramePlacements(pm, pd)
         Jt = pin.getFrameJacobian(pm, pd, self._tcp, self._lwa)
         tau_pay = np.asarray(tau_J, float) - g
-        cols = [tau_pay]
+        B = self._B  # (7, stages) the joint torques to map to wrenches, one column per stage
+        B[:, 0] = tau_pay
         if self._dyn_on:
             u = tau_pay + pin.computeCoriolisMatrix(pm, pd, q, dq).T @ dq
             p = pin.rnea(pm, pd, q, self._zero, dq) - g
@@ -544,16 +547,19 @@ class OnlineWrenchEstimator:
             else:
                 self._r = a * self._r + self._k * (step * self._u_prev - (p - self._p_prev))
             self._u_prev, self._p_prev = u, p
-            cols.append(self._r)
+            B[:, 1] = self._r
             if self._fric_on:
                 tf = est.friction.torque(dq)
                 self._tf = tf if self._tf is None else a * self._tf + k_dt * self._tf_prev
                 self._tf_prev = tf
-                cols.append(self._tf)
+                B[:, 2] = self._tf
         # one solve for every torque: the damped pseudo-inverse applied to each column
+        # (J J^T + mu^2 I is SPD: a direct LAPACK Cholesky solve, without numpy's per-call overhead)
         JJt = Jt @ Jt.T
         JJt.flat[::7] += self._mu2
-        W = np.linalg.solve(JJt, Jt @ np.column_stack(cols))
+        _, W, info = dposv(JJt, Jt @ B)
+        if info != 0:
+            W = np.linalg.solve(JJt, Jt @ B)
         self.payload_stage = W[:, 0]
         w = W[:, 0] - self.bias
         if self._dyn_on:

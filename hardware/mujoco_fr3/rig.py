@@ -43,6 +43,7 @@ from hardware.mujoco_fr3.torque_sensor import StreamingSensorError, TorqueSensor
 from hardware.rig import ArmState, BilateralState, RigConfig, SimulatedRig, SinkFactory, software_versions
 
 _XYZW = np.array([1, 2, 3, 0])  # MuJoCo wxyz -> xyzw
+_TAU_MAX_BOTH = np.tile(TAU_MAX, 2)  # (14,) follower then leader
 
 
 def _software_version() -> str:
@@ -253,7 +254,7 @@ class MujocoRig(SimulatedRig):
     def step(self) -> None:
         self._check_connected()
         m, d = self.model, self.data
-        np.clip(self._tau_cmd, -np.tile(TAU_MAX, 2), np.tile(TAU_MAX, 2), out=d.ctrl[:14])
+        np.clip(self._tau_cmd, -_TAU_MAX_BOTH, _TAU_MAX_BOTH, out=d.ctrl[:14])
         self.pad.friction(self._normal_force)
         mujoco.mj_step2(m, d)
         self._normal_force = self.pad.normal_force()
