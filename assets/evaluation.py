@@ -18,7 +18,7 @@ from assets.recording import load_recording
 from compliance import identification as ident
 from compliance.evaluation import figures
 from compliance.session import SessionRef
-from resources.compute import GPU_STEP_TAGS
+from resources.compute import GPU_STEP_TAGS, limit_render_threads, limit_torch_threads
 from resources.rig import RigResource
 from resources.storage import ProjectStorage, publish_file
 
@@ -37,6 +37,7 @@ def _simulated_rig(rig_resource, camera_px: int | None):
     """A fresh simulated rig like the resource's, with cameras of ``camera_px`` (None: no cameras)."""
     from hardware.mujoco_fr3.rig import MujocoRig, MujocoRigConfig
 
+    limit_render_threads()
     device = rig_resource.build_rig()
     if not isinstance(device, MujocoRig):
         raise dg.Failure(f"policy rollouts run on the simulated follower; the rig resource is {type(device).__name__}"
@@ -193,6 +194,7 @@ def policy_rollouts(context: dg.AssetExecutionContext, trained_policies: dict, f
     keys = context.partition_key.keys_by_dimension
     policy, seed = keys["policy"], int(keys["seed"])
     profile = _profile(evaluation)
+    threads = limit_torch_threads()  # partitions roll out side by side: share the cores
     predictor = ChunkPredictor(trained_policies["checkpoint"], device="cpu")
     constant_k = np.asarray(fitted_stiffness, float) if policy == "fitted_k" else FIXED_K
     cells = list(evaluation_cells(profile, [policy], [seed]))
@@ -204,7 +206,7 @@ def policy_rollouts(context: dg.AssetExecutionContext, trained_policies: dict, f
                                                              rff_bias_model, free_space_noise_floor),
                                 constant_k=constant_k, contact_R_base=_contact_frame(contact_frames),
                                 storage=storage, folder=f"{policy}-seed{seed}")
-    context.add_output_metadata(meta)
+    context.add_output_metadata({**meta, "torch_threads": threads, "render_threads": limit_render_threads()})
     return rows
 
 

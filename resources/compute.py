@@ -60,3 +60,13 @@ def limit_torch_threads() -> int:
     n = torch_threads_per_step()
     torch.set_num_threads(n)
     return n
+
+
+def limit_render_threads() -> int:
+    """Mesa's CPU rasterizer (llvmpipe) threads for this step's renderers, set before the first
+    OpenGL context: :func:`torch_threads_per_step` of them unless ``LP_NUM_THREADS`` is set.
+    Small policy frames gain nothing from more, and steps side by side would oversubscribe the
+    cores (each also runs torch). Returns the number in effect."""
+    os.environ.setdefault("LP_NUM_THREADS", str(torch_threads_per_step()))
+    return int(os.environ["LP_NUM_THREADS"])
+
