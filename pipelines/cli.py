@@ -208,10 +208,19 @@ def write_report(storage, report_dir: Path, plan_name: str, wall_s: float, campa
     return report_dir
 
 
-def run_stages(stages: list[Stage], instance, seeds: list[str], term, log_path: Path) -> bool:
+def missing_assets(instance, asset_keys, partition_key) -> list:
+    """Those of ``asset_keys`` with no materialization for ``partition_key`` (None: unpartitioned)."""
+    if partition_key is None:
+        return [k for k in asset_keys if instance.get_latest_materialization_event(k) is None]
+    return [k for k in asset_keys if str(partition_key) not in instance.get_materialized_partitions(k)]
+
+
+def run_stages(stages: list[Stage], instance, seeds: list[str], term, log_path: Path, resume: bool = False) -> bool:
     """Materialize ``stages``, each as soon as the stages it comes after have succeeded (stages
     without a mutual dependency run side by side, each with its own progress bar). Returns False
-    after printing the errors of the first failed run; stages not yet started are then skipped."""
+    after printing the errors of the first failed run; stages not yet started are then skipped.
+    ``resume``: only the assets and partitions without a materialization (after a stopped or failed
+    command); the others are kept as they are."""
     import threading
     from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 
@@ -228,9 +237,19 @@ def run_stages(stages: list[Stage], instance, seeds: list[str], term, log_path: 
         if isinstance(part, dg.MultiPartitionsDefinition) and "seed" in part.partition_dimension_names:
             keys = [k for k in keys if k.keys_by_dimension["seed"] in seeds]
         names = ", ".join(k.to_user_string() for k in stage.keys)
-        with tqdm(total=len(keys), desc=names[:60], unit="partition" if part else "run", leave=True,
-                  file=term) as bar:
-            runs = run_partitions(stage.keys, keys, instance, run_config=QUIET, on_done=lambda r: bar.update())
+        todo: dict[tuple, list] = {(*stage.keys,): keys}
+        if resume:
+            todo = {}
+            for key in keys:
+                miss = missing_assets(instance, stage.keys, key)
+                if miss:
+                    todo.setdefault(tuple(miss), []).append(key)
+        runs = []
+        with tqdm(total=sum(map(len, todo.values())), desc=names[:60], unit="partition" if part else "run",
+                  leave=True, file=term) as bar:
+            for asset_keys, part_keys in todo.items():
+                runs += run_partitions(list(asset_keys), part_keys, instance, run_config=QUIET,
+                                       on_done=lambda r: bar.update())
         failed = [r for r in runs if not r.success]
         with print_lock:
             for r in failed[:1]:
@@ -260,7 +279,7 @@ def run_stages(stages: list[Stage], instance, seeds: list[str], term, log_path: 
     return ok and len(done) == len(stages)
 
 
-def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None = None) -> int:
+def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None = None, resume: bool = False) -> int:
     home = ensure_dagster_home()
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -302,7 +321,8 @@ def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None 
                 print(f"recording {r.partition_key} failed (run {r.run_id}; `dagster dev -w workspace.yaml` shows it, "
                       f"{log_path} has the console):", *r.errors, sep="\n", file=term)
                 return 1
-        if not run_stages(materialization_stages(defs, exclude={session_key}), instance, seeds, term, log_path):
+        if not run_stages(materialization_stages(defs, exclude={session_key}), instance, seeds, term, log_path,
+                          resume=resume):
             return 1
     tables = storage.artifact_path("evaluation_tables", "tables.md")
     if tables.exists():
@@ -331,6 +351,9 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--report", type=Path, default=None,
                       help="also write the tables, figures and summary.json into this folder (e.g. docs/results/repro)")
     demo.add_argument("--force", action="store_true", help="re-record sessions already recorded")
+    demo.add_argument("--resume", action="store_true",
+                      help="after a stopped or failed command: materialize only what has no materialization yet "
+                           "(sessions already recorded are always kept unless --force)")
     demo.add_argument("--seeds", default=None, help="training/evaluation seeds, comma separated "
                       "(default: 0 for the demo and repro plans, 0,1,2 for the full plan)")
     args = parser.parse_args(argv)
@@ -339,7 +362,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "demo":
         seeds = (args.seeds or ("0,1,2" if args.plan == "full" else "0")).split(",")
-        return run_demo(args.plan, args.force, [s.strip() for s in seeds], args.report)
+        return run_demo(args.plan, args.force, [s.strip() for s in seeds], args.report, resume=args.resume)
     return 2
 
 

@@ -375,3 +375,30 @@ def test_run_stages_waits_for_dependencies_runs_independent_stages_together_and_
     assert not run_stages(stages, None, ["0"], out, tmp_path / "log")
     assert ("start", "after_bad") not in log and ("end", "free") in log
     assert "materializing bad (unpartitioned) failed" in out.getvalue() and "boom" in out.getvalue()
+
+
+def test_run_stages_resume_runs_only_what_has_no_materialization(monkeypatch, tmp_path):
+    import io
+
+    import pipelines.executors as ex
+    from pipelines.cli import Stage, run_stages
+
+    calls = []
+
+    def fake_run_partitions(keys, partition_keys, instance, run_config=None, on_done=None):
+        calls.append(([k.to_user_string() for k in keys], [str(p) for p in partition_keys]))
+        return [ex.PartitionRun(p, "run", True, []) for p in partition_keys]
+
+    monkeypatch.setattr(ex, "run_partitions", fake_run_partitions)
+    parts = dg.StaticPartitionsDefinition(["p0", "p1"])
+    K = dg.AssetKey
+    with dg.instance_for_test() as instance:
+        instance.report_runless_asset_event(dg.AssetMaterialization(asset_key=K("train"), partition="p0"))
+        instance.report_runless_asset_event(dg.AssetMaterialization(asset_key=K("done")))
+        stages = [Stage([K("done")], None, frozenset()), Stage([K("train"), K("roll")], parts, frozenset()),
+                  Stage([K("tables")], None, frozenset({0, 1}))]
+        assert run_stages(stages, instance, ["0"], io.StringIO(), tmp_path / "log", resume=True)
+        assert sorted(calls) == [(["roll"], ["p0"]), (["tables"], ["None"]), (["train", "roll"], ["p1"])]
+        calls.clear()
+        assert run_stages(stages, instance, ["0"], io.StringIO(), tmp_path / "log")
+        assert len(calls) == 3 and (["train", "roll"], ["p0", "p1"]) in calls
