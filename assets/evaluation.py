@@ -258,13 +258,38 @@ def reference_rollouts(context: dg.AssetExecutionContext, recorded_session: dict
     return rows_all
 
 
+def _pose_diagnostics(rows: list[dict], frame: ident.ContactFrame) -> dict[str, list]:
+    """Adds the closed-loop pose figures to each row (read from its rollout MCAP); returns the
+    TCP-to-board distance traces of the live rollouts by policy, for the figure."""
+    from compliance.evaluation.diagnostics import closed_loop_pose
+    from compliance.session import Phase
+    from hardware.recording.reader import read_session
+
+    traces: dict[str, list] = {}
+    for r in rows:
+        path = r.get("mcap")
+        if not path or not Path(path).exists():
+            continue
+        rec = read_session(path)
+        ch = rec.channels
+        if "truth.intent_pose" not in ch:  # the commanded equilibrium is recorded on the truth channels
+            continue
+        policy_phase = np.rint(ch["phase"][:, 0]) != int(Phase.HOLD)
+        d = closed_loop_pose(rec.t, policy_phase, ch["follower.pose"][:, :3], ch["truth.intent_pose"][:, :3],
+                             frame.contact_R_base, frame.origin)
+        r.update({k: v for k, v in d.items() if not k.startswith("trace_")})
+        if not r["frozen"]:
+            traces.setdefault(r["policy"], []).append((d["trace_t"], d["trace_distance_cm"], r["manner"]))
+    return traces
+
+
 @dg.asset(group_name="evaluation", ins={"policy_rollouts": ALL_ROLLOUTS, "compliance_labels": ALL_LABELS,
                                         "recorded_session": ALL_SESSIONS, "trained_policies": ALL_TRAINED})
 def evaluation_tables(context: dg.AssetExecutionContext, policy_rollouts: dict[str, list[dict]],
                       reference_rollouts: list[dict], evaluation_protocol: dict,
                       compliance_labels: dict[str, ident.ComplianceLabels],
                       recorded_session: dict[str, SessionRef], trained_policies: dict[str, dict],
-                      storage: ProjectStorage) -> dict[str, pd.DataFrame]:
+                      contact_frames: dict[str, ident.ContactFrame], storage: ProjectStorage) -> dict[str, pd.DataFrame]:
     """The paper's tables (task performance, the instruction chain, manner vs force, frozen-force ablation) with the
     Replay reference rows, a simulator-truth table, figures and summary.json."""
     from compliance.evaluation import report, tables
@@ -273,6 +298,8 @@ def evaluation_tables(context: dg.AssetExecutionContext, policy_rollouts: dict[s
     if not rows:
         raise dg.Failure("evaluation_tables: no policy_rollouts partition materialized")
     policies = [p for p in POLICY_ORDER if any(r["policy"] == p for r in rows)]
+    frame = max(contact_frames.values(), key=lambda f: f.n_points)
+    distance_traces = _pose_diagnostics(rows, frame)
     flat = [{k: v for k, v in r.items() if not k.startswith("trace_")} for r in rows]
     episodes = [{"manner": recorded_session[sid].spec.manner, "log_k": lab.log_k, "mask": lab.mask}
                 for sid, lab in compliance_labels.items()]
@@ -288,6 +315,7 @@ def evaluation_tables(context: dg.AssetExecutionContext, policy_rollouts: dict[s
         "frozen_force_ablation": tables.table_frozen(flat, policies),
         "simulator_truth": tables.table_truth(flat, policies),
         "per_instruction": tables.table_cells(flat, by_cell, policies),
+        "closed_loop_pose": tables.table_pose(flat, policies),
         "training": tables.table_training(trained),
         "demonstrations": pd.DataFrame(evaluation_protocol["demonstrations"]),
         "rollouts": tables.results_frame(flat),
@@ -298,6 +326,10 @@ def evaluation_tables(context: dg.AssetExecutionContext, policy_rollouts: dict[s
                                 "(|f| > 2 N, 10 ms means) against the estimate's.",
              "per_instruction": "Live rollouts per instruction cell; `demo_k_x`: the cell's demonstrations (geometric "
                                 "mean of per-episode K_x), `grid_other_pct`: ink removed from the other mark.",
+             "closed_loop_pose": "From each rollout's recording, in the demonstrations' contact frame: fraction of the "
+                                 "policy phase with the TCP within 1 cm of the board, the equilibrium's depth beyond the "
+                                 "board while there (mm; the force), the in-plane stroke span (cm), and the TCP's "
+                                 "displacement from the start of the phase to its end (cm).",
              "training": "Validation loss on held-out demonstrations; `still_falling`: its minimum is in the last "
                          "tenth of training (more steps would help)."}
     md = []
@@ -308,6 +340,8 @@ def evaluation_tables(context: dg.AssetExecutionContext, policy_rollouts: dict[s
     report_md = "\n".join(md)
     storage.write_artifact("evaluation_tables", "tables.md", report_md.encode())
     pngs = report.figures_for(rows, policies)
+    if distance_traces:
+        pngs["board_distance.png"] = figures.board_distance_traces(distance_traces)
     curves = {f"{t['policy']} s{t['seed']}": t.get("val_losses") or [] for t in trained}
     if any(curves.values()):
         pngs["validation_loss.png"] = figures.validation_loss_curves(curves)
@@ -316,6 +350,7 @@ def evaluation_tables(context: dg.AssetExecutionContext, policy_rollouts: dict[s
         meta[fname.removesuffix(".png")] = png_metadata(storage, "evaluation_tables", fname, png)
     summary = report.summary(flat, demonstrated, policies, plan=evaluation_protocol.get("profile", ""))
     summary["training"] = out["training"].to_dict(orient="records")
+    summary["closed_loop_pose"] = out["closed_loop_pose"].to_dict(orient="records")
     storage.write_artifact("evaluation_tables", "summary.json", report.dumps(summary).encode())
     context.add_output_metadata(meta)
     return out

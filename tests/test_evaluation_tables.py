@@ -236,3 +236,47 @@ def test_cells_and_training_tables_by_hand():
     assert tr.iloc[0][["val_first", "val_best", "best_step", "val_last"]].tolist() == [2.0, 1.0, 500, 1.2]
     assert not tr.iloc[0]["still_falling"] and tr.iloc[1]["still_falling"] and np.isnan(tr.iloc[2]["val_best"])
     assert validation_loss_curves({"ours": [[0, 2.0], [500, 1.0]]})[:4] == b"\x89PNG"
+
+
+def test_closed_loop_pose_on_synthetic_geometry():
+    """A TCP that descends 5 cm onto a tilted plane, strokes +-10 cm along the plane's x axis with its
+    equilibrium 8 mm beyond the surface, and returns: every figure known exactly."""
+    from compliance.evaluation.diagnostics import closed_loop_pose
+    from compliance.evaluation.tables import table_pose
+
+    rng = np.random.default_rng(3)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    R = q.T  # rows: contact axes in base coordinates
+    origin = np.array([0.5, 0.0, 0.4])
+    t = np.arange(0, 10, 0.001)
+    policy = t >= 1.0
+    n_off = np.interp(t, [0, 1, 2, 8, 9, 10], [0.05, 0.05, 0.0, 0.0, 0.05, 0.05])
+    u = np.where((t > 2) & (t < 8), 0.1 * np.sin(2 * np.pi * (t - 2) / 2), 0.0)
+    tcp = origin + np.outer(u, R[0]) + np.outer(n_off, -R[2])  # the off-board side is -normal
+    x_eq = tcp + np.outer(np.where(n_off < 0.01, 0.008, 0.0), R[2])  # 8 mm beyond (into the board)
+    d = closed_loop_pose(t, policy, tcp, x_eq, R, origin)
+    at_board = (n_off < 0.01) & policy
+    assert d["near_board_frac"] == pytest.approx(at_board.sum() / policy.sum(), abs=2 / policy.sum())  # a boundary sample
+    assert d["min_distance_cm"] == pytest.approx(0.0, abs=1e-9)
+    assert d["x_eq_depth_mm"] == pytest.approx(8.0, abs=1e-9)
+    span = np.percentile(u[at_board], 95) - np.percentile(u[at_board], 5)
+    assert d["stroke_span_cm"] == pytest.approx(100 * span, rel=1e-9)
+    assert d["end_from_start_cm"] == pytest.approx(0.0, abs=1e-9)
+    assert d["trace_t"][0] == 0.0 and d["trace_distance_cm"][0] == pytest.approx(5.0)
+    stuck = closed_loop_pose(t, policy, np.tile(origin - 0.05 * R[2], (t.size, 1)), x_eq, R, origin)
+    assert stuck["near_board_frac"] == 0.0 and np.isnan(stuck["x_eq_depth_mm"]) and np.isnan(stuck["stroke_span_cm"])
+
+    rows, *_ = _rows()
+    rows = [{**r, **({k: v for k, v in d.items() if not k.startswith("trace")} if r["manner"] == "firmly" else
+                     {k: v for k, v in stuck.items() if not k.startswith("trace")})} for r in rows]
+    tp = table_pose(rows).iloc[0]
+    assert tp["n"] == 6 and tp["x_eq_depth_mm"] == pytest.approx(8.0)  # NaN rollouts left out of the mean
+    assert tp["near_board_frac"] == pytest.approx(d["near_board_frac"] / 2)
+
+
+def test_board_distance_figure():
+    from compliance.evaluation.figures import board_distance_traces
+
+    t = np.linspace(0, 5, 50)
+    png = board_distance_traces({"ours": [(t, 5 - t, "firmly"), (t, 5 - 0.5 * t, "normally")], "replay": [(t, t, "firmly")]})
+    assert png[:4] == b"\x89PNG"

@@ -139,6 +139,29 @@ def grouped_bars(values: Mapping[str, Sequence[float]], labels: Sequence[str], *
     return _png(fig)
 
 
+def board_distance_traces(traces: Mapping[str, Sequence[tuple[np.ndarray, np.ndarray, str]]], *,
+                          near_cm: float = 1.0) -> bytes:
+    """One panel per policy: the TCP's distance to the board plane (cm) over the policy phase of
+    each rollout (``traces[policy]`` a list of (t (N,), distance (N,), manner)), coloured by manner."""
+    plt = _plt()
+    names = list(traces)
+    fig, axes = plt.subplots(len(names), 1, figsize=(8, 1.5 + 1.3 * len(names)), sharex=True, squeeze=False)
+    colours = {"normally": "#3a6fb0", "firmly": "#c0392b"}
+    for ax, name in zip(axes[:, 0], names, strict=True):
+        seen = set()
+        for t, d, manner in traces[name]:
+            ax.plot(t, d, lw=0.8, alpha=0.7, color=colours.get(manner),
+                    label=manner if manner not in seen else None)
+            seen.add(manner)
+        ax.axhline(near_cm, color="0.5", lw=0.8, ls="--")
+        ax.set_ylabel("cm")
+        ax.set_title(name, fontsize=9, loc="left")
+    axes[0, 0].legend(fontsize=8, loc="upper right")
+    axes[-1, 0].set_xlabel("policy time (s)")
+    fig.suptitle("TCP distance to the board plane (dashed: at the board)")
+    return _png(fig)
+
+
 def validation_loss_curves(curves: Mapping[str, Sequence[Sequence[float]]], *, title: str = "") -> bytes:
     """Validation loss against training step: ``curves[name]`` a list of (step, loss)."""
     plt = _plt()

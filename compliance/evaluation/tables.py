@@ -19,6 +19,9 @@ Input: rollout results (:class:`~hardware.mujoco_fr3.evaluation.rollout.RolloutR
   estimated one, contacts of other follower geoms and joint-limit engagement;
 * :func:`table_cells` (diagnosis): per policy and instruction cell, success, removal of the
   instructed and of the other mark, commanded against demonstrated K_x, estimated and true force;
+* :func:`table_pose` (diagnosis): per policy, the closed-loop pose figures of
+  :func:`~compliance.evaluation.diagnostics.closed_loop_pose` (at the board, equilibrium depth,
+  stroke span, end-to-start displacement), means over live rollouts;
 * :func:`table_training`: per trained policy, the validation loss at the start, its best (and at
   which step) and at the end.
 
@@ -39,7 +42,7 @@ from compliance.identification.stats import contrast
 from compliance.identification.validation import episode_stiffness
 
 __all__ = ["results_frame", "table_e1", "table_chain", "table_manner_force", "table_frozen", "table_truth",
-           "table_cells", "table_training", "to_markdown", "contrast", "demonstrated_kx", "demonstrated_kx_by_cell",
+           "table_cells", "table_pose", "table_training", "to_markdown", "contrast", "demonstrated_kx", "demonstrated_kx_by_cell",
            "STOP_FORCE_N"]
 
 #: The paper's protective-stop proxy: a rollout whose peak estimated contact force exceeds this (N).
@@ -146,6 +149,27 @@ def table_cells(results, demonstrated: Mapping[tuple[str, str], Sequence[float]]
                 "rms_est_n": float(c["rms_est"].mean()),
                 "rms_true_n": float(c["rms_true"].mean()) if "rms_true" in c else np.nan,
             })
+    return pd.DataFrame(rows)
+
+
+POSE_COLUMNS = ("near_board_frac", "min_distance_cm", "x_eq_depth_mm", "stroke_span_cm", "end_from_start_cm")
+
+
+def table_pose(results, policies: Sequence[str] | None = None) -> pd.DataFrame:
+    """Per policy (live rollouts with pose figures): n and the mean of each of :data:`POSE_COLUMNS`
+    over the rollouts where it is defined (NaN where none)."""
+    df = results_frame(results)
+    df = df[~df["frozen"]]
+    rows = []
+    for p in _order(policies, df):
+        g = df[df["policy"] == p]
+        if not any(c in g for c in POSE_COLUMNS):
+            continue
+        row = {"policy": p, "n": len(g)}
+        for c in POSE_COLUMNS:
+            v = g[c].astype(float) if c in g else pd.Series(dtype=float)
+            row[c] = float(v.mean()) if v.notna().any() else np.nan
+        rows.append(row)
     return pd.DataFrame(rows)
 
 

@@ -1,0 +1,68 @@
+"""Closed-loop pose diagnostics of a rollout: does the policy reach the board, press, and stroke?
+
+A rollout that removes no ink can fail in different ways: the arm never leaves the start pose, it
+reaches the board but hovers (its equilibrium not beyond the surface, so no force), or it presses
+without stroking (the chunks of opposite stroke directions averaged away). These figures tell them
+apart from the TCP and commanded-equilibrium positions and the contact frame fitted on the
+demonstrations (:class:`~compliance.identification.ContactFrame`), so they apply to real arms too.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["closed_loop_pose", "NEAR_BOARD_M"]
+
+#: TCP within this distance of the board plane (m) counts as "at the board".
+NEAR_BOARD_M = 0.01
+
+
+def closed_loop_pose(t: np.ndarray, policy: np.ndarray, tcp: np.ndarray, x_eq: np.ndarray,
+                     contact_R_base: np.ndarray, origin: np.ndarray, *, near_m: float = NEAR_BOARD_M,
+                     trace_hz: float = 20.0) -> dict:
+    """Pose figures of one rollout's policy phase.
+
+    Args:
+        t: (N,) s; policy: (N,) bool, the policy phase; tcp, x_eq: (N, 3) m, base frame (measured TCP
+            position and the commanded equilibrium's position).
+        contact_R_base: (3, 3) rows the contact axes (x, y in the plane, z the normal) in base
+            coordinates; origin: (3,) m a point of the contact plane (the TCP in firm contact).
+
+    Returns a dict: ``near_board_frac`` (fraction of the policy phase with the TCP within ``near_m``
+    of the plane), ``min_distance_cm``, ``x_eq_depth_mm`` (median depth of the equilibrium beyond
+    the plane while at the board: what makes the force; NaN if never at the board),
+    ``stroke_span_cm`` (largest 5-95 % in-plane extent of the TCP while at the board),
+    ``end_from_start_cm`` (TCP displacement from the start of the phase to its end), and
+    ``trace_t`` / ``trace_distance_cm``: the TCP's distance to the plane at ``trace_hz``. The
+    normal is oriented so that the start of the phase is on the positive side (off the board).
+    """
+    t = np.asarray(t, float)
+    sel = np.asarray(policy, bool)
+    tcp = np.asarray(tcp, float)
+    x_eq = np.asarray(x_eq, float)
+    if tcp.shape != (t.size, 3) or x_eq.shape != (t.size, 3) or sel.shape != t.shape:
+        raise ValueError(f"closed_loop_pose: expected t (N,), policy (N,), tcp and x_eq (N, 3); found {t.shape}, "
+                         f"{sel.shape}, {tcp.shape}, {x_eq.shape}")
+    nan = float("nan")
+    if not sel.any():
+        return {"near_board_frac": 0.0, "min_distance_cm": nan, "x_eq_depth_mm": nan, "stroke_span_cm": nan,
+                "end_from_start_cm": nan, "trace_t": np.zeros(0), "trace_distance_cm": np.zeros(0)}
+    R = np.asarray(contact_R_base, float)
+    rel, rel_eq = tcp[sel] - origin, x_eq[sel] - origin
+    n = R[2] if rel[0] @ R[2] >= 0 else -R[2]
+    dist = rel @ n
+    near = dist < near_m
+    out = {"near_board_frac": float(near.mean()), "min_distance_cm": float(100 * dist.min()),
+           "end_from_start_cm": float(100 * np.linalg.norm(tcp[sel][-1] - tcp[sel][0]))}
+    if near.any():
+        out["x_eq_depth_mm"] = float(1000 * np.median(-(rel_eq[near] @ n)))
+        plane = rel[near] @ R[:2].T
+        out["stroke_span_cm"] = float(100 * np.max(np.percentile(plane, 95, axis=0) - np.percentile(plane, 5, axis=0)))
+    else:
+        out["x_eq_depth_mm"] = out["stroke_span_cm"] = nan
+    ts = t[sel]
+    step = max(1, int(round(1.0 / (trace_hz * max(np.median(np.diff(ts)) if ts.size > 1 else 1.0, 1e-9)))))
+    out["trace_t"] = ts[::step] - ts[0]
+    out["trace_distance_cm"] = 100 * dist[::step]
+    return out
+
