@@ -61,3 +61,27 @@ def test_missing_cameras_are_a_clear_error(demo):
     demo_no_cams = type(demo)(demo.metadata, demo.t, demo.channels, {}, demo.complete)
     with pytest.raises(ValueError, match="cameras .* not recorded"):
         episode_from_session(demo_no_cams, _labels(demo), np.zeros((demo.n_samples, 6)))
+
+
+def test_trim_keeps_motion_onset_to_the_end_of_wiping():
+    from compliance.learning.from_session import _between_hold_and_retract
+    from compliance.session import Phase
+
+    H, A, W, R = int(Phase.HOLD), int(Phase.APPROACH), int(Phase.WIPING), int(Phase.RETRACT)
+    phase = np.array([H, H, A, W, H, W, R, R])  # a HOLD inside the episode stays
+    np.testing.assert_array_equal(_between_hold_and_retract(phase), [0, 0, 1, 1, 1, 1, 0, 0])
+    assert _between_hold_and_retract(np.array([W, W])).all()
+    assert not _between_hold_and_retract(np.array([H, H])).any()
+
+
+def test_trimmed_episode_starts_where_the_hold_ends(demo):
+    from compliance.session import Phase
+
+    labels = _labels(demo)
+    wrench = np.zeros((demo.n_samples, 6))
+    full = episode_from_session(demo, labels, wrench)
+    trimmed = episode_from_session(demo, labels, wrench, trim_hold_and_retract=True)
+    phase = np.rint(demo["phase"][labels.frame_index, 0]).astype(int)
+    n_hold = int(np.argmax(phase != int(Phase.HOLD)))
+    assert n_hold > 0 and len(trimmed.timestamp) < len(full.timestamp)
+    np.testing.assert_allclose(trimmed.state[0], full.state[n_hold])

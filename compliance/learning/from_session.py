@@ -7,6 +7,7 @@ import numpy as np
 from compliance.control.rotations import pose6_from_pose7
 from compliance.identification.labels import ComplianceLabels
 from compliance.learning.episode import CAMERAS, FORCE_HISTORY_LEN, EpisodeFrames
+from compliance.session import Phase
 
 FORCE_HISTORY_S = 0.5
 
@@ -34,13 +35,26 @@ def nearest_frames(camera_t: np.ndarray, t: np.ndarray) -> np.ndarray:
     return j
 
 
+def _between_hold_and_retract(phase: np.ndarray) -> np.ndarray:
+    """(M,) bool: from the first sample past the leading HOLD run to the last before the trailing
+    RETRACT run (all True when there is neither)."""
+    keep = np.ones(phase.size, bool)
+    moving = np.flatnonzero(phase != int(Phase.HOLD))
+    keep[: moving[0] if moving.size else phase.size] = False
+    active = np.flatnonzero(phase != int(Phase.RETRACT))
+    keep[(active[-1] + 1 if active.size else 0):] = False
+    return keep
+
+
 def episode_from_session(recording, labels: ComplianceLabels, wrench: np.ndarray, *,
-                         max_frame_offset_s: float = 0.02) -> EpisodeFrames:
+                         max_frame_offset_s: float = 0.02, trim_hold_and_retract: bool = False) -> EpisodeFrames:
     """One :class:`EpisodeFrames` per label time of a demonstration.
 
     ``recording`` a demonstration ``SessionRecording`` with cameras ``scene`` and ``wrist``;
     ``labels`` its :class:`ComplianceLabels` (30 Hz); ``wrench`` (N, 6) its final estimated wrench
-    (base frame). Raises when a camera is missing or a label has no frame within
+    (base frame). ``trim_hold_and_retract``: leave out the frames of the initial still hold and of
+    the final retract (by the recorded phase), so that the episode runs from motion onset to the end
+    of wiping. Raises when a camera is missing or a label has no frame within
     ``max_frame_offset_s``.
     """
     spec = recording.spec
@@ -58,6 +72,9 @@ def episode_from_session(recording, labels: ComplianceLabels, wrench: np.ndarray
     for cam in CAMERAS:
         ct = recording.cameras[cam].t
         covered &= (t_all >= ct[0] - max_frame_offset_s) & (t_all <= ct[-1] + max_frame_offset_s)
+    if trim_hold_and_retract:
+        phase = np.rint(recording["phase"][idx_all, 0]).astype(int)
+        covered &= _between_hold_and_retract(phase)
     keep = np.flatnonzero(covered)
     if keep.size == 0:
         raise ValueError(f"session {spec.session_id}: no label time lies within the camera streams")
