@@ -38,10 +38,19 @@ class TrainingConfig(dg.ConfigurableResource):
         return None if self.device == "auto" else self.device
 
 
+class DatasetExportConfig(dg.Config):
+    trim_hold_and_retract: bool = True
+    """Episodes run from motion onset to the end of wiping: the initial still hold (there for the
+    session bias) and the final retract are left out. Measured on the reproduction plan: policies
+    trained with them approached the board, turned back to the start pose and stayed there
+    (observations near the board are alike going in and coming out)."""
+
+
 @dg.asset(group_name="learning",
           ins={"compliance_labels": ALL_LABELS, "recorded_session": ALL_SESSIONS, "estimated_wrench": ALL_WRENCH},
           kinds={"lerobot"})
-def lerobot_dataset(context: dg.AssetExecutionContext, compliance_labels: dict[str, ident.ComplianceLabels],
+def lerobot_dataset(context: dg.AssetExecutionContext, config: DatasetExportConfig,
+                    compliance_labels: dict[str, ident.ComplianceLabels],
                     recorded_session: dict[str, SessionRef], estimated_wrench: dict[str, ident.WrenchStages],
                     storage: ProjectStorage) -> dict:
     """LeRobot v3 dataset of the labelled demonstrations: two cameras, state, force history, [x_eq, log K], mask."""
@@ -55,7 +64,8 @@ def lerobot_dataset(context: dg.AssetExecutionContext, compliance_labels: dict[s
     def episodes():
         for sid in sids:
             rec = load_recording(recorded_session[sid])
-            yield episode_from_session(rec, compliance_labels[sid], estimated_wrench[sid].final)
+            yield episode_from_session(rec, compliance_labels[sid], estimated_wrench[sid].final,
+                                       trim_hold_and_retract=config.trim_hold_and_retract)
 
     root = storage.root / "datasets" / REPO_ID.replace("/", "__")
     if getattr(root, "protocol", "") not in ("", "file", "local"):
@@ -68,6 +78,7 @@ def lerobot_dataset(context: dg.AssetExecutionContext, compliance_labels: dict[s
     context.add_output_metadata({
         "root": dg.MetadataValue.path(str(summary.root)),
         "episodes": summary.num_episodes,
+        "trim_hold_and_retract": config.trim_hold_and_retract,
         "frames": summary.num_frames,
         "minutes": round(summary.minutes, 3),
         "size_mb": round(summary.size_bytes / 1e6, 3),
