@@ -252,6 +252,7 @@ def dask_cluster(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1500)  # the driver's own limit is 1200 s; inside the full suite on 2 cores it took over 600 s
 def test_campaign_on_a_dask_cluster_matches_in_process(tmp_path, dask_cluster, in_process_reference):
     """A calibration, sweeps and two demonstrations with their labels, through dagster-dask on a
     two-worker LocalCluster: the partitions spread over both workers and the results equal in-process ones."""
