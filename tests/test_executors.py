@@ -252,7 +252,7 @@ def dask_cluster(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1500)  # the driver's own limit is 1200 s; inside the full suite on 2 cores it took over 600 s
+@pytest.mark.timeout(2700)  # beyond the driver's 2400 s; inside the full suite on 2 cores it took 15-20 min
 def test_campaign_on_a_dask_cluster_matches_in_process(tmp_path, dask_cluster, in_process_reference):
     """A calibration, sweeps and two demonstrations with their labels, through dagster-dask on a
     two-worker LocalCluster: the partitions spread over both workers and the results equal in-process ones."""
@@ -266,7 +266,7 @@ def test_campaign_on_a_dask_cluster_matches_in_process(tmp_path, dask_cluster, i
     with dg.DagsterInstance.from_config(str(home)) as instance:
         assert register_plan(PLAN, ProjectStorage(base_dir=str(data)), instance) == ids
     stages = [[names, _stage_keys(ids, which)] for names, which in UP_TO_LABELS]
-    results = _finish(_drive(tmp_path, data, cluster.scheduler_address, stages, 1200), 1200)
+    results = _finish(_drive(tmp_path, data, cluster.scheduler_address, stages, 2400), 2400)
     assert all(r["success"] for r in results), [(r["key"], r["errors"]) for r in results if not r["success"]]
     by_worker: dict[str, list] = {}
     pid_to_worker = {pid: addr for addr, pid in worker_pids.items()}
