@@ -46,9 +46,12 @@ def _simulated_rig(rig_resource, camera_px: int | None):
     return MujocoRig(MujocoRigConfig(cameras=cams, mismatch_seed=device.config.mismatch_seed))
 
 
+def _best_contact_frame(contact_frames: dict[str, ident.ContactFrame]) -> ident.ContactFrame:
+    return max(contact_frames.values(), key=lambda f: f.n_points)
+
+
 def _contact_frame(contact_frames: dict[str, ident.ContactFrame]) -> np.ndarray:
-    best = max(contact_frames.values(), key=lambda f: f.n_points)
-    return np.asarray(best.contact_R_base, float)
+    return np.asarray(_best_contact_frame(contact_frames).contact_R_base, float)
 
 
 @dg.asset(group_name="evaluation", kinds={"mujoco"})
@@ -298,8 +301,7 @@ def evaluation_tables(context: dg.AssetExecutionContext, policy_rollouts: dict[s
     if not rows:
         raise dg.Failure("evaluation_tables: no policy_rollouts partition materialized")
     policies = [p for p in POLICY_ORDER if any(r["policy"] == p for r in rows)]
-    frame = max(contact_frames.values(), key=lambda f: f.n_points)
-    distance_traces = _pose_diagnostics(rows, frame)
+    distance_traces = _pose_diagnostics(rows, _best_contact_frame(contact_frames))
     flat = [{k: v for k, v in r.items() if not k.startswith("trace_")} for r in rows]
     episodes = [{"manner": recorded_session[sid].spec.manner, "log_k": lab.log_k, "mask": lab.mask}
                 for sid, lab in compliance_labels.items()]
