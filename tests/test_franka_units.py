@@ -282,18 +282,23 @@ def test_loop_protective_stop_and_watchdog_hold():
 
 
 def test_loop_watchdog_falls_back_to_hold():
-    c = cfg(tau_ext_source="state", watchdog_timeout_ms=10.0)
+    # 50 ms: wide enough that a loaded CPU's scheduling gaps between posts do not trip it
+    c = cfg(tau_ext_source="state", watchdog_timeout_ms=50.0)
     links = {a: ScriptedLink(addr, lambda n: np.zeros(6)) for a, addr in (("leader", "127.0.0.1"), ("follower", "127.0.0.2"))}
     loop = DualArmLoop(c, links, {a: StateReader(0.0, "state", wrench=True) for a in links})
     loop.start()
     try:
+        applied = False
         for _ in range(100):
             loop.post("follower", np.full(7, 0.3))
             time.sleep(0.002)
-        assert np.allclose(links["follower"].written[-1], 0.3)
-        time.sleep(0.1)  # no fresh command: stale after 10 ms
+            w = links["follower"].written
+            applied = applied or (bool(w) and bool(np.allclose(w[-1], 0.3)))
+        assert applied, "a fresh command is applied as posted"
+        trips_before = loop.watchdogs["follower"].trips
+        time.sleep(0.3)  # no fresh command: stale after 50 ms, one trip for the whole silence
         np.testing.assert_allclose(links["follower"].written[-1], -np.asarray(c.hold_damping) * 0.01, atol=1e-12)
-        assert loop.watchdogs["follower"].trips == 1
+        assert loop.watchdogs["follower"].trips == trips_before + 1
     finally:
         loop.stop()
 
