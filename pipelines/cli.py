@@ -215,6 +215,22 @@ def missing_assets(instance, asset_keys, partition_key) -> list:
     return [k for k in asset_keys if str(partition_key) not in instance.get_materialized_partitions(k)]
 
 
+def partition_cost(key) -> int:
+    """Relative work of one partition: a policy's rollouts count twice where the evaluation
+    profile also runs them with a frozen force history; everything else once."""
+    from compliance.evaluation.profiles import PROFILES
+
+    dims = getattr(key, "keys_by_dimension", None) or {}
+    profile = PROFILES.get(os.environ.get("FREE_COMPLIANCE_PROFILE", "demo"))
+    return 2 if profile is not None and dims.get("policy") in profile.frozen_policies else 1
+
+
+def longest_first(keys: list) -> list:
+    """``keys`` with the costliest partitions first (stable), so that the longest job does not start
+    last with the other cores idle (on the demo plan: Ours' 8 rollouts against 4 for the others)."""
+    return sorted(keys, key=lambda k: -partition_cost(k))
+
+
 def run_stages(stages: list[Stage], instance, seeds: list[str], term, log_path: Path, resume: bool = False) -> bool:
     """Materialize ``stages``, each as soon as the stages it comes after have succeeded (stages
     without a mutual dependency run side by side, each with its own progress bar). Returns False
@@ -236,6 +252,7 @@ def run_stages(stages: list[Stage], instance, seeds: list[str], term, log_path: 
         keys = part.get_partition_keys(dynamic_partitions_store=instance) if part else [None]
         if isinstance(part, dg.MultiPartitionsDefinition) and "seed" in part.partition_dimension_names:
             keys = [k for k in keys if k.keys_by_dimension["seed"] in seeds]
+        keys = longest_first(keys)
         names = ", ".join(k.to_user_string() for k in stage.keys)
         todo: dict[tuple, list] = {(*stage.keys,): keys}
         if resume:

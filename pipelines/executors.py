@@ -59,6 +59,8 @@ def dask_cluster_config(spec: str | None = None) -> dict:
             raise ValueError(f"{SLURM_ENV}: expected a JSON object of SLURMCluster arguments, found {raw!r} ({err})") from None
         if not isinstance(kwargs, dict):
             raise ValueError(f"{SLURM_ENV}: expected a JSON object of SLURMCluster arguments, found {raw!r}")
+        # SLURMCluster starts no job unless asked: one worker job unless the arguments say otherwise
+        kwargs.setdefault("n_workers", 1)
         return {"slurm": kwargs}
     raise ValueError(f"{DASK_ENV}: expected 'local', 'slurm' or a scheduler address (tcp://host:8786), found {spec!r}")
 

@@ -53,7 +53,10 @@ def test_dask_cluster_settings(monkeypatch):
     monkeypatch.setenv("FREE_COMPLIANCE_CONCURRENCY", "2")
     assert dask_cluster_config("local") == {"local": {"n_workers": 2, "threads_per_worker": 1}}
     monkeypatch.setenv("FREE_COMPLIANCE_SLURM", '{"cores": 8, "memory": "32GB", "job_extra_directives": ["--gres=gpu:1"]}')
-    assert dask_cluster_config("slurm") == {"slurm": {"cores": 8, "memory": "32GB", "job_extra_directives": ["--gres=gpu:1"]}}
+    assert dask_cluster_config("slurm") == {"slurm": {"cores": 8, "memory": "32GB", "job_extra_directives": ["--gres=gpu:1"],
+                                                      "n_workers": 1}}
+    monkeypatch.setenv("FREE_COMPLIANCE_SLURM", '{"n_workers": 4}')
+    assert dask_cluster_config("slurm") == {"slurm": {"n_workers": 4}}
     monkeypatch.setenv("FREE_COMPLIANCE_SLURM", "cores=8")
     with pytest.raises(ValueError, match="FREE_COMPLIANCE_SLURM: expected a JSON object"):
         dask_cluster_config("slurm")
@@ -217,14 +220,15 @@ def _dask_env(data: Path, address: str) -> dict:
     return env
 
 
-def _drive(tmp_path: Path, data: Path, address: str, stages: list, timeout: float):
+def _drive(tmp_path: Path, data: Path, address: str, stages: list, timeout: float, extra_env: dict | None = None):
     home = tmp_path / "dagster_home"
     home.mkdir(exist_ok=True)
     (home / "dagster.yaml").write_text("telemetry:\n  enabled: false\n")
     driver = tmp_path / "drive.py"
     driver.write_text(DASK_DRIVER)
+    env = _dask_env(data, address) | (extra_env or {})
     return subprocess.Popen([sys.executable, str(driver), json.dumps(stages), str(home)], cwd=PROJECT_ROOT,
-                            env=_dask_env(data, address), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def _finish(proc, timeout: float) -> list[dict]:
@@ -354,3 +358,69 @@ def test_worker_killed_mid_recording_retries_on_the_other(tmp_path, dask_cluster
     leftovers = [p.name for p in dest.parent.iterdir() if p.name != dest.name]
     assert not leftovers, leftovers
     print(f"worker pid {victim} killed mid-recording; the step reran on pid {survivor[0]}; recording complete")
+
+
+# SLURM's two commands as dask-jobqueue calls them, run on this machine: ``sbatch script`` starts the
+# job script in its own process group (with SLURM_JOB_ID, the environment exported as SLURM's default
+# --export=ALL does) and prints SLURM's reply; ``scancel id`` ends that group.
+SBATCH_SHIM = """#!/usr/bin/env bash
+set -eu
+id=$(( 1000 + $(find "$SLURM_SHIM_DIR" -name '*.sh' | wc -l) ))
+cp "$1" "$SLURM_SHIM_DIR/$id.sh"
+SLURM_JOB_ID=$id setsid bash "$SLURM_SHIM_DIR/$id.sh" > "$SLURM_SHIM_DIR/slurm-$id.out" 2>&1 < /dev/null &
+echo $! > "$SLURM_SHIM_DIR/$id.pid"
+echo "Submitted batch job $id"
+"""
+SCANCEL_SHIM = """#!/usr/bin/env bash
+for id in "$@"; do
+  echo "$id" >> "$SLURM_SHIM_DIR/cancelled"
+  kill -TERM -- -"$(cat "$SLURM_SHIM_DIR/$id.pid")" 2>/dev/null || true
+done
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_slurm_configuration_records_on_a_job_started_by_sbatch(tmp_path):
+    """``FREE_COMPLIANCE_DASK=slurm``: the executor builds a dask-jobqueue SLURMCluster from
+    ``FREE_COMPLIANCE_SLURM``, submits its worker job with ``sbatch`` (a shim that runs the job script
+    here), the recording step runs on that job's worker, and the job is cancelled at the end."""
+    from hardware.recording import read_session
+
+    shim_bin, jobs = tmp_path / "bin", tmp_path / "jobs"
+    shim_bin.mkdir()
+    jobs.mkdir()
+    for name, text in (("sbatch", SBATCH_SHIM), ("scancel", SCANCEL_SHIM)):
+        (shim_bin / name).write_text(text)
+        (shim_bin / name).chmod(0o755)
+    data = tmp_path / "slurm"
+    home = tmp_path / "dagster_home"
+    home.mkdir()
+    (home / "dagster.yaml").write_text("telemetry:\n  enabled: false\n")
+    plan = CampaignPlan(calibration_sessions=0, sweeps_per_speed=0, held_out_sweeps_per_speed=0, operators=("op0",),
+                        demonstration_duration_s=12.0, cameras=False)
+    storage = ProjectStorage(base_dir=str(data))
+    with dg.DagsterInstance.from_config(str(home)) as instance:
+        sid = register_plan(plan, storage, instance)[0]
+    slurm = {"cores": 1, "processes": 1, "memory": "4GB", "walltime": "00:15:00", "queue": "cpu",
+             "job_extra_directives": ["--gres=gpu:0"], "scheduler_options": {"host": "127.0.0.1"},
+             "local_directory": str(tmp_path / "worker_scratch")}
+    env = {"FREE_COMPLIANCE_SLURM": json.dumps(slurm), "SLURM_SHIM_DIR": str(jobs),
+           "PATH": f"{shim_bin}{os.pathsep}{os.environ['PATH']}"}
+    proc = _drive(tmp_path, data, "slurm", [[["recorded_session"], [sid]]], 600, extra_env=env)
+    results = _finish(proc, 600)
+    assert results[0]["success"], results[0]["errors"]
+    scripts = sorted(jobs.glob("*.sh"))
+    assert len(scripts) == 1, scripts  # one worker job (n_workers defaults to 1)
+    script = scripts[0].read_text()
+    for directive in ("#SBATCH -p cpu", "#SBATCH --cpus-per-task=1", "#SBATCH --mem=", "#SBATCH -t 00:15:00",
+                      "#SBATCH --gres=gpu:0"):
+        assert directive in script, (directive, script)
+    job = scripts[0].stem
+    log = (jobs / f"slurm-{job}.out").read_text()
+    assert "Start worker at" in log, log[-2000:]
+    assert job in (jobs / "cancelled").read_text().split()  # the cluster cancelled its job on closing
+    driver_pid = proc.pid
+    assert results[0]["pids"] and driver_pid not in results[0]["pids"]
+    rec = read_session(Path(storage.session_path(sid).path))
+    assert rec.complete and rec.n_samples > 10000

@@ -402,3 +402,21 @@ def test_run_stages_resume_runs_only_what_has_no_materialization(monkeypatch, tm
         calls.clear()
         assert run_stages(stages, instance, ["0"], io.StringIO(), tmp_path / "log")
         assert len(calls) == 3 and (["train", "roll"], ["p0", "p1"]) in calls
+
+
+def test_policy_partitions_with_a_frozen_force_variant_start_first(monkeypatch):
+    """The partitions that also run the frozen-force rollouts (twice the work) are started first, so
+    on two cores the longest job does not run alone at the end."""
+    from pipelines.cli import longest_first, partition_cost
+
+    monkeypatch.setenv("FREE_COMPLIANCE_PROFILE", "demo")
+    part = dg.MultiPartitionsDefinition({"policy": dg.StaticPartitionsDefinition(["fixed_k", "hybrid", "ours"]),
+                                         "seed": dg.StaticPartitionsDefinition(["0", "1"])})
+    keys = part.get_partition_keys()
+    ordered = longest_first(keys)
+    assert [k.keys_by_dimension["policy"] for k in ordered[:2]] == ["ours", "ours"]
+    assert sorted(map(str, ordered)) == sorted(map(str, keys))
+    assert [partition_cost(k) for k in ordered] == [2, 2, 1, 1, 1, 1]
+    monkeypatch.setenv("FREE_COMPLIANCE_PROFILE", "full")  # all three force policies freeze there
+    assert [k.keys_by_dimension["policy"] for k in longest_first(keys)][-2:] == ["fixed_k", "fixed_k"]
+    assert longest_first(["a", "b"]) == ["a", "b"]  # single-dimension keys keep their order
