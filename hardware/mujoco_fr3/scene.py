@@ -406,6 +406,9 @@ def build_model(
     world.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     world.visual.global_.offwidth = max([640] + [c.width for c in cameras])
     world.visual.global_.offheight = max([480] + [c.height for c in cameras])
+    # No multisampling: on a software GL it was 60 % of a frame (64 px: 48.6 -> 19.6 ms scene,
+    # 56.1 -> 23.2 ms wrist); recordings, policies and scoring all see the same unblended edges.
+    world.visual.quality.offsamples = 0
     world.visual.headlight.ambient = [0.35, 0.35, 0.35]
     world.visual.headlight.diffuse = [0.5, 0.5, 0.5]
 
