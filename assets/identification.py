@@ -9,7 +9,7 @@ import dagster as dg
 import numpy as np
 
 from assets.common import (
-    ALL_LABELS, ALL_SESSIONS, SAME_SESSION, json_metadata, md_table, png_metadata, session_errors,
+    ALL_SESSIONS, SAME_SESSION, json_metadata, md_table, png_metadata, session_errors,
 )
 from assets.recording import load_recording
 from compliance import identification as ident

@@ -110,6 +110,8 @@ def trained_policies(context: dg.AssetExecutionContext, lerobot_dataset: dict, f
         "checkpoint": dg.MetadataValue.path(str(result.checkpoint_dir)),
         "loss_curve": dg.MetadataValue.path(str(result.loss_curve_png)),
         "steps": result.steps,
+        "selected_step": result.selected_step if result.selected_step is not None else -1,
+        "stopped_early": result.stopped_early,
         "torch_threads": threads,
         "final_loss": round(result.final_loss, 5),
         "final_val_loss": round(result.final_val_loss, 5) if result.val_losses else -1.0,
@@ -120,4 +122,5 @@ def trained_policies(context: dg.AssetExecutionContext, lerobot_dataset: dict, f
         "profile": training.profile,
     })
     return {"policy": policy, "seed": seed, "checkpoint": str(result.checkpoint_dir), "steps": result.steps,
+            "selected_step": result.selected_step, "stopped_early": result.stopped_early,
             "final_loss": result.final_loss, "val_losses": [[int(s), float(v)] for s, v in result.val_losses]}

@@ -100,6 +100,39 @@ def label_metrics(rig, demos, est, sigma_f, replay: bool):
     return np.mean(cov, 0), np.mean(at_bound, 0), float(np.mean(at_rev)), (float(np.mean(rms)) if rms else None)
 
 
+def stiction_split(est, demos, v_stick: float | None = None) -> None:
+    """In-contact RMSE of the final stage split by joint stiction: samples where some joint with
+    Coulomb friction turns slower than the friction model's tanh width (its friction torque is
+    anywhere in [-F_c, F_c], set by the constraint, not by the velocity) against samples where every
+    such joint slides. If the error lives in the sticking samples, no velocity model removes it."""
+    fr = est.friction
+    if fr is None:
+        return
+    v_stick = fr.v_smooth if v_stick is None else v_stick
+    big = np.abs(fr.coulomb) > 0.05  # N m
+    parts = {"sliding": [], "sticking": [], "all, vs truth low-passed by the observer": []}
+    lowpass = ident.ObserverFilter(est.dynamics.observer_gain, est.dynamics.dt)
+    for rec in demos:
+        q, dq, tau, hold = inputs(rec)
+        truth = rec["truth.contact_wrench"]
+        contact = np.linalg.norm(truth[:, :3], axis=1) > 0.5
+        final = est.estimate(q, dq, tau, hold=hold).final
+        err = final - truth
+        stick = (np.abs(dq[:, big]) < v_stick).any(1)
+        parts["sticking"].append(err[contact & stick])
+        parts["sliding"].append(err[contact & ~stick])
+        # the observer is a first-order filter of bandwidth K: what it can follow at best
+        parts["all, vs truth low-passed by the observer"].append((final - lowpass.filter(truth))[contact])
+    n = {k: sum(len(e) for e in v) for k, v in parts.items()}
+    total = n["sliding"] + n["sticking"]
+    print(f"\n== chosen estimator, in contact, by joint stiction (|dq| < {v_stick:g} rad/s on a joint with "
+          f"Coulomb friction > 0.05 N m)")
+    print("samples       share" + "".join(f"{a:>8s}" for a in AXES))
+    for k, v in parts.items():
+        e = np.concatenate(v) if n[k] else np.zeros((1, 6))
+        print(f"{k:13s} {n[k] / max(total, 1):5.2f}" + "".join(f"{x:8.3f}" for x in np.sqrt(np.mean(e ** 2, 0))))
+
+
 def mean_10ms(x):
     n = x.shape[0] // 10 * 10
     return x[:n].reshape(-1, 10, x.shape[1]).mean(1)
@@ -108,6 +141,8 @@ def mean_10ms(x):
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--observer-gain", type=float, default=None,
+                    help="momentum-observer gain K (1/s) of the chosen estimator (default: DynamicsConfig's)")
     args = ap.parse_args()
     t0 = time.perf_counter()
     rig = MujocoRig(MujocoRigConfig(cameras=[]))
@@ -127,7 +162,9 @@ def main() -> int:
     poses = ident.static_pose_means_from_recording(calib)
     payload = ident.identify_payload(model, poses.q, poses.tau)
     results = {}
-    for name, dyn_cfg in (("dynamic (chosen)", ident.DynamicsConfig()), ("paper (static)", None)):
+    chosen = ident.DynamicsConfig() if args.observer_gain is None else ident.DynamicsConfig(observer_gain=args.observer_gain)
+    print(f"chosen estimator: momentum observer, gain {chosen.observer_gain:g} /s")
+    for name, dyn_cfg in (("dynamic (chosen)", chosen), ("paper (static)", None)):
         est, nf, dyn = chain(model, payload, dyn_cfg, train, held)
         err = {st: [] for st in ident.STAGES}
         err10 = []
@@ -157,6 +194,7 @@ def main() -> int:
         print("RFF axes      " + " ".join(a for a, on in zip(AXES, nf.used_corrected) if on))
     rmse, rmse10, nf, dyn, est = results["dynamic (chosen)"]
     prmse, _, pnf, _, pest = results["paper (static)"]
+    stiction_split(est, demos)
     print("\n== labels (contact frame x y z rx ry rz): coverage in contact, masked-in labels at a bound, "
           "at-bound K_x labels whose window straddles a stroke reversal, label replay RMS error")
     for name, e, sig in (("paper (static)", pest, pnf.sigma), ("dynamic (chosen)", est, nf.sigma)):

@@ -230,11 +230,13 @@ def test_cells_and_training_tables_by_hand():
     assert firm["demo_k_x"] == pytest.approx(100.0)  # geometric mean of 200 and 50
     assert np.isnan(t.iloc[1]["demo_k_x"]) and firm["rms_true_n"] == pytest.approx(np.mean(force["firmly"]) - 1)
 
-    tr = table_training([{"policy": "ours", "seed": 0, "steps": 1000, "val_losses": [[0, 2.0], [500, 1.0], [1000, 1.2]]},
+    tr = table_training([{"policy": "ours", "seed": 0, "steps": 1000, "val_losses": [[0, 2.0], [500, 1.0], [1000, 1.2]],
+                          "selected_step": 500, "stopped_early": True},
                          {"policy": "hybrid", "seed": 0, "steps": 1000, "val_losses": [[0, 2.0], [1000, 0.9]]},
                          {"policy": "fixed_k", "seed": 0, "steps": 10, "val_losses": []}])
     assert tr.iloc[0][["val_first", "val_best", "best_step", "val_last"]].tolist() == [2.0, 1.0, 500, 1.2]
     assert not tr.iloc[0]["still_falling"] and tr.iloc[1]["still_falling"] and np.isnan(tr.iloc[2]["val_best"])
+    assert tr.iloc[0]["selected_step"] == 500 and tr.iloc[0]["stopped_early"] and np.isnan(tr.iloc[1]["selected_step"])
     assert validation_loss_curves({"ours": [[0, 2.0], [500, 1.0]]})[:4] == b"\x89PNG"
 
 

@@ -68,7 +68,7 @@ def test_train_checkpoint_resume_and_predict(dataset, tmp_path):
     # Inference from raw observations equals the policy on the same preprocessed batch: feed the
     # predictor the dataset's own (decoded) frame as uint8, so both paths see identical inputs.
     predictor = ChunkPredictor(full.checkpoint_dir, device="cpu")
-    ep, f = eps[1], 7
+    _ep, f = eps[1], 7
     item = open_dataset(root, REPO)[40 + f]
     images = {cam: np.rint(item[f"observation.images.{cam}"].permute(1, 2, 0).numpy() * 255).astype(np.uint8)
               for cam in ("scene", "wrist")}
@@ -213,3 +213,45 @@ def test_feature_cache_falls_back_when_the_vlm_is_trained(dataset, tmp_path):
     assert res.steps == 2 and any("decoding images at every step" in ln and "vision_model" in ln for ln in lines)
     with pytest.raises(ValueError, match="vision_model has trainable parameters"):
         train("force_in", root, tmp_path / "forced", prof, feature_cache=True)
+
+
+def test_training_stops_on_a_validation_plateau_and_hands_on_the_best_checkpoint(dataset, tmp_path, monkeypatch):
+    """Scripted validation losses: the best is at step 4, nothing improves by 1 % for the 4 steps of
+    patience after it, so training stops at step 8 and hands on step 4's checkpoint; a resume does
+    not train past the plateau."""
+    import compliance.learning.training as tr
+
+    _, root = dataset
+    script = {0: 1.0, 2: 0.8, 4: 0.5, 6: 0.498, 8: 0.52, 10: 0.3}
+    seen = []
+
+    def scripted(policy, batches, rows, noise, time, batch_size):
+        step = len(seen) * 2
+        seen.append(step)
+        return script[step]
+
+    monkeypatch.setattr(tr, "_validation_loss", scripted)
+    prof = TrainProfile(steps=20, batch_size=4, save_every=10, log_every=10, val_every=2, val_frames=8,
+                        config_overrides={"num_steps": 2}, cpu_threads=1, select="best_val", patience_steps=4)
+    lines = []
+    res = train("fixed_k", root, tmp_path / "plateau", prof, seed=0, episodes=[0, 1], val_episodes=[2],
+                log_fn=lines.append, device="cpu")
+    assert res.stopped_early and res.steps == 8 and seen == [0, 2, 4, 6, 8]
+    assert res.selected_step == 6  # lowest value (0.498), though not 1 % below step 4's
+    assert res.checkpoint_dir == tmp_path / "plateau" / "checkpoints" / "000006" / "pretrained_model"
+    assert (tmp_path / "plateau" / "checkpoints" / "last").read_text() == "000008"
+    assert any("stopping at step 8" in ln for ln in lines)
+    a = ChunkPredictor(res.checkpoint_dir, device="cpu").policy.state_dict()
+    b = ChunkPredictor(tmp_path / "plateau" / "checkpoints" / "000008" / "pretrained_model", device="cpu").policy.state_dict()
+    assert any(not torch.equal(a[k], b[k]) for k in a)  # the handed-on weights are step 6's, not the last
+
+    again = train("fixed_k", root, tmp_path / "plateau", prof, seed=0, episodes=[0, 1], val_episodes=[2],
+                  resume=True, log_fn=lines.append, device="cpu")
+    assert again.steps == 8 and again.stopped_early and again.selected_step == 6 and seen == [0, 2, 4, 6, 8]
+
+
+def test_profile_rejects_bad_selection_settings():
+    with pytest.raises(ValueError, match="select: expected 'last' or 'best_val'"):
+        TrainProfile(steps=2, batch_size=2, select="best")
+    with pytest.raises(ValueError, match=r"patience_steps: expected >= val_every \(50\)"):
+        TrainProfile(steps=2, batch_size=2, patience_steps=10)

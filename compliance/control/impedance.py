@@ -230,7 +230,6 @@ class CartesianImpedanceController:
             K: base-frame stiffness, (6,) diagonal [N/m x3, N m/rad x3] or (6, 6) symmetric PSD.
             xd_eq: equilibrium twist [v, w] (6,) m/s, rad/s in the base frame; None -> zero.
         """
-        c = self.config
         q = np.asarray(q, dtype=float)
         dq = np.asarray(dq, dtype=float)
         if q.shape != (N_JOINTS,) or dq.shape != (N_JOINTS,) or not math.isfinite(q @ q + dq @ dq):

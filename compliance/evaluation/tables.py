@@ -176,11 +176,14 @@ def table_pose(results, policies: Sequence[str] | None = None) -> pd.DataFrame:
 def table_training(trained: Iterable[Mapping[str, Any]]) -> pd.DataFrame:
     """Per trained policy (mappings with ``policy``, ``seed``, ``steps``, ``val_losses`` [[step, loss]]):
     the validation loss at its first and last evaluation, its minimum and the step of it, and
-    ``still_falling`` (the minimum is in the last tenth of training)."""
+    ``still_falling`` (the minimum is in the last tenth of training); ``selected_step`` (the
+    checkpoint evaluated) and ``stopped_early`` (by the validation plateau) where recorded."""
     rows = []
     for t in trained:
         v = np.asarray(t.get("val_losses") or [], float).reshape(-1, 2)
         row = {"policy": t["policy"], "seed": int(t["seed"]), "steps": int(t["steps"])}
+        if t.get("selected_step") is not None:
+            row.update({"selected_step": int(t["selected_step"]), "stopped_early": bool(t.get("stopped_early"))})
         if v.shape[0]:
             best = int(np.argmin(v[:, 1]))
             row.update({"val_first": float(v[0, 1]), "val_best": float(v[best, 1]), "best_step": int(v[best, 0]),

@@ -74,6 +74,19 @@ class TrainProfile:
     # backbone gains little from more, and on a shared 2-core machine two spinning OpenMP threads
     # ran a step 10x slower than one (570-770 vs 17-90 ms, loaded).
     cpu_threads: int | None = None
+    # Which checkpoint the run hands on: "last", or "best_val" (the lowest validation loss, saved
+    # when it is reached; needs validation episodes, else the last). ``patience_steps``: stop once
+    # the validation loss has not improved by ``min_improvement`` (relative) for that many steps.
+    select: str = "last"
+    patience_steps: int | None = None
+    min_improvement: float = 0.01
+
+    def __post_init__(self) -> None:
+        if self.select not in ("last", "best_val"):
+            raise ValueError(f"TrainProfile.select: expected 'last' or 'best_val', found {self.select!r}")
+        if self.patience_steps is not None and self.patience_steps < self.val_every:
+            raise ValueError(f"TrainProfile.patience_steps: expected >= val_every ({self.val_every}), "
+                             f"found {self.patience_steps}")
 
 
 PROFILES: dict[str, TrainProfile] = {
@@ -81,12 +94,14 @@ PROFILES: dict[str, TrainProfile] = {
     "full": TrainProfile(steps=2500, batch_size=64, backbone="smolvlm2-500m", save_every=500, log_every=25, num_workers=4,
                          val_every=100),
     # The reproduction plan on 2 CPU cores: tiny backbone at 64 px, batch 16; the step count is read
-    # off the validation loss curve (held-out sessions), where it stops falling.
+    # off the validation loss curve (held-out sessions): training stops once it has not improved by
+    # 1 % for 4000 steps (at most 30000) and hands on the checkpoint of its lowest value.
     # Measured on the demo dataset (6 training, 2 held-out episodes; ours, seed 0): validation loss
     # 1.55 at step 0, 0.95 at 3000, 0.70 at 10000, 0.65 at 19400, with the training loss below it
-    # from about 15000; 10000 steps take about 5 min per policy with the feature cache (loaded).
-    "repro": TrainProfile(steps=10000, batch_size=16, backbone="tiny", save_every=1000, log_every=250, val_every=250,
-                          cpu_threads=1),
+    # from about 15000; on the reproduction plan (48 demonstrations) it still fell at 10000 steps
+    # (ours 1.83 -> 0.71). 10000 steps take about 5 min per policy with the feature cache (loaded).
+    "repro": TrainProfile(steps=30000, batch_size=16, backbone="tiny", save_every=1000, log_every=250, val_every=250,
+                          cpu_threads=1, select="best_val", patience_steps=4000),
     # A CPU-sized profile: tiny random SmolVLM at 64 px, about 30 s per policy on 2 cores with the
     # feature cache (the 200 steps it had before the cache took as long). On the demo dataset the
     # validation loss goes 1.55 -> 1.45 at 200 steps -> 1.15 at 2000, still falling.
@@ -197,6 +212,10 @@ class TrainResult:
     resumed_from: int | None = None
     val_losses: list[tuple[int, float]] = field(default_factory=list)
     losses_csv: Path | None = None
+    selected_step: int | None = None
+    """Step of the checkpoint handed on (``checkpoint_dir``): the last, or the best validation loss."""
+    stopped_early: bool = False
+    """Stopped by ``patience_steps`` before ``steps``."""
 
     @property
     def final_loss(self) -> float:
@@ -329,7 +348,21 @@ def _last_checkpoint(out_dir: Path) -> Path | None:
     return ckpt if (ckpt / "training_state.pt").is_file() else None
 
 
-def _save_checkpoint(out_dir, step, policy, pre, post, optimizer, losses, val_losses) -> Path:
+def _best_checkpoint(out_dir: Path) -> Path | None:
+    pointer = out_dir / "checkpoints" / "best"
+    if not pointer.is_file():
+        return None
+    ckpt = out_dir / "checkpoints" / pointer.read_text().strip()
+    return ckpt if (ckpt / "training_state.pt").is_file() else None
+
+
+def _point(ckpt_root: Path, name: str, target: str) -> None:
+    tmp = ckpt_root / f".{name}.tmp"
+    tmp.write_text(target)
+    os.replace(tmp, ckpt_root / name)
+
+
+def _save_checkpoint(out_dir, step, policy, pre, post, optimizer, losses, val_losses, last: bool = True) -> Path:
     ckpt_root = out_dir / "checkpoints"
     ckpt_root.mkdir(parents=True, exist_ok=True)
     name = f"{step:06d}"
@@ -355,9 +388,8 @@ def _save_checkpoint(out_dir, step, policy, pre, post, optimizer, losses, val_lo
     final = ckpt_root / name
     shutil.rmtree(final, ignore_errors=True)
     os.replace(tmp, final)
-    pointer_tmp = ckpt_root / ".last.tmp"
-    pointer_tmp.write_text(name)
-    os.replace(pointer_tmp, ckpt_root / "last")
+    if last:
+        _point(ckpt_root, "last", name)
     return final
 
 
@@ -588,8 +620,32 @@ def _train(config: TrainConfig, prof: TrainProfile, log_fn: Callable[[str], None
     step = start_step
     if step == 0 and step < prof.steps:
         validate(0)
+    # Lowest validation loss so far (the "best_val" checkpoint) and the last step that improved it
+    # by min_improvement (the patience reference), replayed from the history on a resume.
+    best, ref = [math.inf, -1], [math.inf, -1]
+
+    def track(at: int, v: float) -> bool:
+        if v < ref[0] * (1.0 - prof.min_improvement):
+            ref[:] = [v, at]
+        if v < best[0]:
+            best[:] = [v, at]
+            return True
+        return False
+
+    for s_, v_ in val_losses:
+        track(s_, v_)
+    patience = prof.patience_steps if (val is not None and world == 1) else None
+    if prof.patience_steps is not None and patience is None:
+        log(f"{policy_name}: patience_steps needs validation episodes and one process; training all {prof.steps} steps")
+
+    def out_of_patience(at: int) -> bool:
+        return patience is not None and ref[1] >= 0 and at - ref[1] >= patience
+
+    stopped_early = out_of_patience(step) and step < prof.steps
+    if stopped_early:
+        log(f"{policy_name}: validation loss last improved at step {ref[1]}; not training past step {step}")
     try:
-        while step < prof.steps:
+        while step < prof.steps and not stopped_early:
             t_step = time.perf_counter()
             for batch in epoch_batches(step // per_epoch, step % per_epoch):
                 if step >= prof.steps:
@@ -617,19 +673,40 @@ def _train(config: TrainConfig, prof: TrainProfile, log_fn: Callable[[str], None
                         f"(x_eq {info['loss_x_eq']:.4f}, log_k {info['loss_log_k']:.4f}) "
                         f"grad {float(grad_norm):.3f} {rate:.2f} steps/s ETA {_format_eta((prof.steps - step) / rate)}"
                     )
+                new_best = False
                 if step % prof.val_every == 0 or step == prof.steps:
                     validate(step)
-                if step % prof.save_every == 0 or step == prof.steps:
-                    if main:
-                        ckpt = _save_checkpoint(out_dir, step, policy, pre, post, optimizer, losses, val_losses)
-                    if acc is not None:
-                        acc.wait_for_everyone()
+                    if val is not None:
+                        new_best = track(step, val_losses[-1][1])
+                stopped_early = out_of_patience(step) and step < prof.steps
+                regular = step % prof.save_every == 0 or step == prof.steps or stopped_early
+                keep_best = new_best and prof.select == "best_val"
+                if main and (regular or keep_best):
+                    saved = _save_checkpoint(out_dir, step, policy, pre, post, optimizer, losses, val_losses,
+                                             last=regular)
+                    if regular:
+                        ckpt = saved
+                    if keep_best:
+                        _point(out_dir / "checkpoints", "best", saved.name)
+                if regular and acc is not None:
+                    acc.wait_for_everyone()
+                if stopped_early:
+                    log(f"{policy_name}: validation loss {best[0]:.4f} at step {best[1]}, not improved by "
+                        f"{prof.min_improvement:.0%} since step {ref[1]}: stopping at step {step}")
+                    break
                 t_step = time.perf_counter()
     finally:
         bar.close()
     seconds = time.perf_counter() - t0 + cache_seconds
     if ckpt is None:  # resumed at or past the final step with nothing left to do
         ckpt = _last_checkpoint(out_dir)
+    selected = ckpt
+    if prof.select == "best_val":
+        chosen = _best_checkpoint(out_dir)
+        if chosen is not None:
+            selected = chosen
+            log(f"{policy_name}: handing on the checkpoint of step {int(chosen.name)} "
+                f"(validation loss {best[0]:.4f}; last step {step})")
     png = out_dir / "loss_curve.png"
     csv_path = out_dir / "losses.csv"
     if main:
@@ -638,7 +715,7 @@ def _train(config: TrainConfig, prof: TrainProfile, log_fn: Callable[[str], None
     return TrainResult(
         policy_name=policy_name,
         policy_type=policy_type,
-        checkpoint_dir=ckpt / "pretrained_model",
+        checkpoint_dir=selected / "pretrained_model",
         steps=step,
         losses=losses,
         seconds=seconds,
@@ -647,4 +724,6 @@ def _train(config: TrainConfig, prof: TrainProfile, log_fn: Callable[[str], None
         resumed_from=resumed_from,
         val_losses=val_losses,
         losses_csv=csv_path,
+        selected_step=int(selected.name) if selected is not None else None,
+        stopped_early=stopped_early,
     )
