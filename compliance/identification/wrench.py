@@ -327,17 +327,19 @@ class WrenchEstimator:
         tcp, fl = self.model.tcp_frame_id, self.model.flange_frame_id
         lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         g = np.empty((n, N_JOINTS))
-        Jt = np.empty((n, 6, N_JOINTS))
         Jf = np.empty((n, 6, N_JOINTS))
         R = np.empty((n, 3, 3))
+        # Two pinocchio calls a sample (the frame Jacobian call places the flange too); the TCP
+        # Jacobian follows from the flange's, both rigid on link 7: v_tcp = v_f - r x w, r = R t.
         for i in range(n):
             qi = q[i]
             g[i] = pin.computeGeneralizedGravity(M, D, qi)
-            pin.computeJointJacobians(M, D, qi)
-            pin.updateFramePlacements(M, D)
-            Jt[i] = pin.getFrameJacobian(M, D, tcp, lwa)
-            Jf[i] = pin.getFrameJacobian(M, D, fl, lwa)
+            Jf[i] = pin.computeFrameJacobian(M, D, qi, fl, lwa)
             R[i] = D.oMf[fl].rotation
+        t = (M.frames[fl].placement.inverse() * M.frames[tcp].placement).translation
+        r = R @ t  # (N, 3) flange -> TCP in the base frame
+        Jt = Jf.copy()
+        Jt[:, :3] -= np.cross(r[:, None, :], np.swapaxes(Jf[:, 3:], 1, 2)).swapaxes(1, 2)
         return g, Jt, Jf, R
 
     def _terms(self, q: np.ndarray, dq: np.ndarray) -> _Terms:
@@ -353,9 +355,10 @@ class WrenchEstimator:
             zero = np.zeros(N_JOINTS)
             for i in range(n):
                 qi, vi = q[i], dq[i]
-                ctdq[i] = pin.computeCoriolisMatrix(pm, pd, qi, vi).T @ vi
+                ctdq[i] = vi @ pin.computeCoriolisMatrix(pm, pd, qi, vi)  # C^T dq
                 p[i] = pin.rnea(pm, pd, qi, zero, vi)  # M dq + g
-                p[i] -= pin.computeGeneralizedGravity(pm, pd, qi)
+            # minus the gravity of the arm with its payload: the nominal one plus the payload's
+            p -= g0 if self.payload is None else g0 + self._payload_torque(Jf, R)
             terms.p, terms.ctdq = p, ctdq
         else:
             qdd = rnea_acceleration(dq, self.dynamics.cutoff_hz, self.dynamics.dt)
@@ -451,7 +454,8 @@ class WrenchEstimator:
                 prev = fric
         if self.rff is not None:
             axes = self.axes_of("rff") if rff_axes is None else np.asarray(rff_axes, bool).reshape(6)
-            rff = prev - self.rff.predict(np.hstack([q, dq])) * axes
+            # on no axis the stage is the previous one: skip the features (a third of the cost)
+            rff = prev - self.rff.predict(np.hstack([q, dq])) * axes if axes.any() else prev.copy()
             applied["rff_axes"] = axes.tolist()
         else:
             rff = prev
