@@ -239,6 +239,18 @@ def _finish(proc, timeout: float) -> list[dict]:
     return json.loads(line[-1][len("RESULT "):])
 
 
+def _one_demonstration(data: Path, home: Path, duration_s: float) -> tuple[ProjectStorage, str]:
+    """A Dagster home and storage under which one camera-less demonstration is registered."""
+    home.mkdir()
+    (home / "dagster.yaml").write_text("telemetry:\n  enabled: false\n")
+    plan = CampaignPlan(calibration_sessions=0, sweeps_per_speed=0, held_out_sweeps_per_speed=0, operators=("op0",),
+                        demonstration_duration_s=duration_s, cameras=False)
+    storage = ProjectStorage(base_dir=str(data))
+    with dg.DagsterInstance.from_config(str(home)) as instance:
+        sid = register_plan(plan, storage, instance)[0]
+    return storage, sid
+
+
 @pytest.fixture()
 def dask_cluster(tmp_path, monkeypatch):
     """Two worker processes on loopback, started with the configuration a cluster's workers would
@@ -323,13 +335,7 @@ def test_worker_killed_mid_recording_retries_on_the_other(tmp_path, dask_cluster
     worker_pids = client.run(os.getpid)
     data = tmp_path / "dask"
     home = tmp_path / "dagster_home"
-    home.mkdir()
-    (home / "dagster.yaml").write_text("telemetry:\n  enabled: false\n")
-    plan = CampaignPlan(calibration_sessions=0, sweeps_per_speed=0, held_out_sweeps_per_speed=0, operators=("op0",),
-                        demonstration_duration_s=30.0, cameras=False)
-    storage = ProjectStorage(base_dir=str(data))
-    with dg.DagsterInstance.from_config(str(home)) as instance:
-        sid = register_plan(plan, storage, instance)[0]
+    storage, sid = _one_demonstration(data, home, 30.0)
     dest = Path(storage.session_path(sid).path)
     proc = _drive(tmp_path, data, cluster.scheduler_address, [[["recorded_session"], [sid]]], 900)
     # Kill the worker once its recording is under way: a .partial MCAP of some size in its temp dir.
@@ -394,14 +400,7 @@ def test_slurm_configuration_records_on_a_job_started_by_sbatch(tmp_path):
         (shim_bin / name).write_text(text)
         (shim_bin / name).chmod(0o755)
     data = tmp_path / "slurm"
-    home = tmp_path / "dagster_home"
-    home.mkdir()
-    (home / "dagster.yaml").write_text("telemetry:\n  enabled: false\n")
-    plan = CampaignPlan(calibration_sessions=0, sweeps_per_speed=0, held_out_sweeps_per_speed=0, operators=("op0",),
-                        demonstration_duration_s=12.0, cameras=False)
-    storage = ProjectStorage(base_dir=str(data))
-    with dg.DagsterInstance.from_config(str(home)) as instance:
-        sid = register_plan(plan, storage, instance)[0]
+    storage, sid = _one_demonstration(data, tmp_path / "dagster_home", 12.0)
     slurm = {"cores": 1, "processes": 1, "memory": "4GB", "walltime": "00:15:00", "queue": "cpu",
              "job_extra_directives": ["--gres=gpu:0"], "scheduler_options": {"host": "127.0.0.1"},
              "local_directory": str(tmp_path / "worker_scratch")}
