@@ -373,7 +373,21 @@ def main(argv: list[str] | None = None) -> int:
                            "(sessions already recorded are always kept unless --force)")
     demo.add_argument("--seeds", default=None, help="training/evaluation seeds, comma separated "
                       "(default: 0 for the demo and repro plans, 0,1,2 for the full plan)")
+    ol = sub.add_parser("open-loop", help="a trained policy's strokes on held-out demonstrations, chunk by chunk "
+                                         "and temporally ensembled, against the demonstrated ones")
+    ol.add_argument("--policy", default="ours")
+    ol.add_argument("--seed", type=int, default=0)
+    ol.add_argument("--episodes", type=int, default=None, help="at most this many held-out episodes")
     args = parser.parse_args(argv)
+    if args.command == "open-loop":
+        os.environ.setdefault("HF_HUB_OFFLINE", "1")
+        from pipelines.open_loop import run_open_loop
+
+        df = run_open_loop(args.policy, args.seed, args.episodes)
+        print(df.to_markdown(index=False, floatfmt=".4f"))
+        cols = ["ensembled_over_demonstrated", "newest_over_demonstrated", "chunk_over_demonstrated_span"]
+        print("\nmean ratios to the demonstration: " + ", ".join(f"{c} {df[c].mean():.2f}" for c in cols))
+        return 0
     if args.command == "init-instance":
         print(ensure_dagster_home())
         return 0
