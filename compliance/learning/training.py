@@ -95,13 +95,14 @@ PROFILES: dict[str, TrainProfile] = {
                          val_every=100),
     # The reproduction plan on 2 CPU cores: tiny backbone at 64 px, batch 16; the step count is read
     # off the validation loss curve (held-out sessions): training stops once it has not improved by
-    # 1 % for 4000 steps (at most 30000) and hands on the checkpoint of its lowest value.
+    # 1 % for 3000 steps (at most 15000, the plan's share of its 3 h on 2 cores) and hands on the
+    # checkpoint of its lowest value.
     # Measured on the demo dataset (6 training, 2 held-out episodes; ours, seed 0): validation loss
     # 1.55 at step 0, 0.95 at 3000, 0.70 at 10000, 0.65 at 19400, with the training loss below it
     # from about 15000; on the reproduction plan (48 demonstrations) it still fell at 10000 steps
     # (ours 1.83 -> 0.71). 10000 steps take about 5 min per policy with the feature cache (loaded).
-    "repro": TrainProfile(steps=30000, batch_size=16, backbone="tiny", save_every=1000, log_every=250, val_every=250,
-                          cpu_threads=1, select="best_val", patience_steps=4000),
+    "repro": TrainProfile(steps=15000, batch_size=16, backbone="tiny", save_every=1000, log_every=250, val_every=250,
+                          cpu_threads=1, select="best_val", patience_steps=3000),
     # A CPU-sized profile: tiny random SmolVLM at 64 px, about 30 s per policy on 2 cores with the
     # feature cache (the 200 steps it had before the cache took as long). On the demo dataset the
     # validation loss goes 1.55 -> 1.45 at 200 steps -> 1.15 at 2000, still falling.
