@@ -341,16 +341,9 @@ def _write_losses_csv(losses: list[tuple[int, float]], val_losses: list[tuple[in
             w.writerow([step, loss, val.get(step, "")])
 
 
-def _last_checkpoint(out_dir: Path) -> Path | None:
-    pointer = out_dir / "checkpoints" / "last"
-    if not pointer.is_file():
-        return None
-    ckpt = out_dir / "checkpoints" / pointer.read_text().strip()
-    return ckpt if (ckpt / "training_state.pt").is_file() else None
-
-
-def _best_checkpoint(out_dir: Path) -> Path | None:
-    pointer = out_dir / "checkpoints" / "best"
+def _pointed_checkpoint(out_dir: Path, pointer_name: str = "last") -> Path | None:
+    """The complete checkpoint the ``checkpoints/<pointer_name>`` pointer ("last" or "best") names."""
+    pointer = out_dir / "checkpoints" / pointer_name
     if not pointer.is_file():
         return None
     ckpt = out_dir / "checkpoints" / pointer.read_text().strip()
@@ -543,7 +536,7 @@ def _train(config: TrainConfig, prof: TrainProfile, log_fn: Callable[[str], None
             group["foreach"] = True
 
     start_step, losses, val_losses, resumed_from = 0, [], [], None
-    last = _last_checkpoint(out_dir) if config.resume else None
+    last = _pointed_checkpoint(out_dir) if config.resume else None
     if last is not None:
         from safetensors.torch import load_model
 
@@ -700,10 +693,10 @@ def _train(config: TrainConfig, prof: TrainProfile, log_fn: Callable[[str], None
         bar.close()
     seconds = time.perf_counter() - t0 + cache_seconds
     if ckpt is None:  # resumed at or past the final step with nothing left to do
-        ckpt = _last_checkpoint(out_dir)
+        ckpt = _pointed_checkpoint(out_dir)
     selected = ckpt
     if prof.select == "best_val":
-        chosen = _best_checkpoint(out_dir)
+        chosen = _pointed_checkpoint(out_dir, "best")
         if chosen is not None:
             selected = chosen
             log(f"{policy_name}: handing on the checkpoint of step {int(chosen.name)} "
