@@ -134,7 +134,7 @@ def test_loss_matches_reference_and_mask(data, policy_type):
     actions = batch["action"][..., : cfg.flow_action_dim].clone()
     if cfg.flow_action_dim == 12:  # masked log K targets are the normalised masked mean, 0
         actions[..., 6:12] = actions[..., 6:12].masked_fill(~batch["action.log_k_mask"], 0.0)
-    actions = pad_vector(actions, cfg.max_action_dim)
+    actions = pad_vector(policy.to_relative(actions, policy.tcp_position(batch)), cfg.max_action_dim)
     v, u, feats = policy.model.train_outputs(prefix, actions, noise, time, policy.force_token(batch, train=False))
     valid = ~batch["action_is_pad"]
     l1 = (v[..., :6] - u[..., :6]).abs()[valid].mean()
@@ -153,6 +153,25 @@ def test_loss_matches_reference_and_mask(data, policy_type):
     assert info0["loss_log_k"] == 0.0 and loss0.item() == info0["loss_x_eq"]
     loss0.backward()
     assert all(torch.isfinite(p.grad).all() for p in policy.parameters() if p.grad is not None)
+
+
+def test_relative_positions_are_displacements_from_the_tcp(data):
+    _, _, raw, _ = data
+    cfg, policy, _, _, batch = make(data, "compliance_smolvla", action_frame="relative")
+    got = policy._flow_targets(batch)
+    # Reference in physical units, from the raw batch: (x_eq position - x_f position at the query) / scale.
+    expected = (raw["action"][..., :3] - raw["observation.state"][:, None, 14:17]) / cfg.relative_scale_m
+    torch.testing.assert_close(got[..., :3], expected, rtol=0, atol=2e-4)
+    torch.testing.assert_close(got[..., 3:6], batch["action"][..., 3:6])  # rotations stay absolute
+    anchor = policy.tcp_position(batch)
+    torch.testing.assert_close(anchor, raw["observation.state"][:, 14:17], rtol=0, atol=1e-5)
+    back = policy.to_absolute(policy.to_relative(batch["action"], anchor), anchor)
+    torch.testing.assert_close(back, batch["action"], rtol=0, atol=1e-5)
+    _, absolute, _, _, batch_abs = make(data, "compliance_smolvla")
+    assert absolute.config.action_frame == "absolute"
+    torch.testing.assert_close(absolute._flow_targets(batch_abs)[..., :6], batch_abs["action"][..., :6])
+    with pytest.raises(ValueError, match="action_frame: expected one of"):
+        make(data, "compliance_smolvla", action_frame="tcp")
 
 
 @pytest.mark.parametrize("policy_type", POLICY_TYPES)

@@ -25,6 +25,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--profile", default="demo", choices=sorted(PROFILES))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--fitted-stiffness", default=None, help="6 comma-separated constants for fitted_k")
+    p.add_argument("--action-frame", default=None, choices=("absolute", "relative"),
+                   help="x_eq positions in the base frame (default) or relative to the TCP at the query")
     p.add_argument("--steps", type=int, default=None, help="override the profile's step count")
     p.add_argument("--episodes", default=None, help="comma-separated training episode indices (default all)")
     p.add_argument("--val-episodes", default=None, help="comma-separated held-out episodes for the validation loss")
@@ -34,6 +36,8 @@ def main(argv: list[str] | None = None) -> int:
     overrides = None
     if args.fitted_stiffness:
         overrides = {"fitted_stiffness": [float(v) for v in args.fitted_stiffness.split(",")]}
+    if args.action_frame:
+        overrides = {**(overrides or {}), "action_frame": args.action_frame}
 
     def indices(text):
         return None if not text else tuple(int(v) for v in text.split(","))

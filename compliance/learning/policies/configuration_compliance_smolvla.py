@@ -15,6 +15,7 @@ from ..backbone import TinySmolVLMSpec, resolve_backbone
 
 FIXED_STIFFNESS = [300.0, 300.0, 300.0, 20.0, 20.0, 20.0]  # N/m, N m/rad (Fixed-K baseline)
 LOG_K_OUTPUTS = ("flow", "head", "none")
+ACTION_FRAMES = ("absolute", "relative")
 
 
 @PreTrainedConfig.register_subclass("compliance_smolvla")
@@ -31,6 +32,12 @@ class ComplianceSmolVLAConfig(SmolVLAConfig):
       U(-b, b) N | N m bias added to the raw force history in training.
     stiffness_source / fitted_stiffness: for log_k_output == "none": "fixed" uses FIXED_STIFFNESS,
       "fitted" the given 6 constants (N/m x3, N m/rad x3).
+    action_frame: "absolute" (default, the paper's) learns the x_eq positions of a chunk in the base
+      frame as normalised positions; "relative" learns them as displacements from the follower's TCP
+      position at the query, scaled by ``relative_scale_m``. Rotations and log K stay absolute either
+      way. Measured on the reproduction plan (Ours, 15000 steps): absolute policies barely read the
+      state (moving x_f by 2 cm moves the predicted x_eq by under 3 mm) and stall pressing mid-stroke;
+      relative ones follow the state and drift off the mark instead (0 of 2 cells clean, both).
     """
 
     chunk_size: int = 32
@@ -47,6 +54,8 @@ class ComplianceSmolVLAConfig(SmolVLAConfig):
     stiffness_source: str = "fixed"
     fixed_stiffness: list[float] = field(default_factory=lambda: list(FIXED_STIFFNESS))
     fitted_stiffness: list[float] | None = None
+    action_frame: str = "absolute"
+    relative_scale_m: float = 0.05
     # Paper recipe: constant learning rate (the SmolVLA preset is cosine with warm-up).
     constant_lr: bool = True
 
@@ -59,6 +68,10 @@ class ComplianceSmolVLAConfig(SmolVLAConfig):
             raise ValueError(f"wrench_bias_max: expected >= 0, found {self.wrench_bias_max}")
         if self.huber_delta <= 0:
             raise ValueError(f"huber_delta: expected > 0, found {self.huber_delta}")
+        if self.action_frame not in ACTION_FRAMES:
+            raise ValueError(f"action_frame: expected one of {ACTION_FRAMES}, found {self.action_frame!r}")
+        if not (self.relative_scale_m > 0 and math.isfinite(self.relative_scale_m)):
+            raise ValueError(f"relative_scale_m: expected a finite length > 0 m, found {self.relative_scale_m}")
         if self.stiffness_source not in ("fixed", "fitted"):
             raise ValueError(f"stiffness_source: expected 'fixed' or 'fitted', found {self.stiffness_source!r}")
         for name in ("fixed_stiffness", "fitted_stiffness"):

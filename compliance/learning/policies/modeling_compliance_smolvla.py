@@ -41,6 +41,8 @@ LANG_PAD_KEY = "observation.prefix.lang_pad"
 PREFIX_KEYS = (IMAGE_EMBS_KEY, IMAGE_PAD_KEY, LANG_EMBS_KEY, LANG_PAD_KEY)
 X_EQ = slice(0, 6)
 LOG_K = slice(6, 12)
+POS = slice(0, 3)  # x_eq position dims of an action
+STATE_TCP_POS = slice(14, 17)  # x_f position in observation.state [q, dq, x_f]
 
 
 def masked_huber(pred: Tensor, target: Tensor, mask: Tensor, delta: float) -> Tensor:
@@ -228,6 +230,9 @@ class _CompliancePolicyBase(SmolVLAPolicy):
         self.register_buffer("action_std", torch.ones(12))
         self.register_buffer("force_mean", torch.zeros(6))
         self.register_buffer("force_std", torch.ones(6))
+        # observation.state statistics of the TCP position (3,): the anchor of relative actions.
+        self.register_buffer("tcp_mean", torch.zeros(3))
+        self.register_buffer("tcp_std", torch.ones(3))
         if dataset_stats is not None:
             self.set_statistics(dataset_stats)
         self.reset()
@@ -241,6 +246,10 @@ class _CompliancePolicyBase(SmolVLAPolicy):
         if ACTION in stats:
             self.action_mean.copy_(t(stats[ACTION]["mean"]))
             self.action_std.copy_(t(stats[ACTION]["std"]).clamp_min(1e-8))
+        if "observation.state" in stats:
+            self.tcp_mean.copy_(t(stats["observation.state"]["mean"])[STATE_TCP_POS])
+            # the normaliser divides by std + 1e-8
+            self.tcp_std.copy_(t(stats["observation.state"]["std"])[STATE_TCP_POS] + 1e-8)
         if FORCE_KEY in stats:
             mean = torch.as_tensor(stats[FORCE_KEY]["mean"], dtype=torch.float32).reshape(-1, 6)
             std = torch.as_tensor(stats[FORCE_KEY]["std"], dtype=torch.float32).reshape(-1, 6)
@@ -278,13 +287,33 @@ class _CompliancePolicyBase(SmolVLAPolicy):
         """(embs, pad_masks, att_masks) of the prefix [images, instruction, state] for a preprocessed batch."""
         return self.model.prefix_from_parts(*self.frozen_prefix_parts(batch), self.prepare_state(batch))
 
+    def tcp_position(self, batch: dict[str, Tensor]) -> Tensor:
+        """(B, 3) m: the follower's TCP position at the query, from the normalised state."""
+        return self.prepare_state(batch)[:, STATE_TCP_POS].to(torch.float32) * self.tcp_std + self.tcp_mean
+
+    def to_relative(self, actions: Tensor, anchor: Tensor) -> Tensor:
+        """Normalised absolute chunk (B, H, >= 3) -> the same with positions as scaled displacements from
+        ``anchor`` (B, 3) m (``action_frame == "relative"``; unchanged otherwise)."""
+        if self.config.action_frame != "relative":
+            return actions
+        pos = actions[..., POS] * self.action_std[POS] + self.action_mean[POS]
+        return torch.cat([(pos - anchor[:, None]) / self.config.relative_scale_m, actions[..., 3:]], dim=-1)
+
+    def to_absolute(self, actions: Tensor, anchor: Tensor) -> Tensor:
+        """Inverse of :meth:`to_relative`."""
+        if self.config.action_frame != "relative":
+            return actions
+        pos = actions[..., POS] * self.config.relative_scale_m + anchor[:, None]
+        return torch.cat([(pos - self.action_mean[POS]) / self.action_std[POS], actions[..., 3:]], dim=-1)
+
     def _flow_targets(self, batch: dict[str, Tensor]) -> Tensor:
         """Flow-matching targets (B, H, max_action_dim): normalised [x_eq, log K] (or x_eq only), padded.
 
         Masked-out log K entries carry no label; they are set to 0, the normalised masked mean, so
-        that whatever filler the dataset holds never enters the noisy input x_t.
+        that whatever filler the dataset holds never enters the noisy input x_t. Positions are relative
+        to the query's TCP position where the config says so (:meth:`to_relative`).
         """
-        actions = batch[ACTION][..., : self.config.flow_action_dim]
+        actions = self.to_relative(batch[ACTION][..., : self.config.flow_action_dim], self.tcp_position(batch))
         if self.config.flow_action_dim == 12 and MASK_KEY in batch:
             mask = batch[MASK_KEY].to(torch.bool)
             actions = torch.cat([actions[..., X_EQ], actions[..., LOG_K].masked_fill(~mask, 0.0)], dim=-1)
@@ -336,13 +365,14 @@ class _CompliancePolicyBase(SmolVLAPolicy):
 
     # ----- inference ----------------------------------------------------------------------------
     def _get_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
-        """Normalised 12-dim chunk (B, H, 12); pose-only policies fill log K from their constant K."""
+        """Normalised 12-dim chunk (B, H, 12), absolute positions; pose-only policies fill log K from their constant K."""
         prefix = self.embed_prefix(batch)
         state = self.prepare_state(batch)
         b = state.shape[0]
         if noise is None:
             noise = self.model.sample_noise((b, self.config.chunk_size, self.config.max_action_dim), state.device)
         sampled, feats = self.model.sample(prefix, noise, self.force_token(batch, train=False))
+        sampled = self.to_absolute(sampled, self.tcp_position(batch))
         out = torch.empty(b, self.config.chunk_size, 12, dtype=torch.float32, device=state.device)
         out[..., X_EQ] = sampled[..., X_EQ]
         if self.config.log_k_output == "flow":
