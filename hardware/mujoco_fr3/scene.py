@@ -17,12 +17,16 @@ is the centre of the eraser's wiping face, ``tcp_offset`` along flange z.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
+from functools import lru_cache
+from pathlib import Path
 
 import mujoco
 import numpy as np
 
 from compliance.robot_model import fr3_mjcf_path
+from hardware.mujoco_fr3.meshes import decimated_obj
 from hardware.rig import CameraConfig
 
 ARMS = ("follower", "leader")
@@ -155,12 +159,17 @@ class SceneConfig:
     eraser: EraserConfig = field(default_factory=EraserConfig)
     leader_base: tuple[float, float, float] = (-1.6, 0.0, 0.0)
     camera_poses: dict[str, CameraPose] = field(default_factory=lambda: dict(DEFAULT_CAMERA_POSES))
+    # Grid (m) on which the arms' visual meshes are simplified for the cameras (hardware.mujoco_fr3.meshes;
+    # 0: the original meshes). Visual geoms only: no effect on the physics.
+    camera_mesh_cell: float = 0.004
 
     def __post_init__(self) -> None:
         if not 0.0 < self.board_tilt_deg < 90.0:
             raise ValueError(f"board_tilt_deg: expected in (0, 90), found {self.board_tilt_deg}")
         if self.ink_cell <= 0.0:
             raise ValueError(f"ink_cell: expected > 0 m, found {self.ink_cell}")
+        if not (self.camera_mesh_cell >= 0.0 and math.isfinite(self.camera_mesh_cell)):
+            raise ValueError(f"camera_mesh_cell: expected a grid size >= 0 m (0: original meshes), found {self.camera_mesh_cell}")
         names = [m.name for m in self.marks]
         if sorted(names) != ["left", "right"]:
             raise ValueError(f"marks: expected one 'left' and one 'right' mark, found {names}")
@@ -275,6 +284,17 @@ class ModelMismatch:
         }
 
 
+@lru_cache(maxsize=1)
+def _link0_inertial() -> tuple[float, list[float], list[float], list[float]]:
+    """(mass kg, ipos (3,) m, iquat (4,) wxyz, principal inertia (3,) kg m^2) of the FR3 base link
+    as MuJoCo infers it from the original meshes."""
+    path = fr3_mjcf_path()
+    spec = mujoco.MjSpec.from_file(str(path))
+    spec.meshdir = str(path.parent / "meshes")
+    b = spec.compile().body("fr3_link0")
+    return float(b.mass[0]), b.ipos.tolist(), b.iquat.tolist(), b.inertia.tolist()
+
+
 def _arm_spec(role: str, mismatch: ModelMismatch, scene: SceneConfig) -> mujoco.MjSpec:
     """One FR3 arm: torque-ready, gravity compensated, with flange/TCP bodies (and the eraser)."""
     path = fr3_mjcf_path()
@@ -292,7 +312,18 @@ def _arm_spec(role: str, mismatch: ModelMismatch, scene: SceneConfig) -> mujoco.
     for mesh in list(spec.meshes):
         if mesh.name.startswith(("hand", "finger")):
             spec.delete(mesh)
+        elif scene.camera_mesh_cell > 0 and mesh.file.endswith("_vis.obj"):
+            v, f = decimated_obj(Path(spec.meshdir) / mesh.file, scene.camera_mesh_cell)
+            if len(f) >= 3 * 4:  # a part smaller than a few cells keeps its original mesh
+                mesh.uservert, mesh.userface = v, f
+                mesh.file = ""
 
+    if scene.camera_mesh_cell > 0:
+        # link0 has no inertial of its own (its meshes give its mass): pin the original one.
+        mass, ipos, iquat, inertia = _link0_inertial()
+        b0 = spec.body("fr3_link0")
+        b0.explicitinertial = True
+        b0.mass, b0.ipos, b0.iquat, b0.inertia = mass, ipos, iquat, inertia
     arm = ARMS.index(role)
     for b in spec.bodies:
         b.gravcomp = 1.0
