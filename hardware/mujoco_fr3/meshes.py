@@ -12,12 +12,17 @@ mass) use these meshes, so the physics is untouched.
 
 from __future__ import annotations
 
+import re
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
 __all__ = ["read_obj", "cluster_decimate", "decimated_obj"]
+
+_SLASHED = re.compile(r"/\S*")
+_NOT_NUMERIC = re.compile(r"[^0-9eE.+\- \t\r]")
+_NOT_INDEX = re.compile(r"[^0-9 \t\r]")
 
 
 def read_obj(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
@@ -52,6 +57,32 @@ def read_obj(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return v, f
 
 
+def _read_triangle_obj_fast(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
+    """:func:`read_obj` for the common case (3 coordinates a vertex, triangles with positive
+    indices), in bulk; None when the file is not that case."""
+    lines = path.read_text().split("\n")
+    vl = [ln[2:] for ln in lines if ln.startswith("v ")]
+    fl = [ln[2:] for ln in lines if ln.startswith("f ")]
+    v_text = " ".join(vl)
+    f_text = _SLASHED.sub("", " ".join(fl))  # "954//1" -> "954"
+    if _NOT_NUMERIC.search(v_text) or _NOT_INDEX.search(f_text):
+        return None
+    v = np.array(v_text.split(), dtype=np.float64)
+    f = np.array(f_text.split(), dtype=np.int64) - 1
+    if v.size != 3 * len(vl) or f.size != 3 * len(fl) or (f.size and (f.min() < 0 or f.max() >= len(vl))):
+        return None
+    return v.reshape(-1, 3), f.reshape(-1, 3)
+
+
+def _row_keys(a: np.ndarray) -> np.ndarray:
+    """One int64 per row of a non-negative integer array (N, 3), equal exactly for equal rows."""
+    a = a - a.min(0)
+    span = a.max(0) + 1
+    if float(span[0]) * float(span[1]) * float(span[2]) >= 2.0**62:
+        raise ValueError(f"grid too fine for this mesh: {span.tolist()} cells")
+    return (a[:, 0] * span[1] + a[:, 1]) * span[2] + a[:, 2]
+
+
 def cluster_decimate(vertices: np.ndarray, faces: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
     """Vertex-clustering simplification on a grid of ``cell`` m (module docstring).
 
@@ -62,8 +93,8 @@ def cluster_decimate(vertices: np.ndarray, faces: np.ndarray, cell: float) -> tu
         raise ValueError(f"cell: expected a grid size > 0 m, found {cell}")
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
-    keys = np.floor(v / cell).astype(np.int64)
-    _, cluster, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    _, cluster, counts = np.unique(_row_keys(np.floor(v / cell).astype(np.int64)), return_inverse=True,
+                                   return_counts=True)
     cluster = cluster.reshape(-1)
     centres = np.zeros((len(counts), 3))
     np.add.at(centres, cluster, v)
@@ -71,7 +102,7 @@ def cluster_decimate(vertices: np.ndarray, faces: np.ndarray, cell: float) -> tu
     g = cluster[f]
     ok = (g[:, 0] != g[:, 1]) & (g[:, 1] != g[:, 2]) & (g[:, 0] != g[:, 2])
     g = g[ok]
-    _, first = np.unique(np.sort(g, axis=1), axis=0, return_index=True)
+    _, first = np.unique(_row_keys(np.sort(g, axis=1)), return_index=True)
     g = g[np.sort(first)]
     used, g = np.unique(g, return_inverse=True)
     return centres[used], g.reshape(-1, 3)
@@ -79,7 +110,8 @@ def cluster_decimate(vertices: np.ndarray, faces: np.ndarray, cell: float) -> tu
 
 @lru_cache(maxsize=256)
 def _decimated(path: str, mtime_ns: int, cell: float) -> tuple[tuple[float, ...], tuple[int, ...]]:
-    v, f = cluster_decimate(*read_obj(path), cell)
+    mesh = _read_triangle_obj_fast(Path(path)) or read_obj(path)
+    v, f = cluster_decimate(*mesh, cell)
     return tuple(v.reshape(-1).tolist()), tuple(f.reshape(-1).tolist())
 
 
