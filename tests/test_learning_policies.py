@@ -100,6 +100,23 @@ def test_force_token_is_first_in_the_suffix(data):
     assert pad.all() and att[:, 0].all()
 
 
+def test_state_token_follows_the_force_token_in_the_suffix(data):
+    cfg, policy, _, _, batch = make(data, "compliance_smolvla", state_in_suffix=True)
+    policy.eval()
+    ctx = policy.suffix_context(batch, train=False)
+    assert ctx.shape == (6, 2, policy.model.vlm_with_expert.expert_hidden_size)
+    torch.testing.assert_close(ctx[:, 0], policy.force_token(batch, train=False))
+    torch.testing.assert_close(ctx[:, 1], policy.model.state_encoder(policy.prepare_state(batch)))
+    x_t = torch.randn(6, cfg.chunk_size, cfg.max_action_dim)
+    embs, pad, att = policy.model.embed_suffix(x_t, torch.full((6,), 0.5), ctx)
+    assert embs.shape[1] == cfg.chunk_size + 2 and att[:, :2].all()
+    loss, _ = policy.forward(batch)
+    loss.backward()
+    assert policy.model.state_encoder[0].weight.grad.abs().sum() > 0  # the loss reaches the state token
+    _, plain, _, _, _ = make(data, "compliance_smolvla")
+    assert plain.model.state_encoder is None and plain.suffix_context(batch, train=False).shape[1] == 1
+
+
 def test_masked_huber_all_false_is_exactly_zero():
     pred = torch.randn(4, 32, 6, requires_grad=True)
     target = torch.randn(4, 32, 6)

@@ -27,6 +27,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fitted-stiffness", default=None, help="6 comma-separated constants for fitted_k")
     p.add_argument("--action-frame", default=None, choices=("absolute", "relative"),
                    help="x_eq positions in the base frame (default) or relative to the TCP at the query")
+    p.add_argument("--state-in-suffix", action="store_true",
+                   help="also give the action expert a state token of its own (beside the VLM prefix's)")
     p.add_argument("--steps", type=int, default=None, help="override the profile's step count")
     p.add_argument("--episodes", default=None, help="comma-separated training episode indices (default all)")
     p.add_argument("--val-episodes", default=None, help="comma-separated held-out episodes for the validation loss")
@@ -38,6 +40,8 @@ def main(argv: list[str] | None = None) -> int:
         overrides = {"fitted_stiffness": [float(v) for v in args.fitted_stiffness.split(",")]}
     if args.action_frame:
         overrides = {**(overrides or {}), "action_frame": args.action_frame}
+    if args.state_in_suffix:
+        overrides = {**(overrides or {}), "state_in_suffix": True}
 
     def indices(text):
         return None if not text else tuple(int(v) for v in text.split(","))

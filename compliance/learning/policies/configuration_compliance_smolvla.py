@@ -26,6 +26,8 @@ class ComplianceSmolVLAConfig(SmolVLAConfig):
     backbone: "tiny" | "smolvlm2-500m" | a directory (SmolVLMConfig + SmolVLMProcessor); resolved into
       ``vlm_model_name``, ``load_vlm_weights`` and the image side (``resize_imgs_with_padding``).
     use_force_token: prepend the force-history token to the action-expert sequence.
+    state_in_suffix: also prepend a state token (a trained MLP of the normalised state) to the
+      action-expert sequence, beside SmolVLA's state token in the (frozen) VLM prefix.
     log_k_output: "flow" (log K decoded through the shared flow target), "head" (linear head on the
       suffix features), "none" (pose only; K from ``stiffness_source``).
     force_dropout_p: probability of zeroing the force token in training; wrench_bias_max: the
@@ -45,6 +47,7 @@ class ComplianceSmolVLAConfig(SmolVLAConfig):
     backbone: str = "tiny"
     tiny_image_size: int = 64
     use_force_token: bool = True
+    state_in_suffix: bool = False
     log_k_output: str = "flow"
     force_history_len: int = 20
     force_dropout_p: float = 0.15

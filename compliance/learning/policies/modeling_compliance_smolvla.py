@@ -59,18 +59,24 @@ class ComplianceFlowMatching(VLAFlowMatching):
         super().__init__(config)
         width = self.vlm_with_expert.expert_hidden_size
         self.force_encoder = ForceHistoryEncoder(width) if config.use_force_token else None
+        self.state_encoder = (nn.Sequential(nn.Linear(config.max_state_dim, width), nn.SiLU(), nn.Linear(width, width))
+                              if config.state_in_suffix else None)
         self.log_k_head = nn.Linear(width, 6) if config.log_k_output == "head" else None
 
     def embed_suffix(self, noisy_actions: Tensor, timestep: Tensor, force_token: Tensor | None = None):
-        """Suffix = [force token?, action tokens]; the force token opens its own attention block."""
+        """Suffix = [context tokens?, action tokens]: ``force_token`` (B, width) or (B, n, width), the
+        force token and/or the state token (:meth:`_CompliancePolicyBase.suffix_context`); each opens its
+        own attention block."""
         embs, pad_masks, att_masks = super().embed_suffix(noisy_actions, timestep)
         if force_token is None:
             return embs, pad_masks, att_masks
         b = embs.shape[0]
-        token = force_token.to(embs.dtype)[:, None, :]
-        embs = torch.cat([token, embs], dim=1)
-        pad_masks = torch.cat([torch.ones(b, 1, dtype=torch.bool, device=embs.device), pad_masks], dim=1)
-        att_masks = torch.cat([torch.ones(b, 1, dtype=att_masks.dtype, device=embs.device), att_masks], dim=1)
+        tokens = force_token.to(embs.dtype)
+        tokens = tokens[:, None, :] if tokens.ndim == 2 else tokens
+        n = tokens.shape[1]
+        embs = torch.cat([tokens, embs], dim=1)
+        pad_masks = torch.cat([torch.ones(b, n, dtype=torch.bool, device=embs.device), pad_masks], dim=1)
+        att_masks = torch.cat([torch.ones(b, n, dtype=att_masks.dtype, device=embs.device), att_masks], dim=1)
         return embs, pad_masks, att_masks
 
     # ----- prefix: a frozen part (images, instruction) and the state token ------------------------
@@ -274,6 +280,18 @@ class _CompliancePolicyBase(SmolVLAPolicy):
             token = token * keep[:, None].to(token.dtype)
         return token
 
+    def suffix_context(self, batch: dict[str, Tensor], train: bool) -> Tensor | None:
+        """(B, n, width) tokens opening the action-expert sequence: the force token (``use_force_token``)
+        then the state token (``state_in_suffix``: a trained MLP of the normalised state, so the
+        expert reads the state without the frozen VLM in between); None when neither is on."""
+        tokens = []
+        force = self.force_token(batch, train)
+        if force is not None:
+            tokens.append(force)
+        if self.model.state_encoder is not None:
+            tokens.append(self.model.state_encoder(self.prepare_state(batch).to(torch.float32)))
+        return torch.stack(tokens, dim=1) if tokens else None
+
     def frozen_prefix_parts(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """(image_embs, image_pad, lang_embs, lang_pad): from the batch's per-frame cache when present,
         else computed from its images and tokenised instruction."""
@@ -330,7 +348,7 @@ class _CompliancePolicyBase(SmolVLAPolicy):
         if time is None:
             time = self.model.sample_time(b, actions.device)
         v_t, u_t, feats = self.model.train_outputs(
-            prefix, actions, noise, time, self.force_token(batch, train=self.training),
+            prefix, actions, noise, time, self.suffix_context(batch, train=self.training),
         )
         valid = ~batch["action_is_pad"] if "action_is_pad" in batch else torch.ones(b, h, dtype=torch.bool, device=v_t.device)
         valid_f = valid.to(v_t.dtype)
@@ -371,7 +389,7 @@ class _CompliancePolicyBase(SmolVLAPolicy):
         b = state.shape[0]
         if noise is None:
             noise = self.model.sample_noise((b, self.config.chunk_size, self.config.max_action_dim), state.device)
-        sampled, feats = self.model.sample(prefix, noise, self.force_token(batch, train=False))
+        sampled, feats = self.model.sample(prefix, noise, self.suffix_context(batch, train=False))
         sampled = self.to_absolute(sampled, self.tcp_position(batch))
         out = torch.empty(b, self.config.chunk_size, 12, dtype=torch.float32, device=state.device)
         out[..., X_EQ] = sampled[..., X_EQ]
