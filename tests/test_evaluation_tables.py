@@ -265,8 +265,23 @@ def test_closed_loop_pose_on_synthetic_geometry():
     assert d["stroke_span_cm"] == pytest.approx(100 * span, rel=1e-9)
     assert d["end_from_start_cm"] == pytest.approx(0.0, abs=1e-9)
     assert d["trace_t"][0] == 0.0 and d["trace_distance_cm"][0] == pytest.approx(5.0)
+    assert d["inplane_lead_cm"] == pytest.approx(0.0, abs=1e-9)  # the equilibrium is straight beyond the TCP
+    # in-plane speed: the stroke's displacement over the 50 ms window centred on each at-board sample,
+    # from the closed form of u(t)
+    def u_at(tt):
+        return np.where((tt > 2) & (tt < 8), 0.1 * np.sin(2 * np.pi * (tt - 2) / 2), 0.0)
+
+    speed = np.abs(u_at(t + 0.025) - u_at(t - 0.025)) / 0.05
+    assert d["inplane_speed_cm_s"] == pytest.approx(100 * np.median(speed[at_board]), rel=1e-3)
+    assert d["stalled_frac"] == pytest.approx(np.mean(speed[at_board] < 0.01), abs=2e-3)
     stuck = closed_loop_pose(t, policy, np.tile(origin - 0.05 * R[2], (t.size, 1)), x_eq, R, origin)
     assert stuck["near_board_frac"] == 0.0 and np.isnan(stuck["x_eq_depth_mm"]) and np.isnan(stuck["stroke_span_cm"])
+    assert np.isnan(stuck["inplane_lead_cm"]) and np.isnan(stuck["stalled_frac"])
+    # pressing in place with the equilibrium 3 cm ahead along the plane's y axis: all stalled, lead 3 cm
+    pinned = origin + np.zeros((t.size, 3))
+    pressed = closed_loop_pose(t, policy, pinned, pinned + 0.03 * R[1] + 0.008 * R[2], R, origin)
+    assert pressed["inplane_lead_cm"] == pytest.approx(3.0) and pressed["stalled_frac"] == 1.0
+    assert pressed["inplane_speed_cm_s"] == 0.0
 
     rows, *_ = _rows()
     rows = [{**r, **({k: v for k, v in d.items() if not k.startswith("trace")} if r["manner"] == "firmly" else

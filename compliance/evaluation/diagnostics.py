@@ -2,7 +2,8 @@
 
 A rollout that removes no ink can fail in different ways: the arm never leaves the start pose, it
 reaches the board but hovers (its equilibrium not beyond the surface, so no force), or it presses
-without stroking (the chunks of opposite stroke directions averaged away). These figures tell them
+without stroking: the equilibrium sits on the TCP in the plane (no lead, so the pad's sliding
+friction, mu times the normal force, is never overcome) and the TCP stands still. These figures tell them
 apart from the TCP and commanded-equilibrium positions and the contact frame fitted on the
 demonstrations (:class:`~compliance.identification.ContactFrame`), so they apply to real arms too.
 """
@@ -11,10 +12,14 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["closed_loop_pose", "NEAR_BOARD_M"]
+__all__ = ["closed_loop_pose", "NEAR_BOARD_M", "STALL_SPEED_M_S", "SPEED_WINDOW_S"]
 
 #: TCP within this distance of the board plane (m) counts as "at the board".
 NEAR_BOARD_M = 0.01
+#: In-plane TCP speed (m/s) below which a sample at the board counts as standing still.
+STALL_SPEED_M_S = 0.01
+#: Window (s) over which the in-plane speed is taken (a displacement over it, not a derivative of samples).
+SPEED_WINDOW_S = 0.05
 
 
 def closed_loop_pose(t: np.ndarray, policy: np.ndarray, tcp: np.ndarray, x_eq: np.ndarray,
@@ -32,7 +37,11 @@ def closed_loop_pose(t: np.ndarray, policy: np.ndarray, tcp: np.ndarray, x_eq: n
     of the plane), ``min_distance_cm``, ``x_eq_depth_mm`` (median depth of the equilibrium beyond
     the plane while at the board: what makes the force; NaN if never at the board),
     ``stroke_span_cm`` (largest 5-95 % in-plane extent of the TCP while at the board),
-    ``end_from_start_cm`` (TCP displacement from the start of the phase to its end), and
+    ``end_from_start_cm`` (TCP displacement from the start of the phase to its end),
+    ``inplane_lead_cm`` (median in-plane distance of the equilibrium from the TCP while at the
+    board: the lead that drags the pad), ``inplane_speed_cm_s`` (median in-plane TCP speed while at
+    the board, over :data:`SPEED_WINDOW_S`), ``stalled_frac`` (fraction of the at-board time with
+    that speed below :data:`STALL_SPEED_M_S`), and
     ``trace_t`` / ``trace_distance_cm``: the TCP's distance to the plane at ``trace_hz``. The
     normal is oriented so that the start of the phase is on the positive side (off the board).
     """
@@ -46,7 +55,8 @@ def closed_loop_pose(t: np.ndarray, policy: np.ndarray, tcp: np.ndarray, x_eq: n
     nan = float("nan")
     if not sel.any():
         return {"near_board_frac": 0.0, "min_distance_cm": nan, "x_eq_depth_mm": nan, "stroke_span_cm": nan,
-                "end_from_start_cm": nan, "trace_t": np.zeros(0), "trace_distance_cm": np.zeros(0)}
+                "end_from_start_cm": nan, "inplane_lead_cm": nan, "inplane_speed_cm_s": nan, "stalled_frac": nan,
+                "trace_t": np.zeros(0), "trace_distance_cm": np.zeros(0)}
     R = np.asarray(contact_R_base, float)
     rel, rel_eq = tcp[sel] - origin, x_eq[sel] - origin
     n = R[2] if rel[0] @ R[2] >= 0 else -R[2]
@@ -54,13 +64,26 @@ def closed_loop_pose(t: np.ndarray, policy: np.ndarray, tcp: np.ndarray, x_eq: n
     near = dist < near_m
     out = {"near_board_frac": float(near.mean()), "min_distance_cm": float(100 * dist.min()),
            "end_from_start_cm": float(100 * np.linalg.norm(tcp[sel][-1] - tcp[sel][0]))}
+    ts = t[sel]
     if near.any():
         out["x_eq_depth_mm"] = float(1000 * np.median(-(rel_eq[near] @ n)))
-        plane = rel[near] @ R[:2].T
+        plane_all = rel @ R[:2].T
+        plane = plane_all[near]
         out["stroke_span_cm"] = float(100 * np.max(np.percentile(plane, 95, axis=0) - np.percentile(plane, 5, axis=0)))
+        out["inplane_lead_cm"] = float(100 * np.median(np.linalg.norm((rel_eq[near] - rel[near]) @ R[:2].T, axis=1)))
+        # speed over a window centred on each sample (clipped at the phase ends)
+        half = 0.5 * SPEED_WINDOW_S
+        lo = np.searchsorted(ts, ts - half)
+        hi = np.minimum(np.searchsorted(ts, ts + half, side="right") - 1, ts.size - 1)
+        dt = ts[hi] - ts[lo]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            speed = np.linalg.norm(plane_all[hi] - plane_all[lo], axis=1) / dt
+        ok = near & (dt > 0)
+        out["inplane_speed_cm_s"] = float(100 * np.median(speed[ok])) if ok.any() else nan
+        out["stalled_frac"] = float(np.mean(speed[ok] < STALL_SPEED_M_S)) if ok.any() else nan
     else:
         out["x_eq_depth_mm"] = out["stroke_span_cm"] = nan
-    ts = t[sel]
+        out["inplane_lead_cm"] = out["inplane_speed_cm_s"] = out["stalled_frac"] = nan
     step = max(1, int(round(1.0 / (trace_hz * max(np.median(np.diff(ts)) if ts.size > 1 else 1.0, 1e-9)))))
     out["trace_t"] = ts[::step] - ts[0]
     out["trace_distance_cm"] = 100 * dist[::step]

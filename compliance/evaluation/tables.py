@@ -152,7 +152,8 @@ def table_cells(results, demonstrated: Mapping[tuple[str, str], Sequence[float]]
     return pd.DataFrame(rows)
 
 
-POSE_COLUMNS = ("near_board_frac", "min_distance_cm", "x_eq_depth_mm", "stroke_span_cm", "end_from_start_cm")
+POSE_COLUMNS = ("near_board_frac", "min_distance_cm", "x_eq_depth_mm", "stroke_span_cm", "end_from_start_cm",
+                "inplane_lead_cm", "inplane_speed_cm_s", "stalled_frac")
 
 
 def table_pose(results, policies: Sequence[str] | None = None) -> pd.DataFrame:
