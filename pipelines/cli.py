@@ -378,7 +378,22 @@ def main(argv: list[str] | None = None) -> int:
     ol.add_argument("--policy", default="ours")
     ol.add_argument("--seed", type=int, default=0)
     ol.add_argument("--episodes", type=int, default=None, help="at most this many held-out episodes")
+    ro = sub.add_parser("rollout", help="one closed-loop rollout of a checkpoint on the simulated rig, with the "
+                        "instance's estimator and protocol: task and pose figures (stalls, lead, strokes)")
+    ro.add_argument("--checkpoint", required=True, type=Path, help="a pretrained_model folder")
+    ro.add_argument("--cell", default="left-firmly", help="referent-manner (left|right)-(firmly|normally)")
+    ro.add_argument("--seed", type=int, default=100)
+    ro.add_argument("--ensemble-m", type=float, default=0.05, help="temporal ensembling weight decay m")
+    ro.add_argument("--weighting", default="newest", choices=("newest", "act"))
+    ro.add_argument("--out", type=Path, default=None, help="keep the rollout's MCAP here")
     args = parser.parse_args(argv)
+    if args.command == "rollout":
+        os.environ.setdefault("HF_HUB_OFFLINE", "1")
+        from pipelines.try_rollout import run_checkpoint_rollout
+
+        fig = run_checkpoint_rollout(args.checkpoint, args.cell, args.seed, args.ensemble_m, args.weighting, args.out)
+        print("\n".join(f"{k:22s} {v:.4g}" for k, v in fig.items()))
+        return 0
     if args.command == "open-loop":
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
         from pipelines.open_loop import run_open_loop

@@ -122,3 +122,35 @@ def test_rollout_force_history_equals_the_training_episodes(rig):
         want = offline[force_history_indices(np.array([k]), 1000.0)[0]]
         np.testing.assert_allclose(tokens[k], want, atol=1e-9)
     assert np.linalg.norm(tokens[n_hold][:, :3], axis=1).max() < 1.0  # bias-corrected: the resting wrench reads ~0
+
+
+def test_try_rollout_reports_the_pose_of_a_stroking_policy(rig, tmp_path):
+    """`pipelines.cli rollout`'s core on the scripted wiper: it presses 10 mm beyond the board and
+    strokes +-5 cm along it, so the pose figures must say "at the board, stroking", not "stalled"."""
+    from types import SimpleNamespace
+
+    from hardware.mujoco_fr3.evaluation.rollout import board_contact_frame
+    from hardware.recording import read_session
+    from pipelines.try_rollout import rollout_with_pose
+
+    frame = SimpleNamespace(contact_R_base=board_contact_frame(rig.scene),
+                            origin=rig.scene.board_to_base(np.zeros(3)))
+    pol = scripted_press_policy(rig, "left", depth=0.01, k=[300, 300, 600, 20, 20, 20], approach_s=1.5)
+    path = tmp_path / "r.mcap"
+    fig = rollout_with_pose(rig, pol, referent="left", manner="firmly", seed=1, duration_s=5.0, config=CFG,
+                            estimator=_estimator(rig), contact_frame=frame, mcap_path=path)
+    assert read_session(path).complete
+    assert fig["near_board_frac"] > 0.5
+    assert fig["x_eq_depth_mm"] == pytest.approx(10.0, abs=3.0)
+    assert 5.0 < fig["stroke_span_cm"] < 11.0  # +-5 cm commanded, less the friction lag
+    assert fig["inplane_speed_cm_s"] > 3.0 and fig["stalled_frac"] < 0.3
+    assert 0.0 <= fig["removal"] <= 1.0 and "contact_frac_true" in fig
+
+
+def test_try_rollout_names_what_is_not_materialized(tmp_path, monkeypatch):
+    from pipelines.try_rollout import run_checkpoint_rollout
+
+    monkeypatch.setenv("DAGSTER_HOME", str(tmp_path))
+    monkeypatch.setenv("FREE_COMPLIANCE_DATA", str(tmp_path / "data"))
+    with pytest.raises(RuntimeError, match="evaluation_protocol: not materialized in this Dagster instance"):
+        run_checkpoint_rollout(tmp_path / "no-checkpoint")
