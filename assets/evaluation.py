@@ -330,8 +330,10 @@ def evaluation_tables(context: dg.AssetExecutionContext, policy_rollouts: dict[s
                                 "mean of per-episode K_x), `grid_other_pct`: ink removed from the other mark.",
              "closed_loop_pose": "From each rollout's recording, in the demonstrations' contact frame: fraction of the "
                                  "policy phase with the TCP within 1 cm of the board, the equilibrium's depth beyond the "
-                                 "board while there (mm; the force), the in-plane stroke span (cm), and the TCP's "
-                                 "displacement from the start of the phase to its end (cm).",
+                                 "board while there (mm; the force), the in-plane stroke span (cm), the TCP's "
+                                 "displacement from the start of the phase to its end (cm), and at the board: the "
+                                 "equilibrium's in-plane lead over the TCP (cm; what drags the pad), the TCP's median "
+                                 "in-plane speed (cm/s, over 50 ms) and the share of time it stands still (< 1 cm/s).",
              "training": "Validation loss on held-out demonstrations; `still_falling`: its minimum is in the last "
                          "tenth of training (more steps would help)."}
     md = []
