@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 
 import dagster as dg
 from dagster_dask.executor import DaskExecutor, get_dask_resource_requirements
+from distributed.diagnostics.plugin import WorkerPlugin
 
 from resources.compute import default_concurrency
 
@@ -88,6 +89,7 @@ class WaitingDaskExecutor(DaskExecutor):
         cluster = self._cluster(plan_context.job_name)
         instance_ref = plan_context.instance.get_ref()
         with dask.distributed.Client(cluster) as client:
+            client.register_plugin(DefaultTermination(), name=DefaultTermination.name)
             futures = {}
             for level in execution_plan.get_steps_to_execute_by_level():
                 for step in level:
@@ -114,6 +116,25 @@ class WaitingDaskExecutor(DaskExecutor):
 
             return SLURMCluster(**self.build_dict(job_name))
         raise ValueError(f"dask executor: cluster type {self.cluster_type!r}: expected 'existing', 'local' or 'slurm'")
+
+
+class DefaultTermination(WorkerPlugin):
+    """Dask worker plugin: a worker whose SIGTERM is ignored gets the default disposition back.
+
+    Dagster maps SIGTERM onto SIGINT's handler in the process that runs a job; a process started in
+    the background from a shell (``nohup``, ``&``, CI) has SIGINT ignored, so SIGTERM ends up
+    ignored too, and the workers a LocalCluster spawns from there inherit that. Every subprocess a
+    step starts inherits it in turn: Dagster's compute-log ``tail -F`` then outlives its
+    ``terminate()``, and each step ends with two 30 s timeouts (and leaves the tail behind).
+    """
+
+    name = "free-compliance-default-termination"
+
+    def setup(self, worker=None) -> None:
+        import signal
+
+        if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) == signal.SIG_IGN:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def _step_on_worker(dependencies, payload: bytes):

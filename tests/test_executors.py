@@ -4,6 +4,7 @@ the steps ran (in process, child processes, Dask workers)."""
 import json
 import os
 import pickle
+import signal
 import subprocess
 import sys
 import textwrap
@@ -423,3 +424,43 @@ def test_slurm_configuration_records_on_a_job_started_by_sbatch(tmp_path):
     assert results[0]["pids"] and driver_pid not in results[0]["pids"]
     rec = read_session(Path(storage.session_path(sid).path))
     assert rec.complete and rec.n_samples > 10000
+
+
+def _sigterm_probe():
+    """(SIGTERM ignored in this process?, seconds a terminated child took to exit; inf if it did not)."""
+    import subprocess
+    import time
+
+    ignored = int(next(ln for ln in open("/proc/self/status") if ln.startswith("SigIgn")).split()[1], 16)
+    child = subprocess.Popen(["sleep", "60"])
+    t0 = time.perf_counter()
+    child.terminate()
+    try:
+        child.wait(timeout=3)
+        took = time.perf_counter() - t0
+    except subprocess.TimeoutExpired:
+        child.kill()
+        child.wait()
+        took = float("inf")
+    return bool(ignored & (1 << (signal.SIGTERM - 1))), took
+
+
+def test_workers_spawned_with_sigterm_ignored_get_it_back():
+    """A LocalCluster started where SIGTERM is ignored (Dagster maps SIGTERM onto an ignored SIGINT in
+    background shells) spawns workers whose subprocesses cannot be terminated, which made every Dask
+    step wait 2 x 30 s for its compute-log tail; the executor's worker plugin restores the default."""
+    from distributed import Client, LocalCluster
+
+    from pipelines.executors import DefaultTermination
+
+    previous = signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    try:
+        with LocalCluster(n_workers=1, processes=True, threads_per_worker=1, dashboard_address=None) as cluster, \
+                Client(cluster) as client:
+            signal.signal(signal.SIGTERM, previous)
+            assert client.submit(_sigterm_probe, pure=False).result() == (True, float("inf"))  # the bug, reproduced
+            client.register_plugin(DefaultTermination(), name=DefaultTermination.name)
+            ignored, took = client.submit(_sigterm_probe, pure=False).result()
+            assert not ignored and took < 1.0
+    finally:
+        signal.signal(signal.SIGTERM, previous)
