@@ -264,8 +264,7 @@ def reference_rollouts(context: dg.AssetExecutionContext, recorded_session: dict
 def _pose_diagnostics(rows: list[dict], frame: ident.ContactFrame) -> dict[str, list]:
     """Adds the closed-loop pose figures to each row (read from its rollout MCAP); returns the
     TCP-to-board distance traces of the live rollouts by policy, for the figure."""
-    from compliance.evaluation.diagnostics import closed_loop_pose
-    from compliance.session import Phase
+    from compliance.evaluation.diagnostics import recording_pose
     from hardware.recording.reader import read_session
 
     traces: dict[str, list] = {}
@@ -273,13 +272,9 @@ def _pose_diagnostics(rows: list[dict], frame: ident.ContactFrame) -> dict[str, 
         path = r.get("mcap")
         if not path or not Path(path).exists():
             continue
-        rec = read_session(path)
-        ch = rec.channels
-        if "truth.intent_pose" not in ch:  # the commanded equilibrium is recorded on the truth channels
+        d = recording_pose(read_session(path), frame)
+        if d is None:
             continue
-        policy_phase = np.rint(ch["phase"][:, 0]) != int(Phase.HOLD)
-        d = closed_loop_pose(rec.t, policy_phase, ch["follower.pose"][:, :3], ch["truth.intent_pose"][:, :3],
-                             frame.contact_R_base, frame.origin)
         r.update({k: v for k, v in d.items() if not k.startswith("trace_")})
         if not r["frozen"]:
             traces.setdefault(r["policy"], []).append((d["trace_t"], d["trace_distance_cm"], r["manner"]))

@@ -27,6 +27,7 @@ import contextlib
 import json
 import os
 import pickle
+import signal
 import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -131,8 +132,6 @@ class DefaultTermination(WorkerPlugin):
     name = "free-compliance-default-termination"
 
     def setup(self, worker=None) -> None:
-        import signal
-
         if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) == signal.SIG_IGN:
             signal.signal(signal.SIGTERM, signal.SIG_DFL)
 

@@ -29,8 +29,7 @@ def rollout_with_pose(sim, policy_fn, *, referent: str, manner: str, seed: int, 
     :func:`~compliance.evaluation.diagnostics.closed_loop_pose` figures read back from the recording."""
     import numpy as np
 
-    from compliance.evaluation.diagnostics import closed_loop_pose
-    from compliance.session import Phase
+    from compliance.evaluation.diagnostics import recording_pose
     from hardware.mujoco_fr3.evaluation.rollout import run_rollout
     from hardware.recording import mcap_sink_factory, read_session
 
@@ -38,11 +37,7 @@ def rollout_with_pose(sim, policy_fn, *, referent: str, manner: str, seed: int, 
                          duration_s=duration_s, estimator=estimator, constant_k=constant_k,
                          contact_R_base=np.asarray(contact_frame.contact_R_base, float),
                          record_sink=mcap_sink_factory(Path(mcap_path)), policy_name=policy_name)
-    rec = read_session(mcap_path)
-    ch = rec.channels
-    policy_phase = np.rint(ch["phase"][:, 0]) != int(Phase.HOLD)
-    pose = closed_loop_pose(rec.t, policy_phase, ch["follower.pose"][:, :3], ch["truth.intent_pose"][:, :3],
-                            contact_frame.contact_R_base, contact_frame.origin)
+    pose = recording_pose(read_session(mcap_path), contact_frame) or {}
     out = {k: float(result.metrics[k]) for k in METRICS if k in result.metrics}
     out.update({k: v for k, v in pose.items() if not k.startswith("trace_")})
     out["wall_s"] = float(result.wall_s)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["closed_loop_pose", "NEAR_BOARD_M", "STALL_SPEED_M_S", "SPEED_WINDOW_S"]
+__all__ = ["closed_loop_pose", "recording_pose", "NEAR_BOARD_M", "STALL_SPEED_M_S", "SPEED_WINDOW_S"]
 
 #: TCP within this distance of the board plane (m) counts as "at the board".
 NEAR_BOARD_M = 0.01
@@ -89,3 +89,17 @@ def closed_loop_pose(t: np.ndarray, policy: np.ndarray, tcp: np.ndarray, x_eq: n
     out["trace_distance_cm"] = 100 * dist[::step]
     return out
 
+
+
+def recording_pose(rec, frame) -> dict | None:
+    """:func:`closed_loop_pose` of a rollout recording (:class:`~compliance.session.SessionRecording`)
+    in ``frame`` (``contact_R_base``, ``origin``); None when the recording has no commanded
+    equilibrium (it is written on the truth channels)."""
+    from compliance.session import Phase
+
+    ch = rec.channels
+    if "truth.intent_pose" not in ch:
+        return None
+    policy_phase = np.rint(ch["phase"][:, 0]) != int(Phase.HOLD)
+    return closed_loop_pose(rec.t, policy_phase, ch["follower.pose"][:, :3], ch["truth.intent_pose"][:, :3],
+                            frame.contact_R_base, frame.origin)
