@@ -117,6 +117,29 @@ def test_state_token_follows_the_force_token_in_the_suffix(data):
     assert plain.model.state_encoder is None and plain.suffix_context(batch, train=False).shape[1] == 1
 
 
+@pytest.mark.parametrize("state_velocity", [True, False])
+def test_state_velocity_off_hides_dq_and_keeps_q(data, state_velocity):
+    cfg, policy, _, _, batch = make(data, "compliance_smolvla", state_velocity=state_velocity)
+    noise = torch.randn(6, cfg.chunk_size, cfg.max_action_dim, generator=torch.Generator().manual_seed(4))
+    base = policy.predict_chunk(batch, noise=noise)["x_eq"]
+
+    def moved(sl, delta):
+        b = dict(batch)
+        b["observation.state"] = batch["observation.state"].clone()
+        b["observation.state"][..., sl] += delta
+        return policy.predict_chunk(b, noise=noise)["x_eq"]
+
+    dq_moved, q_moved = moved(slice(7, 14), 3.0), moved(slice(0, 7), 3.0)
+    assert not torch.equal(q_moved, base)  # q is read either way
+    if state_velocity:
+        assert not torch.equal(dq_moved, base)
+    else:
+        torch.testing.assert_close(dq_moved, base, rtol=0, atol=0)
+        assert (policy.prepare_state(batch)[:, 7:14] == 0).all()
+        loss, _ = policy.forward(batch)
+        assert torch.isfinite(loss)
+
+
 def test_masked_huber_all_false_is_exactly_zero():
     pred = torch.randn(4, 32, 6, requires_grad=True)
     target = torch.randn(4, 32, 6)

@@ -29,6 +29,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="x_eq positions in the base frame (default) or relative to the TCP at the query")
     p.add_argument("--state-in-suffix", action="store_true",
                    help="also give the action expert a state token of its own (beside the VLM prefix's)")
+    p.add_argument("--no-state-velocity", action="store_true",
+                   help="hide the joint velocities dq from the policy (their training mean in their place)")
     p.add_argument("--steps", type=int, default=None, help="override the profile's step count")
     p.add_argument("--episodes", default=None, help="comma-separated training episode indices (default all)")
     p.add_argument("--val-episodes", default=None, help="comma-separated held-out episodes for the validation loss")
@@ -42,6 +44,8 @@ def main(argv: list[str] | None = None) -> int:
         overrides = {**(overrides or {}), "action_frame": args.action_frame}
     if args.state_in_suffix:
         overrides = {**(overrides or {}), "state_in_suffix": True}
+    if args.no_state_velocity:
+        overrides = {**(overrides or {}), "state_velocity": False}
 
     def indices(text):
         return None if not text else tuple(int(v) for v in text.split(","))

@@ -28,6 +28,8 @@ class ComplianceSmolVLAConfig(SmolVLAConfig):
     use_force_token: prepend the force-history token to the action-expert sequence.
     state_in_suffix: also prepend a state token (a trained MLP of the normalised state) to the
       action-expert sequence, beside SmolVLA's state token in the (frozen) VLM prefix.
+    state_velocity: read the joint velocities dq of the state [q, dq, x_f]; False replaces them
+      by their training mean (zero after normalisation) in training and at inference.
     log_k_output: "flow" (log K decoded through the shared flow target), "head" (linear head on the
       suffix features), "none" (pose only; K from ``stiffness_source``).
     force_dropout_p: probability of zeroing the force token in training; wrench_bias_max: the
@@ -48,6 +50,7 @@ class ComplianceSmolVLAConfig(SmolVLAConfig):
     tiny_image_size: int = 64
     use_force_token: bool = True
     state_in_suffix: bool = False
+    state_velocity: bool = True
     log_k_output: str = "flow"
     force_history_len: int = 20
     force_dropout_p: float = 0.15

@@ -43,6 +43,7 @@ X_EQ = slice(0, 6)
 LOG_K = slice(6, 12)
 POS = slice(0, 3)  # x_eq position dims of an action
 STATE_TCP_POS = slice(14, 17)  # x_f position in observation.state [q, dq, x_f]
+STATE_JOINT_VEL = slice(7, 14)  # dq in observation.state
 
 
 def masked_huber(pred: Tensor, target: Tensor, mask: Tensor, delta: float) -> Tensor:
@@ -279,6 +280,14 @@ class _CompliancePolicyBase(SmolVLAPolicy):
         if keep is not None:
             token = token * keep[:, None].to(token.dtype)
         return token
+
+    def prepare_state(self, batch: dict[str, Tensor]) -> Tensor:
+        """The padded normalised state (B, max_state_dim); dq at its mean when ``state_velocity`` is off."""
+        state = super().prepare_state(batch)
+        if not self.config.state_velocity:
+            state = state.clone()
+            state[:, STATE_JOINT_VEL] = 0.0
+        return state
 
     def suffix_context(self, batch: dict[str, Tensor], train: bool) -> Tensor | None:
         """(B, n, width) tokens opening the action-expert sequence: the force token (``use_force_token``)
