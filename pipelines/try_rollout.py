@@ -45,7 +45,8 @@ def rollout_with_pose(sim, policy_fn, *, referent: str, manner: str, seed: int, 
 
 
 def run_checkpoint_rollout(checkpoint: str | Path, cell: str = "left-firmly", seed: int = 100,
-                           ensemble_m: float = 0.05, weighting: str = "newest", out: str | Path | None = None) -> dict:
+                           ensemble_m: float = 0.05, weighting: str = "newest", out: str | Path | None = None,
+                           replan_every: int = 3) -> dict:
     """:func:`rollout_with_pose` of a checkpoint on one cell ("left-firmly", ...), with the identified
     estimator and contact frame of the instance at ``$DAGSTER_HOME`` (module docstring)."""
     import numpy as np
@@ -76,7 +77,8 @@ def run_checkpoint_rollout(checkpoint: str | Path, cell: str = "left-firmly", se
     cfg_k = predictor.config.execution_stiffness()
     sim = _simulated_rig(MujocoRigResource(), profile.camera_size)
     config = RolloutConfig(bias_hold_s=profile.bias_hold_s, image_size=(profile.camera_size, profile.camera_size),
-                           ensemble_m=float(ensemble_m), ensemble_weighting=weighting)
+                           ensemble_m=float(ensemble_m), ensemble_weighting=weighting,
+                           replan_every=int(replan_every))
     with sim, tempfile.TemporaryDirectory() as tmp:
         estimator = _rollout_estimator(sim, load("payload_calibration"), load("wrench_dynamics"), load("rff_bias_model"),
                                        load("free_space_noise_floor"))

@@ -154,3 +154,28 @@ def test_try_rollout_names_what_is_not_materialized(tmp_path, monkeypatch):
     monkeypatch.setenv("FREE_COMPLIANCE_DATA", str(tmp_path / "data"))
     with pytest.raises(RuntimeError, match="evaluation_protocol: not materialized in this Dagster instance"):
         run_checkpoint_rollout(tmp_path / "no-checkpoint")
+
+
+def test_predictor_policy_passes_the_executed_x_eq_history():
+    from types import SimpleNamespace
+
+    from hardware.mujoco_fr3.evaluation.rollout import predictor_policy
+
+    seen = []
+
+    class Fake:
+        config = SimpleNamespace(chunk_size=4, max_action_dim=12)
+        history_offsets = (1, 4)
+
+        def predict(self, images, state, force, task, noise=None, x_eq_history=None):
+            seen.append(x_eq_history)
+            return {"x_eq": np.zeros((4, 6))}
+
+    fn = predictor_policy(Fake(), seed=0)
+    steps = [np.full(3, -1.0)]  # the start pose, then one executed x_eq per action step
+    obs = {"images": {}, "state": None, "force_history": None, "task": "", "x_eq_steps": steps}
+    fn(obs)
+    steps += [np.full(3, float(i)) for i in range(6)]
+    fn(obs)
+    assert np.array_equal(seen[0], np.full((2, 3), -1.0))  # before any step: the start pose
+    assert np.array_equal(seen[1], np.array([[5.0] * 3, [2.0] * 3]))  # steps 5 (1 back) and 2 (4 back)

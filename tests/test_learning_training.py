@@ -255,3 +255,38 @@ def test_profile_rejects_bad_selection_settings():
         TrainProfile(steps=2, batch_size=2, select="best")
     with pytest.raises(ValueError, match=r"patience_steps: expected >= val_every \(50\)"):
         TrainProfile(steps=2, batch_size=2, patience_steps=10)
+
+
+def test_x_eq_history_gathers_past_leader_positions_and_reaches_inference(dataset, tmp_path):
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+
+    from compliance.learning.frame_cache import FrameFeatureCache
+    from compliance.learning.training import build_policy, training_stats
+
+    eps, root = dataset
+    meta = LeRobotDatasetMetadata(REPO, root=root)
+    _, policy, pre, _ = build_policy("compliance_smolvla", meta, training_stats(meta, root), "cpu", {"x_eq_history": [1, 4]})
+    ds = open_dataset(root, REPO, episodes=[0, 2])
+    cache = FrameFeatureCache(ds, policy, pre, 32, "cpu", decode_batch=16)
+    rows = [0, 2, 10, 40, 43, 79]  # episode 0 frames 0, 2, 10; episode 2 frames 0, 3, 39
+    frames = [(0, 0), (0, 2), (0, 10), (2, 0), (2, 3), (2, 39)]
+    want = torch.tensor(np.stack([
+        [eps[e].action[max(f - o, 0), :3] for o in (1, 4)] for e, f in frames]), dtype=torch.float32)
+    torch.testing.assert_close(cache.batch(rows)["observation.x_eq_history"], want, rtol=0, atol=0)
+
+    res = train("ours", root, tmp_path / "hist", TrainProfile(steps=2, batch_size=4, save_every=2, log_every=2,
+                config_overrides={"num_steps": 2, "x_eq_history": [1, 4]}), seed=0)
+    pred = ChunkPredictor(res.checkpoint_dir, device="cpu")
+    assert pred.history_offsets == (1, 4)
+    item = open_dataset(root, REPO, episodes=[1])[5]
+    images = {c: (item[f"observation.images.{c}"].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+              for c in ("scene", "wrist")}
+    args = (images, item["observation.state"].numpy(), item["observation.force_history"].numpy(), item["task"])
+    noise = torch.randn(1, pred.chunk_size, int(pred.config.max_action_dim), generator=torch.Generator().manual_seed(0))
+    with pytest.raises(ValueError, match=r"x_eq_history: this policy reads the x_eq of \[1, 4\] steps"):
+        pred.predict(*args, noise=noise)
+    a = pred.predict(*args, noise=noise, x_eq_history=np.zeros((2, 3)))["x_eq"]
+    b = pred.predict(*args, noise=noise, x_eq_history=np.full((2, 3), 0.3))["x_eq"]
+    assert np.isfinite(a).all() and not np.array_equal(a, b)  # the history is read
+    with pytest.raises(ValueError, match=r"expected shape \(B, 2, 3\)"):
+        pred.predict(*args, noise=noise, x_eq_history=np.zeros((3, 3)))

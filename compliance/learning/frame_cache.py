@@ -30,6 +30,7 @@ from .policies.modeling_compliance_smolvla import (
     IMAGE_PAD_KEY,
     LANG_EMBS_KEY,
     LANG_PAD_KEY,
+    X_EQ_HISTORY_KEY,
 )
 
 # A guard against caching a large backbone's image tokens for a large dataset in host memory.
@@ -92,7 +93,10 @@ class FrameFeatureCache:
                 raise ValueError(f"dataset: episode {e} rows are not its complete, ordered frames")
             first_row[rows] = rows[0]
         self.row_offset = first_row - start  # relative row = absolute index + offset
-        self.abs_index, self.ep_end = abs_index, end
+        self.abs_index, self.ep_start, self.ep_end = abs_index, start, end
+        # Raw (physical) x_eq positions (n, 3) m for the policies' x_eq history token.
+        self.x_eq_pos = cols[ACTION_KEY][:, :3].to(torch.float32)
+        self.history = tuple(int(o) for o in getattr(policy.config, "x_eq_history", ()) or ())
 
         task_names = list(meta.tasks.index)
         self.task_index = cols["task_index"].long()
@@ -175,7 +179,8 @@ class FrameFeatureCache:
     def nbytes(self) -> int:
         """Host memory held by the cache, bytes."""
         tensors = (self.image_embs, self.image_pad, self.lang_embs, self.lang_pad, self.state, self.force,
-                   self.action, self.mask, self.abs_index, self.ep_end, self.row_offset, self.task_index)
+                   self.action, self.mask, self.abs_index, self.ep_start, self.ep_end, self.row_offset,
+                   self.task_index, self.x_eq_pos)
         return int(sum(t.numel() * t.element_size() for t in tensors))
 
     def batch(self, rows: Sequence[int] | Tensor) -> dict[str, Tensor]:
@@ -191,7 +196,13 @@ class FrameFeatureCache:
         chunk_rows = torch.minimum(q, last) + self.row_offset[rows, None]
         task = self.task_index[rows]
         dev = self.device
-        return {
+        out = {}
+        if self.history:
+            # Before the episode's first frame, its first x_eq (the operator at rest at the start).
+            past = torch.maximum(self.abs_index[rows, None] - torch.tensor(self.history)[None, :],
+                                 self.ep_start[rows, None])
+            out[X_EQ_HISTORY_KEY] = self.x_eq_pos[past + self.row_offset[rows, None]].to(dev)
+        return out | {
             STATE_KEY: self.state[rows].to(dev),
             FORCE_KEY: self.force[rows].to(dev),
             ACTION_KEY: self.action[chunk_rows].to(dev),

@@ -85,6 +85,11 @@ class ChunkPredictor:
     def chunk_size(self) -> int:
         return int(self.config.chunk_size)
 
+    @property
+    def history_offsets(self) -> tuple[int, ...]:
+        """Action-step offsets of the x_eq history the policy reads (empty: none)."""
+        return tuple(int(o) for o in getattr(self.config, "x_eq_history", ()) or ())
+
     @torch.no_grad()
     def predict(
         self,
@@ -93,11 +98,22 @@ class ChunkPredictor:
         force_history: np.ndarray,
         task: str,
         noise: torch.Tensor | None = None,
+        x_eq_history: np.ndarray | None = None,
     ) -> dict[str, np.ndarray]:
         """{"x_eq": (H, 6) m | rad base frame, "log_k": (H, 6) ln(N/m) | ln(N m/rad) contact frame}.
 
         ``noise`` (1, H, max_action_dim) fixes the flow-matching start (deterministic output).
+        ``x_eq_history`` (n, 3) m: the commanded x_eq positions at the config's ``x_eq_history``
+        offsets, for a policy trained with them (:attr:`history_offsets`).
         """
         batch = self.preprocessor(observation_batch(images, state, force_history, task))
+        if self.history_offsets:
+            from .policies.modeling_compliance_smolvla import X_EQ_HISTORY_KEY
+
+            if x_eq_history is None:
+                raise ValueError(f"x_eq_history: this policy reads the x_eq of {list(self.history_offsets)} "
+                                 "steps before the query; none given")
+            hist = torch.as_tensor(np.asarray(x_eq_history, dtype=np.float32))[None]
+            batch[X_EQ_HISTORY_KEY] = hist.to(self.policy.action_mean.device)
         out = self.policy.predict_chunk(batch, noise=noise)
         return {k: v[0].detach().cpu().numpy().astype(np.float64) for k, v in out.items()}

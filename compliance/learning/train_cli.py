@@ -31,6 +31,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="also give the action expert a state token of its own (beside the VLM prefix's)")
     p.add_argument("--no-state-velocity", action="store_true",
                    help="hide the joint velocities dq from the policy (their training mean in their place)")
+    p.add_argument("--x-eq-history", default=None,
+                   help="comma-separated past action steps whose x_eq positions the policy reads (e.g. 1,4)")
     p.add_argument("--steps", type=int, default=None, help="override the profile's step count")
     p.add_argument("--episodes", default=None, help="comma-separated training episode indices (default all)")
     p.add_argument("--val-episodes", default=None, help="comma-separated held-out episodes for the validation loss")
@@ -44,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
         overrides = {**(overrides or {}), "action_frame": args.action_frame}
     if args.state_in_suffix:
         overrides = {**(overrides or {}), "state_in_suffix": True}
+    if args.x_eq_history:
+        overrides = {**(overrides or {}), "x_eq_history": [int(v) for v in args.x_eq_history.split(",")]}
     if args.no_state_velocity:
         overrides = {**(overrides or {}), "state_velocity": False}
 

@@ -567,6 +567,9 @@ def _train(config: TrainConfig, prof: TrainProfile, log_fn: Callable[[str], None
 
     t_cache = time.perf_counter()
     cache = feature_cache(dataset)
+    if cache is None and cfg.x_eq_history:
+        raise ValueError(f"x_eq_history {list(cfg.x_eq_history)}: needs the feature cache (it gathers the past "
+                         "x_eq from the cached frames); train with feature_cache on")
     train_batches = _Batches(dataset, cache, pre, dev, prof.num_workers)
     val = None
     if config.val_episodes and main:

@@ -28,6 +28,9 @@ class ComplianceSmolVLAConfig(SmolVLAConfig):
     use_force_token: prepend the force-history token to the action-expert sequence.
     state_in_suffix: also prepend a state token (a trained MLP of the normalised state) to the
       action-expert sequence, beside SmolVLA's state token in the (frozen) VLM prefix.
+    x_eq_history: past action steps (e.g. ``[1, 4]``: 1 and 4 frames before the query) whose
+      commanded x_eq positions (the leader's, in the demonstrations; the executed setpoint's, in a
+      rollout) enter the action expert as one more suffix token; empty: none (the paper's).
     state_velocity: read the joint velocities dq of the state [q, dq, x_f]; False replaces them
       by their training mean (zero after normalisation) in training and at inference.
     log_k_output: "flow" (log K decoded through the shared flow target), "head" (linear head on the
@@ -51,6 +54,7 @@ class ComplianceSmolVLAConfig(SmolVLAConfig):
     use_force_token: bool = True
     state_in_suffix: bool = False
     state_velocity: bool = True
+    x_eq_history: list[int] = field(default_factory=list)
     log_k_output: str = "flow"
     force_history_len: int = 20
     force_dropout_p: float = 0.15
@@ -74,6 +78,8 @@ class ComplianceSmolVLAConfig(SmolVLAConfig):
             raise ValueError(f"wrench_bias_max: expected >= 0, found {self.wrench_bias_max}")
         if self.huber_delta <= 0:
             raise ValueError(f"huber_delta: expected > 0, found {self.huber_delta}")
+        if any(int(o) != o or o < 1 for o in self.x_eq_history) or len(set(self.x_eq_history)) != len(self.x_eq_history):
+            raise ValueError(f"x_eq_history: expected distinct integer offsets >= 1, found {self.x_eq_history}")
         if self.action_frame not in ACTION_FRAMES:
             raise ValueError(f"action_frame: expected one of {ACTION_FRAMES}, found {self.action_frame!r}")
         if not (self.relative_scale_m > 0 and math.isfinite(self.relative_scale_m)):

@@ -44,6 +44,8 @@ LOG_K = slice(6, 12)
 POS = slice(0, 3)  # x_eq position dims of an action
 STATE_TCP_POS = slice(14, 17)  # x_f position in observation.state [q, dq, x_f]
 STATE_JOINT_VEL = slice(7, 14)  # dq in observation.state
+#: (B, n, 3) m, base frame: the commanded x_eq positions ``x_eq_history`` action steps before the query.
+X_EQ_HISTORY_KEY = "observation.x_eq_history"
 
 
 def masked_huber(pred: Tensor, target: Tensor, mask: Tensor, delta: float) -> Tensor:
@@ -62,6 +64,9 @@ class ComplianceFlowMatching(VLAFlowMatching):
         self.force_encoder = ForceHistoryEncoder(width) if config.use_force_token else None
         self.state_encoder = (nn.Sequential(nn.Linear(config.max_state_dim, width), nn.SiLU(), nn.Linear(width, width))
                               if config.state_in_suffix else None)
+        n_hist = len(config.x_eq_history)
+        self.history_encoder = (nn.Sequential(nn.Linear(3 * n_hist, width), nn.SiLU(), nn.Linear(width, width))
+                                if n_hist else None)
         self.log_k_head = nn.Linear(width, 6) if config.log_k_output == "head" else None
 
     def embed_suffix(self, noisy_actions: Tensor, timestep: Tensor, force_token: Tensor | None = None):
@@ -299,7 +304,20 @@ class _CompliancePolicyBase(SmolVLAPolicy):
             tokens.append(force)
         if self.model.state_encoder is not None:
             tokens.append(self.model.state_encoder(self.prepare_state(batch).to(torch.float32)))
+        if self.model.history_encoder is not None:
+            tokens.append(self.model.history_encoder(self.x_eq_history_input(batch)))
         return torch.stack(tokens, dim=1) if tokens else None
+
+    def x_eq_history_input(self, batch: dict[str, Tensor]) -> Tensor:
+        """(B, 3 n) the batch's x_eq history normalised with the action statistics of x_eq's position."""
+        n = len(self.config.x_eq_history)
+        hist = batch.get(X_EQ_HISTORY_KEY)
+        if hist is None or hist.ndim != 3 or tuple(hist.shape[1:]) != (n, 3):
+            found = None if hist is None else tuple(hist.shape)
+            raise ValueError(f"{X_EQ_HISTORY_KEY}: expected shape (B, {n}, 3) for x_eq_history "
+                             f"{list(self.config.x_eq_history)}, found {found}")
+        z = (hist.to(torch.float32) - self.action_mean[:3]) / self.action_std[:3]
+        return z.reshape(z.shape[0], 3 * n)
 
     def frozen_prefix_parts(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """(image_embs, image_pad, lang_embs, lang_pad): from the batch's per-frame cache when present,

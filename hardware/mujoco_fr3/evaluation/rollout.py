@@ -167,9 +167,16 @@ def predictor_policy(predictor, *, seed: int = 0) -> Callable[[Mapping], dict]:
     cfg = predictor.config
     shape = (1, int(cfg.chunk_size), int(cfg.max_action_dim))
 
+    offsets = predictor.history_offsets
+
     def policy_fn(obs: Mapping) -> dict:
         noise = torch.randn(shape, generator=gen)
-        return predictor.predict(obs["images"], obs["state"], obs["force_history"], obs["task"], noise=noise)
+        hist = None
+        if offsets:  # the executed x_eq `o` action steps back; the start pose before the first steps
+            steps = obs["x_eq_steps"]
+            hist = np.stack([steps[max(len(steps) - o, 0)] for o in offsets])
+        return predictor.predict(obs["images"], obs["state"], obs["force_history"], obs["task"], noise=noise,
+                                 x_eq_history=hist)
 
     return policy_fn
 
@@ -343,6 +350,8 @@ class ObservationBuilder:
         self.on_frames = on_frames
         self.n_queries = 0
         self._frozen: np.ndarray | None = None
+        #: executed x_eq positions (3,) m, one per action step, oldest first (the start pose first).
+        self.x_eq_steps: list[np.ndarray] = []
 
     def force_history(self, k: int) -> np.ndarray:
         """(FORCE_HISTORY_LEN, 6) estimated wrench at the training episodes' sample offsets before cycle ``k``."""
@@ -364,7 +373,7 @@ class ObservationBuilder:
         q_i = self.n_queries
         self.n_queries += 1
         return {"images": LazyImages(self.cameras, on_render), "state": state, "force_history": self.force_history(k),
-                "task": self.task, "t": self.timeline.policy_time(k), "query": q_i}
+                "task": self.task, "t": self.timeline.policy_time(k), "query": q_i, "x_eq_steps": self.x_eq_steps}
 
 
 class ChunkSource:
@@ -612,6 +621,7 @@ def _control_loop(rig, est: WrenchEstimator, loop: VariableImpedanceLoop, hold: 
             x_eq, k_cmd = sp[:6], np.exp(sp[6:])
             if not out.starved and runner.scheduler.is_step_start(out.cycle):
                 rec.command(k, sp[6:])
+                obs.x_eq_steps.append(sp[:3].copy())
             if k in strip_cycles:
                 rec.strip(k, scorer.render(show_arm=True))
         else:
@@ -706,6 +716,7 @@ def run_rollout(
         sink, layout = _open_sink(rig, record_sink, policy_name, seed, referent, manner, cfg.bias_hold_s + duration)
     rec = RolloutRecorder(rig, tl, cfg.record_hz, contact_R_base[2].copy(), sink, layout)
     obs = ObservationBuilder(cams, rec.f_est, tl, task, frozen_force=frozen_force, on_frames=rec.frames)
+    obs.x_eq_steps.append(x_start[:3].copy())
     chunks = ChunkSource(policy_fn, log_k_const)
     runner = PolicyRunner(
         chunks,
