@@ -378,6 +378,8 @@ def main(argv: list[str] | None = None) -> int:
     ol.add_argument("--policy", default="ours")
     ol.add_argument("--seed", type=int, default=0)
     ol.add_argument("--episodes", type=int, default=None, help="at most this many held-out episodes")
+    ol.add_argument("--probe-velocity", action="store_true",
+                    help="also the policy's lead with the state's dq zeroed and reversed (moving frames)")
     ro = sub.add_parser("rollout", help="one closed-loop rollout of a checkpoint on the simulated rig, with the "
                         "instance's estimator and protocol: task and pose figures (stalls, lead, strokes)")
     ro.add_argument("--checkpoint", required=True, type=Path, help="a pretrained_model folder")
@@ -400,10 +402,13 @@ def main(argv: list[str] | None = None) -> int:
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
         from pipelines.open_loop import run_open_loop
 
-        df = run_open_loop(args.policy, args.seed, args.episodes)
+        df = run_open_loop(args.policy, args.seed, args.episodes, probe_velocity=args.probe_velocity)
         print(df.to_markdown(index=False, floatfmt=".4f"))
         cols = ["ensembled_over_demonstrated", "newest_over_demonstrated", "chunk_over_demonstrated_span"]
         print("\nmean ratios to the demonstration: " + ", ".join(f"{c} {df[c].mean():.2f}" for c in cols))
+        if args.probe_velocity:
+            leads = ["lead_demonstrated_m", "lead_predicted_m", "lead_dq_zero_m", "lead_dq_reversed_m"]
+            print("mean leads along the stroke (cm): " + ", ".join(f"{c[5:-2]} {100 * df[c].mean():.2f}" for c in leads))
         return 0
     if args.command == "init-instance":
         print(ensure_dagster_home())

@@ -18,7 +18,12 @@ the demonstrated span over the same frames. A network that predicts full strokes
 with itself from one query to the next shows full chunk spans and a small ensembled deviation; a
 network that predicts small strokes shows small chunk spans already.
 
-    python -m pipelines.cli open-loop --policy ours [--seed 0] [--episodes N]
+Velocity probe (``--probe-velocity``): on the frames where the follower moves, the same query is
+repeated with the state's joint velocities zeroed and reversed (same images, force, noise); the
+first chunk step's lead x_eq - x_f along the stroke, signed by the demonstrated lead, tells whether
+the policy reads the direction of the stroke from dq (a follower at rest then gets no lead).
+
+    python -m pipelines.cli open-loop --policy ours [--seed 0] [--episodes N] [--probe-velocity]
 """
 
 from __future__ import annotations
@@ -31,7 +36,7 @@ import pandas as pd
 
 from compliance.control import TemporalEnsembler
 
-__all__ = ["stroke_axis", "open_loop_strokes", "stroke_metrics", "run_open_loop"]
+__all__ = ["stroke_axis", "open_loop_strokes", "stroke_metrics", "velocity_probe", "run_open_loop"]
 
 
 def stroke_axis(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -90,8 +95,13 @@ def stroke_metrics(chunks: Sequence[tuple[int, np.ndarray]], demonstrated: np.nd
 
 
 def open_loop_strokes(checkpoint_dir: str | Path, dataset_root: str | Path, repo_id: str, episodes: Sequence[int],
-                      *, replan_every: int = 3, m: float = 0.05, seed: int = 0, progress: bool = True) -> pd.DataFrame:
-    """:func:`stroke_metrics` of the checkpoint's policy on each of ``episodes`` of the dataset (one row each)."""
+                      *, replan_every: int = 3, m: float = 0.05, seed: int = 0, progress: bool = True,
+                      probe_velocity: bool = False) -> pd.DataFrame:
+    """:func:`stroke_metrics` of the checkpoint's policy on each of ``episodes`` of the dataset (one row each).
+
+    ``probe_velocity``: also the velocity probe (module docstring), three predictions per query.
+    A policy trained with an x_eq history gets the demonstrated x_eq at its offsets (teacher forcing).
+    """
     import torch
     from tqdm import tqdm
 
@@ -107,7 +117,7 @@ def open_loop_strokes(checkpoint_dir: str | Path, dataset_root: str | Path, repo
         ds = open_dataset(dataset_root, repo_id, chunk_size=H, episodes=[int(ep)])
         n = len(ds)
         demo = np.empty((n, 3))
-        chunks = []
+        chunks, probes = [], []
         task = None
         for i in tqdm(range(n), desc=f"episode {ep}", disable=not progress, leave=False):
             item = ds[i]
@@ -117,10 +127,24 @@ def open_loop_strokes(checkpoint_dir: str | Path, dataset_root: str | Path, repo
             images = {cam: np.rint(item[f"observation.images.{cam}"].permute(1, 2, 0).numpy() * 255).astype(np.uint8)
                       for cam in ("scene", "wrist")}
             task = item["task"]
-            out = predictor.predict(images, item["observation.state"].numpy(), item["observation.force_history"].numpy(),
-                                    task, noise=torch.randn(shape, generator=gen))
+            state, force = item["observation.state"].numpy(), item["observation.force_history"].numpy()
+            hist = (np.stack([demo[max(i - o, 0)] for o in predictor.history_offsets])
+                    if predictor.history_offsets else None)
+            noise = torch.randn(shape, generator=gen)
+            out = predictor.predict(images, state, force, task, noise=noise, x_eq_history=hist)
             chunks.append((i, out["x_eq"][:, :3]))
-        rows.append({"episode": int(ep), "task": task, **stroke_metrics(chunks, demo, m=m)})
+            if probe_velocity and np.linalg.norm(state[DQ]) > PROBE_MIN_DQ:
+                leads = [out["x_eq"][0, :3] - state[X_F]]
+                for dq in (np.zeros(7), -state[DQ]):
+                    probed = state.copy()
+                    probed[DQ] = dq
+                    leads.append(predictor.predict(images, probed, force, task, noise=noise,
+                                                   x_eq_history=hist)["x_eq"][0, :3] - state[X_F])
+                probes.append((demo[i] - state[X_F], *leads))
+        row = {"episode": int(ep), "task": task, **stroke_metrics(chunks, demo, m=m)}
+        if probe_velocity:
+            row.update(velocity_probe(probes, stroke_axis(demo)[1]))
+        rows.append(row)
     df = pd.DataFrame(rows)
     if len(df):
         df["ensembled_over_demonstrated"] = df["std_ensembled_m"] / df["std_demonstrated_m"]
@@ -129,7 +153,29 @@ def open_loop_strokes(checkpoint_dir: str | Path, dataset_root: str | Path, repo
     return df
 
 
-def run_open_loop(policy: str, seed: int = 0, max_episodes: int | None = None, data_dir: str | None = None) -> pd.DataFrame:
+DQ = slice(7, 14)  # joint velocities in observation.state [q, dq, x_f]
+X_F = slice(14, 17)  # follower TCP position
+PROBE_MIN_DQ = 0.05  # rad/s: the probe's moving frames
+
+
+def velocity_probe(probes: Sequence[tuple[np.ndarray, ...]], axis: np.ndarray) -> dict:
+    """Mean leads along the stroke (m), signed so that the demonstrated lead of each frame counts positive.
+
+    probes: per moving frame, (demonstrated, predicted, predicted with dq = 0, predicted with -dq)
+    x_eq - x_f (3,) m at the query; axis (3,) the stroke axis.
+    """
+    if not probes:
+        return {"probe_frames": 0, "lead_demonstrated_m": np.nan, "lead_predicted_m": np.nan,
+                "lead_dq_zero_m": np.nan, "lead_dq_reversed_m": np.nan}
+    a = np.asarray(probes) @ np.asarray(axis)  # (n, 4)
+    sign = np.where(a[:, 0] >= 0, 1.0, -1.0)
+    mean = (a * sign[:, None]).mean(axis=0)
+    return {"probe_frames": len(a), "lead_demonstrated_m": float(mean[0]), "lead_predicted_m": float(mean[1]),
+            "lead_dq_zero_m": float(mean[2]), "lead_dq_reversed_m": float(mean[3])}
+
+
+def run_open_loop(policy: str, seed: int = 0, max_episodes: int | None = None, data_dir: str | None = None,
+                  probe_velocity: bool = False) -> pd.DataFrame:
     """:func:`open_loop_strokes` of a trained policy of the project's storage on the dataset's
     held-out episodes (the ``lerobot_dataset`` split): the checkpoint training handed on."""
     from assets.learning import REPO_ID
@@ -145,6 +191,7 @@ def run_open_loop(policy: str, seed: int = 0, max_episodes: int | None = None, d
     meta = load_episode_meta(root)
     held_out = split_episodes(meta, by="session", val_fraction=0.2, test_fraction=0.0, seed=0)["val"]
     episodes = list(map(int, held_out))[:max_episodes]
-    df = open_loop_strokes(ckpts / pointer.read_text().strip() / "pretrained_model", root, REPO_ID, episodes, seed=seed)
+    df = open_loop_strokes(ckpts / pointer.read_text().strip() / "pretrained_model", root, REPO_ID, episodes, seed=seed,
+                           probe_velocity=probe_velocity)
     return df.merge(meta[["episode_index", "session_id"]], left_on="episode", right_on="episode_index").drop(
         columns="episode_index")

@@ -45,3 +45,18 @@ def test_small_chunks_show_small_spans():
     m = stroke_metrics(chunks, demo)
     assert m["chunk_span_m"] == pytest.approx(0.25 * m["demonstrated_span_m"], rel=1e-9)
     assert m["std_ensembled_m"] == pytest.approx(0.25 * m["std_demonstrated_m"], rel=1e-9)
+
+
+def test_velocity_probe_signs_leads_by_the_demonstrated_direction():
+    from pipelines.open_loop import velocity_probe
+
+    axis = np.array([1.0, 0.0, 0.0])
+    # Two frames moving in opposite directions: demonstrated lead +2 cm and -2 cm along the axis; the
+    # policy predicts 3 cm ahead, 1 cm behind with dq = 0, and 3 cm behind with -dq, each time.
+    probes = [(np.array([0.02, 0.01, 0.0]), np.array([0.03, 0, 0]), np.array([-0.01, 0, 0]), np.array([-0.03, 0, 0])),
+              (np.array([-0.02, 0.0, 0.05]), np.array([-0.03, 0, 0]), np.array([0.01, 0, 0]), np.array([0.03, 0, 0]))]
+    got = velocity_probe(probes, axis)
+    assert got["probe_frames"] == 2
+    assert got["lead_demonstrated_m"] == pytest.approx(0.02) and got["lead_predicted_m"] == pytest.approx(0.03)
+    assert got["lead_dq_zero_m"] == pytest.approx(-0.01) and got["lead_dq_reversed_m"] == pytest.approx(-0.03)
+    assert velocity_probe([], axis)["probe_frames"] == 0
