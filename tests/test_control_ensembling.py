@@ -226,3 +226,35 @@ def test_runner_validation():
         ChunkScheduler(SchedulerConfig(replan_every=0))
     with pytest.raises(ValueError, match="weighting"):
         TemporalEnsembler(weighting="oldest")
+
+
+def test_setpoint_rate_is_the_derivative_of_the_interpolated_setpoint():
+    import pinocchio as pin
+
+    rng = np.random.default_rng(5)
+    v = np.array([0.003, -0.002, 0.001])  # m per action step
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+
+    def policy(step):
+        j = np.arange(32)[:, None] + step
+        out = np.zeros((32, 12))
+        out[:, :3] = j * v
+        out[:, 3:6] = 0.4 * axis + (0.01 * j) * np.array([0.0, 0.0, 1.0])  # a turning orientation
+        out[:, 6:] = np.log(200.0) + 0.01 * j
+        return out
+
+    runner = PolicyRunner(policy, SchedulerConfig(latency_cycles=5), TemporalEnsembler())
+    runner.reset(np.zeros(12))
+    outs = [runner.tick(lambda: runner.scheduler.action_step(runner.cycle)) for _ in range(400)]
+    assert all(np.array_equal(o.setpoint_rate, np.zeros(12)) for o in outs if o.starved)
+    for a, b in zip(outs[100:300], outs[101:301], strict=True):
+        if a.action_step != b.action_step or a.starved:
+            continue
+        dt = 1e-3
+        np.testing.assert_allclose(a.setpoint_rate[:3], (b.setpoint[:3] - a.setpoint[:3]) / dt, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(a.setpoint_rate[:3], v * 30.0, rtol=1e-9)
+        np.testing.assert_allclose(a.setpoint_rate[6:], (b.setpoint[6:] - a.setpoint[6:]) / dt, rtol=1e-6)
+        # angular velocity in the base frame: R_b = exp(w dt) R_a
+        w_fd = pin.log3(pin.exp3(b.setpoint[3:6]) @ pin.exp3(a.setpoint[3:6]).T) / dt
+        np.testing.assert_allclose(a.setpoint_rate[3:6], w_fd, rtol=1e-3, atol=1e-9)

@@ -305,6 +305,10 @@ class RunnerOutput:
     """Chunks that entered the ensembler this cycle."""
     starved: bool
     """The current action step is uncovered; the last setpoint is held."""
+    setpoint_rate: np.ndarray | None = None
+    """Time derivative (D,) per second of the interpolated setpoint within this action step; its
+    rotation slice holds the angular velocity (rad/s, base frame), so ``[:6]`` is the equilibrium
+    twist ``xd_eq`` of the impedance law. Zero while the setpoint is held."""
 
 
 class PolicyRunner:
@@ -399,6 +403,7 @@ class PolicyRunner:
         seg = self._segment
         if seg is None or seg[0] != n or seg[1] != ens.version:
             seg = self._segment = self._make_segment(n)
+        rate = np.zeros(self._hold.shape[0])
         if seg[2] is None:
             starved = True
             self.n_starved += 1
@@ -408,6 +413,12 @@ class PolicyRunner:
             setpoint = a0 + alpha * da if da is not None else a0.copy()
             if w is not None and alpha > 0.0:
                 setpoint[ens.rotation_slice] = pin.log3(R0 @ pin.exp3(alpha * w))
+            if da is not None:
+                # d/dt of a0 + alpha da with alpha advancing at the action rate; R(alpha) = R0 exp(alpha w)
+                # turns at R0 w per step in the base frame (linear rotation vectors: their rate, small angles).
+                rate = da * self.config.action_rate_hz
+                if w is not None:
+                    rate[ens.rotation_slice] = (R0 @ w) * self.config.action_rate_hz
             self._hold = setpoint
         self._cycle = c + 1
-        return RunnerOutput(setpoint.copy(), c, n, alpha, queried, landed, starved)
+        return RunnerOutput(setpoint.copy(), c, n, alpha, queried, landed, starved, rate)

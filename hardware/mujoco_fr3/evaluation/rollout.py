@@ -110,6 +110,10 @@ class RolloutConfig:
     record_hz: float = 100.0
     stiffness_mode: str = "full"
     """"full" sends R diag(k) R^T; "diagonal" its diagonal (CRISP-style), see VariableImpedanceLoop."""
+    equilibrium_velocity: bool = True
+    """Damp the velocity error D (xd_eq - xd), xd_eq the rate of the ensembled setpoint (the paper's
+    controller law); False damps the TCP velocity alone (xd_eq = 0), which drags against every
+    stroke: at 10 cm/s and K = 150 N/m, about 2.4 N."""
     image_size: tuple[int, int] | None = None
     """(H, W) the policy expects; None: the rig's camera size."""
     start_jitter_rad: float = 0.01
@@ -613,12 +617,15 @@ def _control_loop(rig, est: WrenchEstimator, loop: VariableImpedanceLoop, hold: 
         if k == n_hold:
             phase_val = int(Phase.MOVING)
             rec.event(k * dt, "phase", {"phase": "policy", "value": phase_val, "bias": force.bias.tolist()})
+        xd_eq = None
         if k < n_hold:
             x_eq, k_cmd = x_start, k_const
         elif stop_at is None:
             out = runner.tick(lambda: obs.build(k, s))
             sp = out.setpoint
             x_eq, k_cmd = sp[:6], np.exp(sp[6:])
+            if cfg.equilibrium_velocity:
+                xd_eq = out.setpoint_rate[:6]
             if not out.starved and runner.scheduler.is_step_start(out.cycle):
                 rec.command(k, sp[6:])
                 obs.x_eq_steps.append(sp[:3].copy())
@@ -626,7 +633,7 @@ def _control_loop(rig, est: WrenchEstimator, loop: VariableImpedanceLoop, hold: 
                 rec.strip(k, scorer.render(show_arm=True))
         else:
             x_eq, k_cmd = x_stop, loop.last.k_applied
-        tau = loop.step(fq, fdq, x_eq, k_cmd, f_est=w_est if k >= n_hold and cfg.live_stop else None)
+        tau = loop.step(fq, fdq, x_eq, k_cmd, f_est=w_est if k >= n_hold and cfg.live_stop else None, xd_eq=xd_eq)
         tau_l = hold.torque(s.leader.q, s.leader.dq)
         rig.send_torques(tau_l, tau)
         rig.step()
