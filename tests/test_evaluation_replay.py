@@ -66,4 +66,13 @@ def test_replay_reproduces_demonstrated_normal_force(tmp_path):
     assert r.correlation > 0.8
     assert r.rms_error < 0.35 * r.mean_demo
     assert abs(r.mean_replay - r.mean_demo) < 0.25 * r.mean_demo
+    # The equilibrium twist J(q_l) dq_l is the rate of the recorded leader pose (the same TCP frame).
+    q_l, dq_l, p_l = rec["leader.q"], rec["leader.dq"], rec["leader.pose"][:, :3]
+    k = np.arange(2000, 8000, 500)
+    v = np.stack([rig.fr3.tcp_jacobian(q_l[i]) @ dq_l[i] for i in k])[:, :3]
+    v_fd = (p_l[k + 1] - p_l[k - 1]) / (rec.t[k + 1] - rec.t[k - 1])[:, None]
+    np.testing.assert_allclose(v, v_fd, atol=2e-3)
+    r0 = replay_labels(rig, rec, labels, equilibrium_velocity=False)
+    print("without the equilibrium twist:", r0.summary())
+    assert r0.rms_error != r.rms_error
     rig.disconnect()

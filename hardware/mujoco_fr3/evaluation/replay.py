@@ -145,19 +145,21 @@ def compare_traces(a: np.ndarray, b: np.ndarray, sel: np.ndarray) -> tuple[float
 def replay_labels(rig, recording, labels: ComplianceLabels, *, fill: str = "nearest", interpolate: bool = False,
                   lowpass_hz: float | None = 5.0, impedance: ImpedanceConfig | None = None,
                   shaping: ShapingConfig | None = None, safety: SafetyConfig | None = None,
-                  stiffness_mode: str = "full", seed: int = 0) -> ReplayResult:
+                  stiffness_mode: str = "full", seed: int = 0, equilibrium_velocity: bool = True) -> ReplayResult:
     """Replay ``labels`` of demonstration ``recording`` on the connected simulated ``rig`` (module docstring).
 
     ``recording`` a demonstration :class:`compliance.session.SessionRecording` with the channels
-    ``leader.pose``, ``leader.q``, ``follower.q``, ``phase`` and ``truth.contact_wrench``.
+    ``leader.pose``, ``leader.q``, ``leader.dq``, ``follower.q``, ``phase`` and ``truth.contact_wrench``.
     ``impedance`` defaults to the controller defaults with the nullspace posture pinned at the
     recorded start posture; ``shaping`` defaults to the paper's rate limit and tank (unlogged).
     ``seed`` seeds the rig's torque-sensor noise (it does not affect the follower's physics).
+    ``equilibrium_velocity``: the controller damps the velocity error against the leader's recorded
+    TCP twist ``J(q_l) dq_l`` (the paper's law); False damps the follower's velocity alone.
     ``stiffness_mode="full"`` (default) sends ``R diag(k) R^T``: the board is 45 degrees from the
     base axes and the labels are strongly anisotropic, so the diagonal-only approximation
     (``"diagonal"``, reported as ``dropped_fraction``) loses much of the normal stiffness.
     """
-    for name in ("leader.pose", "leader.q", "follower.q", "phase", "truth.contact_wrench"):
+    for name in ("leader.pose", "leader.q", "leader.dq", "follower.q", "phase", "truth.contact_wrench"):
         recording[name]  # raises a KeyError naming the missing channel
     n = recording.n_samples
     fs = 1.0 / float(np.median(np.diff(recording.t)))
@@ -165,6 +167,10 @@ def replay_labels(rig, recording, labels: ComplianceLabels, *, fill: str = "near
         raise ValueError(f"recording: sampled at {fs:.1f} Hz, the rig steps at {1.0 / rig.dt:.1f} Hz")
     K = label_stiffness_schedule(labels, n, fill=fill, interpolate=interpolate)
     x_eq = pose6_from_pose7(recording["leader.pose"])
+    xd_eq = None
+    if equilibrium_velocity:
+        q_l, dq_l = recording["leader.q"], recording["leader.dq"]
+        xd_eq = np.stack([rig.fr3.tcp_jacobian(q_l[k]) @ dq_l[k] for k in range(n)])
     contact_R_base = np.asarray(labels.contact_R_base, dtype=float)
     q_l0 = recording["leader.q"][0]
     q_f0 = recording["follower.q"][0]
@@ -181,7 +187,7 @@ def replay_labels(rig, recording, labels: ComplianceLabels, *, fill: str = "near
     for k in range(n):
         s = rig.read_state()
         f = s.follower
-        tau = loop.step(f.q, f.dq, x_eq[k], K[k])
+        tau = loop.step(f.q, f.dq, x_eq[k], K[k], xd_eq=None if xd_eq is None else xd_eq[k])
         n_refused += not loop.last.gate.accepted
         dropped += loop.last.dropped_fraction
         rig.send_torques(hold.torque(s.leader.q, s.leader.dq), tau)
