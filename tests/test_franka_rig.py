@@ -354,3 +354,32 @@ def test_compliance_rollout_runs_the_project_wrench_estimator_online(connected):
     assert np.linalg.norm(late, axis=1).max() < 5.0  # measured 3.4 N: franky-sim's arm is not our nominal model
     fr3 = [w for _, w in seen[5:] if w is not None]
     assert fr3 and np.asarray(fr3[-1]).shape == (6,)  # the arm's own estimate beside ours
+
+
+def test_compliance_rollout_with_the_equilibrium_twist_lags_a_moving_target_less(connected):
+    from compliance.control.rotations import pose6_from_pose7_one
+    from compliance.session import ChannelLayout
+    from hardware.franka.compliance_rollout import compliance_step_fn
+
+    model = Fr3Model(connected.config.tcp_offset)
+    k = np.array([600.0, 600.0, 600.0, 30.0, 30.0, 30.0])
+    v = np.array([0.05, 0.0, 0.0, 0.0, 0.0, 0.0])  # 5 cm/s along base x for 0.8 s
+    lags = {}
+    for with_twist in (False, True):
+        s0 = connected.read_state()
+        x0 = model.tcp_pose(s0.follower.q)
+
+        def target(t, x0=x0, t0=[]):
+            t0.append(t) if not t0 else None
+            tau = min(t - t0[0], 0.8)
+            x = x0 + v * tau
+            return (x, k, v if tau < 0.8 else np.zeros(6)) if with_twist else (x, k)
+
+        step_fn, _ = compliance_step_fn(model, target, state=s0, k0=k)
+        sink = MemorySink()
+        connected.run_policy_rollout(step_fn, 0.7, sink)
+        rows = np.array(sink.rows)[-1]
+        x_end = pose6_from_pose7_one(rows[ChannelLayout.of(STATE_CHANNELS).slices()["follower.pose"]])
+        lags[with_twist] = (x0[0] + v[0] * 0.7) - x_end[0]
+    # D v / K = 2 sqrt(600) 0.05 / 600 = 4 mm of the lag comes from damping the TCP's own velocity.
+    assert lags[True] < lags[False] - 0.002, lags

@@ -11,7 +11,8 @@ from compliance.identification.wrench import WrenchEstimator
 from compliance.robot_model import Fr3Model
 from hardware.rig import BilateralState
 
-Target = Callable[[float], tuple[np.ndarray, np.ndarray]]
+#: ``t -> (x_eq, k_contact)`` or ``t -> (x_eq, k_contact, xd_eq)`` (module function docstring).
+Target = Callable[[float], tuple]
 
 
 def compliance_step_fn(model: Fr3Model, target: Target, *, state: BilateralState,
@@ -24,7 +25,9 @@ def compliance_step_fn(model: Fr3Model, target: Target, *, state: BilateralState
     limit, log-space stiffness rate limit, energy tank, safety gate).
 
     ``target(t) -> (x_eq (6,) [m, rotvec] base frame, k_contact (6,))`` is sampled every cycle, e.g.
-    a :class:`compliance.control.PolicyRunner`'s setpoint stream. ``state`` is the rig state at the
+    a :class:`compliance.control.PolicyRunner`'s setpoint stream; a third element ``xd_eq`` (6,)
+    [m/s, rad/s] base frame (the runner's ``setpoint_rate[:6]``) makes the loop damp the velocity
+    error of the paper's law, without it the TCP velocity is damped. ``state`` is the rig state at the
     start (the loop's posture, gate and torque-rate limiter are seeded from it). Returns the step
     function and the loop (its ``last`` holds the applied K, tank energy and stop flag).
 
@@ -44,7 +47,8 @@ def compliance_step_fn(model: Fr3Model, target: Target, *, state: BilateralState
     mon = {"t0": None, "t_prev": None, "acc": np.zeros(6), "n": 0, "biased": False}
 
     def step_fn(s: BilateralState) -> np.ndarray:
-        x_eq, k = target(s.t)
+        x_eq, k, *rest = target(s.t)
+        xd_eq = rest[0] if rest else None
         f_est = None
         if online is not None:
             f = s.follower
@@ -63,7 +67,7 @@ def compliance_step_fn(model: Fr3Model, target: Target, *, state: BilateralState
             step_fn.estimate = w
             step_fn.fr3_estimate = None if f.wrench_ext is None else np.asarray(f.wrench_ext, float)
             f_est = w if mon["biased"] else None
-        return loop.step(s.follower.q, s.follower.dq, x_eq, k, f_est=f_est)
+        return loop.step(s.follower.q, s.follower.dq, x_eq, k, f_est=f_est, xd_eq=xd_eq)
 
     step_fn.estimate = np.zeros(6)
     step_fn.fr3_estimate = None
