@@ -363,7 +363,7 @@ def test_compliance_rollout_with_the_equilibrium_twist_lags_a_moving_target_less
 
     model = Fr3Model(connected.config.tcp_offset)
     k = np.array([600.0, 600.0, 600.0, 30.0, 30.0, 30.0])
-    v = np.array([0.05, 0.0, 0.0, 0.0, 0.0, 0.0])  # 5 cm/s along base x for 0.8 s
+    v = np.array([0.08, 0.0, 0.0, 0.0, 0.0, 0.0])  # 8 cm/s along base x for 0.8 s
     lags = {}
     for with_twist in (False, True):
         s0 = connected.read_state()
@@ -381,5 +381,5 @@ def test_compliance_rollout_with_the_equilibrium_twist_lags_a_moving_target_less
         rows = np.array(sink.rows)[-1]
         x_end = pose6_from_pose7_one(rows[ChannelLayout.of(STATE_CHANNELS).slices()["follower.pose"]])
         lags[with_twist] = (x0[0] + v[0] * 0.7) - x_end[0]
-    # D v / K = 2 sqrt(600) 0.05 / 600 = 4 mm of the lag comes from damping the TCP's own velocity.
-    assert lags[True] < lags[False] - 0.002, lags
+    # D v / K = 2 sqrt(600) 0.08 / 600 = 6.5 mm of the lag comes from damping the TCP's own velocity.
+    assert lags[True] < lags[False] - 0.003, lags
