@@ -35,6 +35,12 @@ import numpy as np
 import pandas as pd
 
 from compliance.control import TemporalEnsembler
+from compliance.learning.policies.modeling_compliance_smolvla import (
+    STATE_JOINT_VEL as DQ,
+)
+from compliance.learning.policies.modeling_compliance_smolvla import (
+    STATE_TCP_POS as X_F,
+)
 
 __all__ = ["stroke_axis", "open_loop_strokes", "stroke_metrics", "velocity_probe", "run_open_loop"]
 
@@ -153,8 +159,6 @@ def open_loop_strokes(checkpoint_dir: str | Path, dataset_root: str | Path, repo
     return df
 
 
-DQ = slice(7, 14)  # joint velocities in observation.state [q, dq, x_f]
-X_F = slice(14, 17)  # follower TCP position
 PROBE_MIN_DQ = 0.05  # rad/s: the probe's moving frames
 
 

@@ -96,7 +96,7 @@ class FrameFeatureCache:
         self.abs_index, self.ep_start, self.ep_end = abs_index, start, end
         # Raw (physical) x_eq positions (n, 3) m for the policies' x_eq history token.
         self.x_eq_pos = cols[ACTION_KEY][:, :3].to(torch.float32)
-        self.history = tuple(int(o) for o in getattr(policy.config, "x_eq_history", ()) or ())
+        self.history = tuple(int(o) for o in policy.config.x_eq_history)
 
         task_names = list(meta.tasks.index)
         self.task_index = cols["task_index"].long()

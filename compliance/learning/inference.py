@@ -88,7 +88,7 @@ class ChunkPredictor:
     @property
     def history_offsets(self) -> tuple[int, ...]:
         """Action-step offsets of the x_eq history the policy reads (empty: none)."""
-        return tuple(int(o) for o in getattr(self.config, "x_eq_history", ()) or ())
+        return tuple(int(o) for o in self.config.x_eq_history)
 
     @torch.no_grad()
     def predict(
