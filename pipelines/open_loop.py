@@ -36,10 +36,8 @@ import pandas as pd
 
 from compliance.control import TemporalEnsembler
 from compliance.learning.policies.modeling_compliance_smolvla import (
-    STATE_JOINT_VEL as DQ,
-)
-from compliance.learning.policies.modeling_compliance_smolvla import (
-    STATE_TCP_POS as X_F,
+    STATE_JOINT_VEL,
+    STATE_TCP_POS,
 )
 
 __all__ = ["stroke_axis", "open_loop_strokes", "stroke_metrics", "velocity_probe", "run_open_loop"]
@@ -139,14 +137,14 @@ def open_loop_strokes(checkpoint_dir: str | Path, dataset_root: str | Path, repo
             noise = torch.randn(shape, generator=gen)
             out = predictor.predict(images, state, force, task, noise=noise, x_eq_history=hist)
             chunks.append((i, out["x_eq"][:, :3]))
-            if probe_velocity and np.linalg.norm(state[DQ]) > PROBE_MIN_DQ:
-                leads = [out["x_eq"][0, :3] - state[X_F]]
-                for dq in (np.zeros(7), -state[DQ]):
+            if probe_velocity and np.linalg.norm(state[STATE_JOINT_VEL]) > PROBE_MIN_DQ:
+                leads = [out["x_eq"][0, :3] - state[STATE_TCP_POS]]
+                for dq in (np.zeros(7), -state[STATE_JOINT_VEL]):
                     probed = state.copy()
-                    probed[DQ] = dq
+                    probed[STATE_JOINT_VEL] = dq
                     leads.append(predictor.predict(images, probed, force, task, noise=noise,
-                                                   x_eq_history=hist)["x_eq"][0, :3] - state[X_F])
-                probes.append((demo[i] - state[X_F], *leads))
+                                                   x_eq_history=hist)["x_eq"][0, :3] - state[STATE_TCP_POS])
+                probes.append((demo[i] - state[STATE_TCP_POS], *leads))
         row = {"episode": int(ep), "task": task, **stroke_metrics(chunks, demo, m=m)}
         if probe_velocity:
             row.update(velocity_probe(probes, stroke_axis(demo)[1]))
