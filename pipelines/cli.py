@@ -409,6 +409,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.probe_velocity:
             leads = ["lead_demonstrated_m", "lead_predicted_m", "lead_dq_zero_m", "lead_dq_reversed_m"]
             print("mean leads along the stroke (cm): " + ", ".join(f"{c[5:-2]} {100 * df[c].mean():.2f}" for c in leads))
+        if "k_x_label" in df:
+            from pipelines.open_loop import stiffness_by_manner
+
+            print("\nstiffness by manner over the episodes (first chunk step's K against the label, N/m):")
+            print(stiffness_by_manner(df).to_markdown(index=False, floatfmt=".3g"))
         return 0
     if args.command == "init-instance":
         print(ensure_dagster_home())

@@ -23,6 +23,12 @@ repeated with the state's joint velocities zeroed and reversed (same images, for
 first chunk step's lead x_eq - x_f along the stroke, signed by the demonstrated lead, tells whether
 the policy reads the direction of the stroke from dq (a follower at rest then gets no lead).
 
+Stiffness (policies that output log K): the first chunk step's K_x of every query against the
+recorded label: geometric means over the queries where the label is masked in (``k_x_label``,
+``k_x_pred_masked``) and over every query (``k_x_pred_all``, the statistic of the paper's commanded
+K_x over executed steps). The CLI contrasts them by manner over the episodes (Cohen's d on log K_x):
+whether the network learned the manner's stiffness, apart from what closed-loop drift does to it.
+
     python -m pipelines.cli open-loop --policy ours [--seed 0] [--episodes N] [--probe-velocity]
 """
 
@@ -40,7 +46,10 @@ from compliance.learning.policies.modeling_compliance_smolvla import (
     STATE_TCP_POS,
 )
 
-__all__ = ["stroke_axis", "open_loop_strokes", "stroke_metrics", "velocity_probe", "run_open_loop"]
+__all__ = ["stroke_axis", "open_loop_strokes", "stroke_metrics", "stiffness_metrics", "velocity_probe",
+           "run_open_loop", "K_AXES"]
+
+K_AXES = ("x", "y", "z")
 
 
 def stroke_axis(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -98,6 +107,26 @@ def stroke_metrics(chunks: Sequence[tuple[int, np.ndarray]], demonstrated: np.nd
     }
 
 
+def stiffness_metrics(predicted: np.ndarray, labelled: np.ndarray, mask: np.ndarray) -> dict:
+    """Geometric-mean K per translational axis of one episode's queries.
+
+    ``predicted``, ``labelled``: (n, 6) log K (N/m, N m/rad) at the query frames; ``mask`` (n, 6) bool,
+    the label's identifiability mask. Returns ``k_<axis>_label`` and ``k_<axis>_pred_masked`` over the
+    masked-in queries (NaN where none) and ``k_<axis>_pred_all`` over every query.
+    """
+    pred = np.asarray(predicted, float).reshape(-1, 6)
+    lab = np.asarray(labelled, float).reshape(-1, 6)
+    m = np.asarray(mask, bool).reshape(-1, 6)
+    nan = float("nan")
+    out = {}
+    for i, a in enumerate(K_AXES):
+        sel = m[:, i]
+        out[f"k_{a}_label"] = float(np.exp(lab[sel, i].mean())) if sel.any() else nan
+        out[f"k_{a}_pred_masked"] = float(np.exp(pred[sel, i].mean())) if sel.any() else nan
+        out[f"k_{a}_pred_all"] = float(np.exp(pred[:, i].mean())) if len(pred) else nan
+    return out
+
+
 def open_loop_strokes(checkpoint_dir: str | Path, dataset_root: str | Path, repo_id: str, episodes: Sequence[int],
                       *, replan_every: int = 3, m: float = 0.05, seed: int = 0, progress: bool = True,
                       probe_velocity: bool = False) -> pd.DataFrame:
@@ -122,6 +151,7 @@ def open_loop_strokes(checkpoint_dir: str | Path, dataset_root: str | Path, repo
         n = len(ds)
         demo = np.empty((n, 3))
         chunks, probes = [], []
+        k_pred, k_label, k_mask = [], [], []
         task = None
         for i in tqdm(range(n), desc=f"episode {ep}", disable=not progress, leave=False):
             item = ds[i]
@@ -137,6 +167,10 @@ def open_loop_strokes(checkpoint_dir: str | Path, dataset_root: str | Path, repo
             noise = torch.randn(shape, generator=gen)
             out = predictor.predict(images, state, force, task, noise=noise, x_eq_history=hist)
             chunks.append((i, out["x_eq"][:, :3]))
+            if out.get("log_k") is not None:
+                k_pred.append(out["log_k"][0])
+                k_label.append(item["action"][0, 6:12].numpy())
+                k_mask.append(item["action.log_k_mask"][0].numpy())
             if probe_velocity and np.linalg.norm(state[STATE_JOINT_VEL]) > PROBE_MIN_DQ:
                 leads = [out["x_eq"][0, :3] - state[STATE_TCP_POS]]
                 for dq in (np.zeros(7), -state[STATE_JOINT_VEL]):
@@ -146,6 +180,8 @@ def open_loop_strokes(checkpoint_dir: str | Path, dataset_root: str | Path, repo
                                                    x_eq_history=hist)["x_eq"][0, :3] - state[STATE_TCP_POS])
                 probes.append((demo[i] - state[STATE_TCP_POS], *leads))
         row = {"episode": int(ep), "task": task, **stroke_metrics(chunks, demo, m=m)}
+        if k_pred:
+            row.update(stiffness_metrics(np.array(k_pred), np.array(k_label), np.array(k_mask)))
         if probe_velocity:
             row.update(velocity_probe(probes, stroke_axis(demo)[1]))
         rows.append(row)
@@ -195,5 +231,23 @@ def run_open_loop(policy: str, seed: int = 0, max_episodes: int | None = None, d
     episodes = list(map(int, held_out))[:max_episodes]
     df = open_loop_strokes(ckpts / pointer.read_text().strip() / "pretrained_model", root, REPO_ID, episodes, seed=seed,
                            probe_velocity=probe_velocity)
-    return df.merge(meta[["episode_index", "session_id"]], left_on="episode", right_on="episode_index").drop(
-        columns="episode_index")
+    return df.merge(meta[["episode_index", "session_id", "manner"]], left_on="episode",
+                    right_on="episode_index").drop(columns="episode_index")
+
+
+def stiffness_by_manner(df: pd.DataFrame) -> pd.DataFrame:
+    """Firmly vs normally over episodes (rows of :func:`run_open_loop` with ``manner``) of the label,
+    the prediction at the masked-in queries and at every query, per translational axis: geometric
+    means, Cohen's d on log K and the Mann-Whitney p (:func:`compliance.identification.stats.contrast`)."""
+    from compliance.identification.stats import contrast
+
+    rows = []
+    for a in K_AXES:
+        for kind in ("label", "pred_masked", "pred_all"):
+            c = f"k_{a}_{kind}"
+            if c not in df:
+                continue
+            f = df.loc[df["manner"] == "firmly", c].dropna()
+            n = df.loc[df["manner"] == "normally", c].dropna()
+            rows.append({"axis": a, "figure": kind, **contrast(f, n, log=True)})
+    return pd.DataFrame(rows)

@@ -64,6 +64,20 @@ def test_chain_and_manner_force_by_hand():
     assert rf["p"] == pytest.approx(mannwhitneyu(force["firmly"], force["normally"], alternative="two-sided").pvalue)
     mf = table_manner_force(rows).iloc[0]
     assert mf["n_firmly"] == 3 and mf["d"] == pytest.approx(rf["d"])
+    assert "applied K_x at the board" not in set(t["link"])
+    # with the at-board K_x of the pose diagnostics: its own link, same statistics
+    board = {"firmly": [200.0, 220.0, 180.0], "normally": [120.0, 130.0, 110.0]}
+    seen = {"firmly": 0, "normally": 0}
+    with_board = []
+    for r in rows:
+        r = dict(r)
+        if not r["frozen"]:
+            r["board_k_x"] = board[r["manner"]][seen[r["manner"]]]
+            seen[r["manner"]] += 1
+        with_board.append(r)
+    bk = table_chain(with_board, demo).query("link == 'applied K_x at the board'").iloc[0]
+    assert bk["firmly"] == pytest.approx(np.exp(np.mean(np.log(board["firmly"]))))
+    assert bk["d"] == pytest.approx(_d(np.log(board["firmly"]), np.log(board["normally"])))
 
 
 def test_frozen_by_hand():
@@ -282,6 +296,15 @@ def test_closed_loop_pose_on_synthetic_geometry():
     pressed = closed_loop_pose(t, policy, pinned, pinned + 0.03 * R[1] + 0.008 * R[2], R, origin)
     assert pressed["inplane_lead_cm"] == pytest.approx(3.0) and pressed["stalled_frac"] == 1.0
     assert pressed["inplane_speed_cm_s"] == 0.0
+    # applied K_x: 400 N/m at the board, 100 N/m off it; the board figure takes the at-board samples only
+    k_app = np.tile([100.0, 80, 600, 20, 20, 20], (t.size, 1))
+    k_app[n_off < 0.01, 0] = 400.0
+    k_app[~policy, 0] = 1.0  # the hold phase is left out
+    with_k = closed_loop_pose(t, policy, tcp, x_eq, R, origin, k_applied=k_app)
+    assert with_k["board_k_x"] == pytest.approx(400.0, rel=1e-12)
+    assert "board_k_x" not in d
+    assert np.isnan(closed_loop_pose(t, policy, np.tile(origin - 0.05 * R[2], (t.size, 1)), x_eq, R, origin,
+                                     k_applied=k_app)["board_k_x"])
 
     rows, *_ = _rows()
     rows = [{**r, **({k: v for k, v in d.items() if not k.startswith("trace")} if r["manner"] == "firmly" else

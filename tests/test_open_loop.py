@@ -60,3 +60,30 @@ def test_velocity_probe_signs_leads_by_the_demonstrated_direction():
     assert got["lead_demonstrated_m"] == pytest.approx(0.02) and got["lead_predicted_m"] == pytest.approx(0.03)
     assert got["lead_dq_zero_m"] == pytest.approx(-0.01) and got["lead_dq_reversed_m"] == pytest.approx(-0.03)
     assert velocity_probe([], axis)["probe_frames"] == 0
+
+
+def test_stiffness_metrics_take_masked_labels_and_every_prediction():
+    from pipelines.open_loop import stiffness_by_manner, stiffness_metrics
+
+    lab = np.log(np.tile([100.0, 50, 600, 20, 20, 20], (4, 1)))
+    lab[0, 0] = np.log(400.0)  # masked out below: must not count
+    pred = np.log(np.tile([200.0, 60, 500, 20, 20, 20], (4, 1)))
+    pred[0, 0] = np.log(50.0)
+    mask = np.ones((4, 6), bool)
+    mask[0, 0] = False
+    mask[:, 1] = False
+    got = stiffness_metrics(pred, lab, mask)
+    assert got["k_x_label"] == pytest.approx(100.0) and got["k_x_pred_masked"] == pytest.approx(200.0)
+    assert got["k_x_pred_all"] == pytest.approx(np.exp(np.mean(np.log([50.0, 200, 200, 200]))))
+    assert np.isnan(got["k_y_label"]) and np.isnan(got["k_y_pred_masked"]) and got["k_y_pred_all"] == pytest.approx(60.0)
+    assert got["k_z_label"] == pytest.approx(600.0)
+
+    import pandas as pd
+
+    df = pd.DataFrame({"manner": ["firmly", "firmly", "normally", "normally"],
+                       "k_x_label": [200.0, 180, 120, 130], "k_x_pred_masked": [150.0, 150, 150, 150],
+                       "k_x_pred_all": [100.0, 110, 90, 95]})
+    t = stiffness_by_manner(df).set_index("figure")
+    assert t.loc["label", "firmly"] == pytest.approx(np.sqrt(200 * 180)) and t.loc["label", "d"] > 0.8
+    assert np.isnan(t.loc["pred_masked", "d"])  # no spread: d undefined
+    assert t.loc["pred_all", "n_normally"] == 2

@@ -24,7 +24,7 @@ SPEED_WINDOW_S = 0.05
 
 def closed_loop_pose(t: np.ndarray, policy: np.ndarray, tcp: np.ndarray, x_eq: np.ndarray,
                      contact_R_base: np.ndarray, origin: np.ndarray, *, near_m: float = NEAR_BOARD_M,
-                     trace_hz: float = 20.0) -> dict:
+                     trace_hz: float = 20.0, k_applied: np.ndarray | None = None) -> dict:
     """Pose figures of one rollout's policy phase.
 
     Args:
@@ -32,6 +32,7 @@ def closed_loop_pose(t: np.ndarray, policy: np.ndarray, tcp: np.ndarray, x_eq: n
             position and the commanded equilibrium's position).
         contact_R_base: (3, 3) rows the contact axes (x, y in the plane, z the normal) in base
             coordinates; origin: (3,) m a point of the contact plane (the TCP in firm contact).
+        k_applied: optional (N, 6) stiffness applied per sample, contact frame [N/m x3, N m/rad x3].
 
     Returns a dict: ``near_board_frac`` (fraction of the policy phase with the TCP within ``near_m``
     of the plane), ``min_distance_cm``, ``x_eq_depth_mm`` (median depth of the equilibrium beyond
@@ -41,7 +42,9 @@ def closed_loop_pose(t: np.ndarray, policy: np.ndarray, tcp: np.ndarray, x_eq: n
     ``inplane_lead_cm`` (median in-plane distance of the equilibrium from the TCP while at the
     board: the lead that drags the pad), ``inplane_speed_cm_s`` (median in-plane TCP speed while at
     the board, over :data:`SPEED_WINDOW_S`), ``stalled_frac`` (fraction of the at-board time with
-    that speed below :data:`STALL_SPEED_M_S`), and
+    that speed below :data:`STALL_SPEED_M_S`), ``board_k_x`` (with ``k_applied``: geometric mean of the
+    applied K_x while at the board, N/m; the paper's commanded K_x averages every executed step, the
+    approach in free space included), and
     ``trace_t`` / ``trace_distance_cm``: the TCP's distance to the plane at ``trace_hz``. The
     normal is oriented so that the start of the phase is on the positive side (off the board).
     """
@@ -56,6 +59,7 @@ def closed_loop_pose(t: np.ndarray, policy: np.ndarray, tcp: np.ndarray, x_eq: n
     if not sel.any():
         return {"near_board_frac": 0.0, "min_distance_cm": nan, "x_eq_depth_mm": nan, "stroke_span_cm": nan,
                 "end_from_start_cm": nan, "inplane_lead_cm": nan, "inplane_speed_cm_s": nan, "stalled_frac": nan,
+                **({"board_k_x": nan} if k_applied is not None else {}),
                 "trace_t": np.zeros(0), "trace_distance_cm": np.zeros(0)}
     R = np.asarray(contact_R_base, float)
     rel, rel_eq = tcp[sel] - origin, x_eq[sel] - origin
@@ -81,9 +85,13 @@ def closed_loop_pose(t: np.ndarray, policy: np.ndarray, tcp: np.ndarray, x_eq: n
         ok = near & (dt > 0)
         out["inplane_speed_cm_s"] = float(100 * np.median(speed[ok])) if ok.any() else nan
         out["stalled_frac"] = float(np.mean(speed[ok] < STALL_SPEED_M_S)) if ok.any() else nan
+        if k_applied is not None:
+            out["board_k_x"] = float(np.exp(np.mean(np.log(np.asarray(k_applied, float)[sel][near, 0]))))
     else:
         out["x_eq_depth_mm"] = out["stroke_span_cm"] = nan
         out["inplane_lead_cm"] = out["inplane_speed_cm_s"] = out["stalled_frac"] = nan
+        if k_applied is not None:
+            out["board_k_x"] = nan
     step = max(1, int(round(1.0 / (trace_hz * max(np.median(np.diff(ts)) if ts.size > 1 else 1.0, 1e-9)))))
     out["trace_t"] = ts[::step] - ts[0]
     out["trace_distance_cm"] = 100 * dist[::step]
@@ -94,7 +102,7 @@ def closed_loop_pose(t: np.ndarray, policy: np.ndarray, tcp: np.ndarray, x_eq: n
 def recording_pose(rec, frame) -> dict | None:
     """:func:`closed_loop_pose` of a rollout recording (:class:`~compliance.session.SessionRecording`)
     in ``frame`` (``contact_R_base``, ``origin``); None when the recording has no commanded
-    equilibrium (it is written on the truth channels)."""
+    equilibrium (a rollout writes it, and its applied stiffness, on the truth channels)."""
     from compliance.session import Phase
 
     ch = rec.channels
@@ -102,4 +110,4 @@ def recording_pose(rec, frame) -> dict | None:
         return None
     policy_phase = np.rint(ch["phase"][:, 0]) != int(Phase.HOLD)
     return closed_loop_pose(rec.t, policy_phase, ch["follower.pose"][:, :3], ch["truth.intent_pose"][:, :3],
-                            frame.contact_R_base, frame.origin)
+                            frame.contact_R_base, frame.origin, k_applied=ch.get("truth.hand_stiffness"))

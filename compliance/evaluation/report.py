@@ -83,6 +83,9 @@ def summary(rows: Sequence[Mapping], demonstrated: Mapping[str, Sequence[float]]
         commanded = None
         if all(r.get("policy_log_k") for r in live) and np.all(np.isfinite(col(live, "cmd_k_x"))):
             commanded = by_manner(live, "cmd_k_x", True)
+        at_board = None
+        if all(r.get("policy_log_k") for r in live) and np.all(np.isfinite(col(live, "board_k_x"))):
+            at_board = by_manner(live, "board_k_x", True)
         entry = {
             "n": len(live), "success": float(np.mean([bool(r["success"]) for r in live])),
             "ink_removal": float(np.nanmean(col(live, "removal"))),
@@ -94,6 +97,7 @@ def summary(rows: Sequence[Mapping], demonstrated: Mapping[str, Sequence[float]]
             "contact_frac_true": float(np.nanmean(col(live, "contact_frac_true"))),
             "rms_true_force_n": float(np.nanmean(col(live, "rms_true"))),
             "commanded_kx": commanded,
+            "applied_kx_at_board": at_board,
             "realized_force": by_manner(live, "rms_est", False),
             "realized_true_force": by_manner(live, "rms_true", False),
             "frozen_force": None,

@@ -153,7 +153,7 @@ def table_cells(results, demonstrated: Mapping[tuple[str, str], Sequence[float]]
 
 
 POSE_COLUMNS = ("near_board_frac", "min_distance_cm", "x_eq_depth_mm", "stroke_span_cm", "end_from_start_cm",
-                "inplane_lead_cm", "inplane_speed_cm_s", "stalled_frac")
+                "inplane_lead_cm", "inplane_speed_cm_s", "stalled_frac", "board_k_x")
 
 
 def table_pose(results, policies: Sequence[str] | None = None) -> pd.DataFrame:
@@ -195,8 +195,12 @@ def table_training(trained: Iterable[Mapping[str, Any]]) -> pd.DataFrame:
 
 def table_chain(results, demonstrated: Mapping[str, Sequence[float]] | None = None,
                 policies: Sequence[str] | None = None, k_column: str = "cmd_k_x",
-                force_column: str = "rms_est") -> pd.DataFrame:
-    """The instruction-conditioning chain (module docstring); ``demonstrated`` from :func:`demonstrated_kx`."""
+                force_column: str = "rms_est", board_k_column: str = "board_k_x") -> pd.DataFrame:
+    """The instruction-conditioning chain (module docstring); ``demonstrated`` from :func:`demonstrated_kx`.
+
+    Beyond the paper, where the rows carry ``board_k_column`` (the applied K_x at the board, from the
+    pose diagnostics): the same contrast restricted to the time at the board,
+    which the executed-steps average dilutes with the approach in free space."""
     df = results_frame(results)
     df = df[~df["frozen"]]
     rows = []
@@ -208,6 +212,9 @@ def table_chain(results, demonstrated: Mapping[str, Sequence[float]] | None = No
         f, n = g[g["manner"] == "firmly"], g[g["manner"] == "normally"]
         if k_column in g and g[k_column].notna().all():
             rows.append({"link": "commanded K_x", "policy": p, **contrast(f[k_column], n[k_column], log=True)})
+        if board_k_column in g and g[board_k_column].notna().all():
+            rows.append({"link": "applied K_x at the board", "policy": p,
+                         **contrast(f[board_k_column], n[board_k_column], log=True)})
         rows.append({"link": "realized force", "policy": p, **contrast(f[force_column], n[force_column], log=False)})
     return pd.DataFrame(rows)
 
