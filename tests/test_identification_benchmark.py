@@ -143,6 +143,10 @@ def test_statistics_exact_small_examples():
     c = contrast([2.0], [1.0, 1.0], log=True)  # under 2 per group: no d; equal values: no pooled SD
     assert np.isnan(c["d"]) and c["firmly"] == pytest.approx(2.0) and np.isfinite(c["p"])
     assert np.isnan(contrast([], [1.0], log=False)["p"])
+    # a constant stiffness that went through exp/log round-off: no effect, not a spurious d and p
+    k = 300.0 * (1 + np.array([1e-15, -2e-15, 3e-15, 0.0]))
+    c = contrast(k[:2], k[2:], log=True)
+    assert np.isnan(c["d"]) and c["p"] == 1.0 and c["firmly"] == pytest.approx(300.0, rel=1e-12)
     with pytest.raises(ValueError, match="positive"):
         contrast([1.0, -1.0], [1.0, 2.0], log=True)
     with pytest.raises(ValueError, match="positive"):

@@ -57,6 +57,8 @@ def contrast(firm, normal, *, log: bool) -> dict[str, float]:
     res = {"firmly": float(back(la.mean())) if a.size else float("nan"),
            "normally": float(back(lb.mean())) if b.size else float("nan"),
            "n_firmly": int(a.size), "n_normally": int(b.size), "d": float("nan"), "p": float("nan")}
+    # Round-off (a constant 300 N/m through exp/log and the rate limiter) must not read as an effect.
+    la, lb = np.round(la, 9), np.round(lb, 9)
     if a.size >= 2 and b.size >= 2:
         try:
             res["d"] = cohens_d(la, lb)
