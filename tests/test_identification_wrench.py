@@ -81,6 +81,9 @@ def test_rff_closed_form_matches_explicit_ridge_and_is_per_output():
     assert one.predict(X).shape == (300,)
     np.testing.assert_allclose(m.mean_, X.mean(0))
     np.testing.assert_allclose(m.scale_, X.std(0))
+    # the blocked in-place prediction is the model's formula, whatever the block size
+    for chunk in (7, 64, 4096):
+        np.testing.assert_allclose(m.predict(X, chunk=chunk), P @ m.coef_ + m.intercept_, rtol=1e-12, atol=1e-12)
 
 
 def test_rff_save_load_roundtrip(tmp_path):

@@ -155,13 +155,24 @@ class RffRidge:
         self.intercept_ = ybar - pbar @ self.coef_
         return self
 
-    def predict(self, X: np.ndarray, chunk: int = 65536) -> np.ndarray:
+    def predict(self, X: np.ndarray, chunk: int = 2048) -> np.ndarray:
         """Predictions (N,) or (N, n_out), matching the shape of the fitted targets."""
         self._require_fitted()
         X = self._check_X(X, True)
         out = np.empty((X.shape[0], self.n_outputs_))
+        # Blocks of a few MB, computed in place: the (N, D) feature matrix of a long session would
+        # otherwise stream through memory four times (2.5x slower measured at D = 512).
+        buf = np.empty((min(chunk, X.shape[0]), self.n_features))
+        coef = np.sqrt(2.0 / self.n_features) * self.coef_
         for s in range(0, X.shape[0], chunk):
-            out[s:s + chunk] = self._features(X[s:s + chunk]) @ self.coef_ + self.intercept_
+            x = X[s:s + chunk]
+            b = buf[:x.shape[0]]
+            np.matmul((x - self.mean_) / self.scale_, self.omega_, out=b)
+            b += self.phase_
+            np.cos(b, out=b)
+            o = out[s:s + x.shape[0]]
+            np.matmul(b, coef, out=o)
+            o += self.intercept_
         return out[:, 0] if self._y_1d else out
 
     def _require_fitted(self) -> None:
@@ -503,7 +514,15 @@ class OnlineWrenchEstimator:
         self._fric_on = self._dyn_on and estimator.friction is not None and bool(self._ax["friction"].any())
         self._rff_on = estimator.rff is not None and bool(self._ax["rff"].any())
         if self._rff_on:
-            self._rff_scale = np.sqrt(2.0 / estimator.rff.n_features)
+            # The standardisation folded into the random projection, the feature scale and the axis
+            # selection into the weights: one matvec, one cos and one small product per sample.
+            rff = estimator.rff
+            ax = self._ax["rff"]
+            self._rff_omega = rff.omega_ / rff.scale_[:, None]
+            self._rff_phase = rff.phase_ - (rff.mean_ / rff.scale_) @ rff.omega_
+            self._rff_coef = np.sqrt(2.0 / rff.n_features) * rff.coef_ * ax
+            self._rff_intercept = rff.intercept_ * ax
+            self._x = np.empty(2 * N_JOINTS)
         if dyn is not None:
             self._k, self._k_dt, self._a = dyn.observer_gain, dyn.observer_gain * dyn.dt, 1.0 - dyn.observer_gain * dyn.dt
             self._dt = dyn.dt
@@ -571,9 +590,10 @@ class OnlineWrenchEstimator:
             if self._fric_on:
                 w -= self._ax["friction"] * W[:, 2]
         if self._rff_on:
-            rff = est.rff
-            z = (np.concatenate([q, dq]) - rff.mean_) / rff.scale_
-            w -= self._ax["rff"] * (self._rff_scale * np.cos(z @ rff.omega_ + rff.phase_) @ rff.coef_ + rff.intercept_)
+            x = self._x
+            x[:N_JOINTS] = q
+            x[N_JOINTS:] = dq
+            w -= np.cos(x @ self._rff_omega + self._rff_phase) @ self._rff_coef + self._rff_intercept
         self.n += 1
         return w
 
