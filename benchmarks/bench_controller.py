@@ -3,7 +3,8 @@
 Runs a seeded rollout-like loop (a chunking "policy" queried every 3 action steps at 30 Hz with a
 33-cycle latency, temporal ensembling, interpolation to 1 kHz, safety gate, stiffness shaping,
 impedance law) on a fixed-noise joint state and prints median, mean and p99 microseconds per cycle for each
-part and for the whole cycle, and the median as a fraction of the 1 ms budget.
+part, for the loop alone (gate + shaper + law on the replayed setpoints) and for the whole cycle, and
+the median as a fraction of the 1 ms budget.
 
     python benchmarks/bench_controller.py [--cycles 20000]
 """
@@ -86,12 +87,25 @@ def main() -> None:
         loop.step(qs[i], dqs[i], out.setpoint[:6], np.exp(out.setpoint[6:]), f_est=f_est)
         t_cycle[i] = time.perf_counter() - t0
 
+    # The loop alone (gate -> shaper -> law) on the setpoints the runner produced, replayed.
+    runner.reset(np.r_[x0, np.log(k0)])
+    setpoints = [runner.tick().setpoint for _ in range(n)]
+    x_eqs = [sp[:6] for sp in setpoints]
+    k_cmds = [np.exp(sp[6:]) for sp in setpoints]
+    loop.reset(Q_HOME, k0=k0)
+    t_loop = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter()
+        loop.step(qs[i], dqs[i], x_eqs[i], k_cmds[i], f_est=f_est)
+        t_loop[i] = time.perf_counter() - t0
+
     skip = n // 20  # warm-up
     print(f"{n} cycles (first {skip} dropped), 30 Hz actions, replan every 3 steps, latency 33 cycles")
     summarize("CartesianImpedanceController", t_ctrl[skip:])
     summarize("StiffnessShaper", t_shape[skip:])
     summarize("PolicyRunner (ensembler + interp)", t_run[skip:])
     summarize("sum of parts", (t_ctrl + t_shape + t_run)[skip:])
+    summarize("VariableImpedanceLoop.step", t_loop[skip:])
     summarize("full cycle (runner + loop + gate)", t_cycle[skip:])
 
 

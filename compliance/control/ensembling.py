@@ -362,20 +362,29 @@ class PolicyRunner:
         return len(self._pending)
 
     def _make_segment(self, n: int) -> tuple:
-        """(n, version, a_n, a_{n+1} - a_n or None, R_n, log(R_n^T R_{n+1}) or None) for step n."""
+        """(n, version, a_n, a_{n+1} - a_n or None, R_n, log(R_n^T R_{n+1}) or None, rate or None) for step n.
+
+        ``rate`` (D,) per second is the setpoint's time derivative, constant over the step (None: zero).
+        """
         ens = self.ensembler
         try:
             a0 = ens.query(n)
         except UncoveredStepError:
-            return (n, ens.version, None, None, None, None)
+            return (n, ens.version, None, None, None, None, None)
         if not ens.covers(n + 1):
-            return (n, ens.version, a0, None, None, None)
+            return (n, ens.version, a0, None, None, None, None)
         a1 = ens.query(n + 1)
+        da = a1 - a0
+        # d/dt of a0 + alpha da with alpha advancing at the action rate; R(alpha) = R0 exp(alpha w)
+        # turns at R0 w per step in the base frame (linear rotation vectors: their rate, small angles).
+        rate = da * self.config.action_rate_hz
         rs = ens.rotation_slice
         if rs is None or self.config.rotation_interpolation != "slerp":
-            return (n, ens.version, a0, a1 - a0, None, None)
+            return (n, ens.version, a0, da, None, None, rate)
         R0 = pin.exp3(a0[rs])
-        return (n, ens.version, a0, a1 - a0, R0, pin.log3(R0.T @ pin.exp3(a1[rs])))
+        w = pin.log3(R0.T @ pin.exp3(a1[rs]))
+        rate[rs] = (R0 @ w) * self.config.action_rate_hz
+        return (n, ens.version, a0, da, R0, w, rate)
 
     def tick(self, observe: Callable[[], Any] | None = None) -> RunnerOutput:
         """Run control cycle :attr:`cycle`; returns its :class:`RunnerOutput` and advances the cycle."""
@@ -383,9 +392,13 @@ class PolicyRunner:
             raise RuntimeError("PolicyRunner.tick: call reset(hold_action) first")
         c = self._cycle
         sch = self.scheduler
-        n, alpha = sch.phase(c)
+        # ChunkScheduler.phase and .query_due, inlined (integer arithmetic on the rate ratio).
+        num, den = sch._num, sch._den
+        x = c * num
+        n = x // den
+        alpha = (x - n * den) / den
         queried = False
-        if sch.query_due(c):
+        if (c == 0 or ((c - 1) * num) // den != n) and n % self.config.replan_every == 0:
             chunk = np.asarray(self.policy(observe() if observe is not None else None), dtype=float)
             if chunk.ndim != 2 or chunk.shape[1] != self._hold.shape[0]:
                 raise ValueError(f"policy output: expected shape (H, {self._hold.shape[0]}), found {chunk.shape}")
@@ -403,22 +416,17 @@ class PolicyRunner:
         seg = self._segment
         if seg is None or seg[0] != n or seg[1] != ens.version:
             seg = self._segment = self._make_segment(n)
-        rate = np.zeros(self._hold.shape[0])
         if seg[2] is None:
             starved = True
             self.n_starved += 1
             setpoint = self._hold.copy()
+            rate = np.zeros(setpoint.shape[0])
         else:
-            _, _, a0, da, R0, w = seg
+            _, _, a0, da, R0, w, rate = seg
             setpoint = a0 + alpha * da if da is not None else a0.copy()
             if w is not None and alpha > 0.0:
-                setpoint[ens.rotation_slice] = pin.log3(R0 @ pin.exp3(alpha * w))
-            if da is not None:
-                # d/dt of a0 + alpha da with alpha advancing at the action rate; R(alpha) = R0 exp(alpha w)
-                # turns at R0 w per step in the base frame (linear rotation vectors: their rate, small angles).
-                rate = da * self.config.action_rate_hz
-                if w is not None:
-                    rate[ens.rotation_slice] = (R0 @ w) * self.config.action_rate_hz
+                setpoint[ens.rotation_slice] = pin.log3(R0.dot(pin.exp3(alpha * w)))
+            rate = np.zeros(setpoint.shape[0]) if rate is None else rate.copy()  # fresh per output
             self._hold = setpoint
         self._cycle = c + 1
         return RunnerOutput(setpoint.copy(), c, n, alpha, queried, landed, starved, rate)

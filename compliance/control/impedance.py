@@ -149,6 +149,12 @@ def damping_from_stiffness(K: np.ndarray, damping_ratio: float = 1.0) -> np.ndar
     return (2.0 * damping_ratio) * (V * np.sqrt(np.maximum(w, 0.0))) @ V.T
 
 
+def _nonneg_finite(K: np.ndarray) -> bool:
+    """All of the (6,) ``K`` finite and >= 0 (Python floats: cheaper than ``K.min()`` on 6 entries)."""
+    kl = K.tolist()
+    return min(kl) >= 0 and math.isfinite(math.sumprod(kl, kl))  # overflows where K @ K does
+
+
 def _clip_norm(v: np.ndarray, limit: float | None) -> tuple[np.ndarray, bool]:
     if limit is None:
         return v, False
@@ -192,6 +198,20 @@ class CartesianImpedanceController:
         self._eye7 = np.eye(N_JOINTS)
         self._tau_prev = np.zeros(N_JOINTS)
         self.last: ControllerDiagnostics | None = None
+        self._tcp_views = self._live_tcp_views()
+
+    def _live_tcp_views(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(p (3,), R (3, 3)) views of ``data.oMf[tcp]`` if pinocchio hands out references that
+        computeFrameJacobian refreshes in place (saves indexing oMf every cycle); None otherwise."""
+        M = self._data.oMf[self._fid]
+        p, R = M.translation, M.rotation
+        for q in (Q_HOME, Q_HOME + 0.1):
+            pin.computeFrameJacobian(self._model, self._data, q, self._fid, _LWA)
+            M_now = self._data.oMf[self._fid]
+            if not (np.array_equal(p, M_now.translation) and np.array_equal(R, M_now.rotation)):
+                return None
+        self._oMf_tcp = M  # keeps the proxy alive along with the views
+        return p, R
 
     # ---------------------------------------------------------------------------------------
     def reset(self, q: np.ndarray, tau_prev: np.ndarray | None = None) -> None:
@@ -230,19 +250,15 @@ class CartesianImpedanceController:
             K: base-frame stiffness, (6,) diagonal [N/m x3, N m/rad x3] or (6, 6) symmetric PSD.
             xd_eq: equilibrium twist [v, w] (6,) m/s, rad/s in the base frame; None -> zero.
         """
-        q = np.asarray(q, dtype=float)
-        dq = np.asarray(dq, dtype=float)
-        if q.shape != (N_JOINTS,) or dq.shape != (N_JOINTS,) or not math.isfinite(q @ q + dq @ dq):
-            self._check_joint_vector(q, "q")
-            self._check_joint_vector(dq, "dq")
-        if type(x_eq) is np.ndarray and x_eq.shape == (6,) and math.isfinite(x_eq @ x_eq):
+        q, dq = self._joint_state(q, dq)
+        if type(x_eq) is np.ndarray and x_eq.shape == (6,) and math.isfinite(x_eq.dot(x_eq)):
             p_eq, R_eq = x_eq[:3], pin.exp3(x_eq[3:])  # fast path for [p, rotvec]
         else:
             p_eq, R_eq = as_position_rotation(x_eq, "x_eq")
         K = np.asarray(K, dtype=float)
         full = K.ndim == 2
         if K.shape == (6,):
-            if not (K.min() >= 0 and math.isfinite(K @ K)):
+            if not _nonneg_finite(K):
                 raise ValueError(f"K: expected finite stiffnesses >= 0, found {K}")
         elif K.shape == (6, 6):
             if not np.all(np.isfinite(K)) or not np.allclose(K, K.T, rtol=1e-9, atol=1e-9):
@@ -270,29 +286,36 @@ class CartesianImpedanceController:
         ``K`` (6, 6) comes with its damping ``D`` (6, 6) = 2 zeta sqrt(K), both symmetric by the
         caller's construction (e.g. rotated diagonals): only finiteness is checked, no eigensolve.
         """
-        q = np.asarray(q, dtype=float)
-        dq = np.asarray(dq, dtype=float)
-        if q.shape != (N_JOINTS,) or dq.shape != (N_JOINTS,) or not math.isfinite(q @ q + dq @ dq):
-            self._check_joint_vector(q, "q")
-            self._check_joint_vector(dq, "dq")
+        q, dq = self._joint_state(q, dq)
         if D is not None:
             if K.shape != (6, 6) or D.shape != (6, 6) or not math.isfinite(float(K.sum() + D.sum())):
                 raise ValueError(f"K, D: expected finite (6, 6) matrices, found shapes {K.shape}, {D.shape}")
             return self._law(q, dq, p_eq, R_eq, K, True, xd_eq, D)
-        if K.shape != (6,) or not (K.min() >= 0 and math.isfinite(K @ K)):
+        if K.shape != (6,) or not _nonneg_finite(K):
             raise ValueError(f"K: expected (6,) finite stiffnesses >= 0, found {K}")
         return self._law(q, dq, p_eq, R_eq, K, False, xd_eq)
 
+    def _joint_state(self, q: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``q``, ``dq`` as float (7,) arrays; ``ValueError`` naming the first bad one."""
+        q = np.asarray(q, dtype=float)
+        dq = np.asarray(dq, dtype=float)
+        if q.shape != (N_JOINTS,) or dq.shape != (N_JOINTS,) or not math.isfinite(q.dot(q) + dq.dot(dq)):
+            self._check_joint_vector(q, "q")
+            self._check_joint_vector(dq, "dq")
+        return q, dq
+
     def _law(self, q, dq, p_eq, R_eq, K, full, xd_eq, D=None) -> np.ndarray:
-        """The control law on checked inputs (module docstring); one pass per pinocchio call."""
+        """The control law on checked inputs (module docstring); one pass per pinocchio call.
+
+        Small products use ``ndarray.dot`` (about half the call cost of ``@`` on these shapes)."""
         c = self.config
         J = pin.computeFrameJacobian(self._model, self._data, q, self._fid, _LWA)  # also updates oMf[tcp]
-        M_tcp = self._data.oMf[self._fid]
-        p = M_tcp.translation
-        R = M_tcp.rotation
-        e_raw = np.empty(6)
-        e_raw[:3] = p_eq - p
-        e_raw[3:] = pin.log3(R_eq @ R.T)
+        if self._tcp_views is not None:
+            p, R = self._tcp_views  # refreshed in place by the call above
+        else:
+            M_tcp = self._data.oMf[self._fid]
+            p, R = M_tcp.translation, M_tcp.rotation
+        e_raw = np.concatenate((p_eq - p, pin.log3(R_eq.dot(R.T))))
         # Norms on Python floats: cheaper than numpy reductions on 3-vectors.
         ex, ey, ez, erx, ery, erz = e_raw.tolist()
         e = e_raw
@@ -313,17 +336,37 @@ class CartesianImpedanceController:
                 e[3:] *= lim / n
                 clip_r = True
 
-        xd = J @ dq
-        ed = -xd if xd_eq is None else self._check_6(xd_eq, "xd_eq") - xd
+        xd = J.dot(dq)
         if full:
-            wrench = K @ e + (damping_from_stiffness(K, c.damping_ratio) if D is None else D) @ ed
+            ed = -xd if xd_eq is None else self._check_6(xd_eq, "xd_eq") - xd
+            wrench = K.dot(e) + (damping_from_stiffness(K, c.damping_ratio) if D is None else D).dot(ed)
+        elif xd_eq is None:
+            wrench = K * e - (2.0 * c.damping_ratio) * np.sqrt(K) * xd  # = K e + D (0 - xd), exactly
         else:
-            wrench = K * e + (2.0 * c.damping_ratio) * np.sqrt(K) * ed
-        tau_task = J.T @ wrench
+            wrench = K * e + (2.0 * c.damping_ratio) * np.sqrt(K) * (self._check_6(xd_eq, "xd_eq") - xd)
+        tau_task = wrench.dot(J)  # J^T wrench
 
-        tau_cor = pin.nonLinearEffects(self._model_nog, self._data_nog, q, dq).copy() if c.coriolis else np.zeros(N_JOINTS)
+        # nonLinearEffects returns a fresh array (not a view of Data.nle): no copy needed.
+        tau_cor = pin.nonLinearEffects(self._model_nog, self._data_nog, q, dq) if c.coriolis else np.zeros(N_JOINTS)
 
-        tau_null, capped = self._nullspace(q, dq, J)
+        if c.nullspace_projector == "kinematic":
+            # _nullspace inlined for the default projector (one call frame less per cycle).
+            tau0 = self._kn * (self._q_null - q) - self._dn * dq
+            A = J.dot(J.T)
+            A += self._lam2I
+            _, y, info = dposv(A, J.dot(tau0), overwrite_a=1)
+            if info != 0:
+                raise np.linalg.LinAlgError(f"J J^T is not positive definite (LAPACK info {info}); set pinv_damping > 0")
+            tau_null = tau0 - y.dot(J)  # (I - J^+ J)^T tau0
+            capped = False
+            cap = c.nullspace_cap
+            if cap is not None:
+                size = math.sqrt(tau_null.dot(tau_null)) if c.nullspace_cap_mode == "norm" else float(np.abs(tau_null).max())
+                if size > cap:
+                    tau_null = tau_null * (cap / size)
+                    capped = True
+        else:
+            tau_null, capped = self._nullspace(q, dq, J)
         tau_des = tau_task + tau_cor + tau_null
 
         tau = tau_des
@@ -339,7 +382,7 @@ class CartesianImpedanceController:
             delta = tau - self._tau_prev
             dl = delta.tolist()
             if max(dl) > r or min(dl) < -r:
-                tau = self._tau_prev + delta.clip(-r, r)
+                tau = self._tau_prev + np.minimum(np.maximum(delta, -r), r)  # clip, at half the call cost
                 rate_limited = True
         self._tau_prev = tau
 
@@ -371,10 +414,12 @@ class CartesianImpedanceController:
         """P @ tau0 for a (7,) vector or (7, n) matrix, via Cholesky solves (no explicit inverse)."""
         if self.config.nullspace_projector == "kinematic":
             # (I - J^+ J)^T tau0 = tau0 - J^T (J J^T + lam^2 I)^-1 J tau0
-            _, y, info = dposv(J @ J.T + self._lam2I, J @ tau0)
+            A = J.dot(J.T)
+            A += self._lam2I
+            _, y, info = dposv(A, J.dot(tau0), overwrite_a=1)
             if info != 0:
                 raise np.linalg.LinAlgError(f"J J^T is not positive definite (LAPACK info {info}); set pinv_damping > 0")
-            return tau0 - J.T @ y
+            return tau0 - J.T.dot(y)
         M = pin.crba(self._model, self._data, q)
         M = np.triu(M) + np.triu(M, 1).T
         _, Minv_Jt, info = dposv(M, J.T)
@@ -392,7 +437,7 @@ class CartesianImpedanceController:
         tau_null = self._apply_projector(q, J, tau0)
         if c.nullspace_cap is None:
             return tau_null, False
-        size = math.sqrt(float(tau_null @ tau_null)) if c.nullspace_cap_mode == "norm" else float(np.abs(tau_null).max())
+        size = math.sqrt(tau_null.dot(tau_null)) if c.nullspace_cap_mode == "norm" else float(np.abs(tau_null).max())
         if size > c.nullspace_cap:
             return tau_null * (c.nullspace_cap / size), True
         return tau_null, False
@@ -402,7 +447,7 @@ class CartesianImpedanceController:
         a = np.asarray(v, dtype=float)
         if a.shape != (N_JOINTS,):
             raise ValueError(f"{name}: expected shape (7,), found {a.shape}")
-        if not math.isfinite(a @ a):
+        if not math.isfinite(a.dot(a)):
             raise ValueError(f"{name}: expected finite values, found {a}")
         return a
 

@@ -75,11 +75,13 @@ class SafetyGate:
         self.config.validate()
         self._k_min = np.asarray(self.config.k_min, dtype=float).copy()
         self._k_max = np.asarray(self.config.k_max, dtype=float).copy()
+        self._k_bounds = list(zip(self._k_min.tolist(), self._k_max.tolist()))
         self.reset()
 
     def reset(self, x_eq: np.ndarray | None = None, k: np.ndarray | None = None) -> None:
         """Clear the stop latch and counters; optionally seed the held target (pose, stiffness (6,))."""
         self._p: np.ndarray | None = None
+        self._pl: list[float] | None = None  # self._p as floats, for the jump test
         self._R: np.ndarray | None = None
         self._k: np.ndarray | None = None
         self.stopped = False
@@ -90,6 +92,7 @@ class SafetyGate:
         if x_eq is not None:
             p, R = as_position_rotation(x_eq, "x_eq")
             self._p, self._R = p, R
+            self._pl = p.tolist()
         if k is not None:
             ka = np.asarray(k, dtype=float)
             if ka.shape != (6,) or not np.all(np.isfinite(ka)) or np.any(ka <= 0):
@@ -112,13 +115,18 @@ class SafetyGate:
         """
         reason = None
         p = R = None
-        rotvec = None
-        if type(x_eq) is np.ndarray and x_eq.shape == (6,) and math.isfinite(x_eq @ x_eq):
+        xl = None
+        if type(x_eq) is np.ndarray and x_eq.shape == (6,):
+            xl = x_eq.tolist()
+            if not math.isfinite(math.sumprod(xl, xl)):  # overflows where x_eq @ x_eq does
+                xl = None
+        if xl is not None:
             # Fast path for [p, rotvec], the controller's own form: no parse, no exp/log round trip.
-            p, rotvec = x_eq[:3].copy(), x_eq[3:].copy()
-            R = pin.exp3(rotvec)
-            if rotvec @ rotvec >= _PI_SQ:  # log3 would pick another, equivalent rotation vector
-                rotvec = None
+            p = x_eq[:3].copy()
+            R = pin.exp3(x_eq[3:])
+            rx, ry, rz = xl[3:]
+            if rx * rx + ry * ry + rz * rz >= _PI_SQ:  # log3 would pick another, equivalent rotation vector
+                xl = None
         else:
             try:
                 p, R = as_position_rotation(x_eq, "x_eq")
@@ -131,8 +139,11 @@ class SafetyGate:
             kl = ka.tolist()
             if not (math.isfinite(sum(kl)) and min(kl) > 0):
                 reason = f"k: non-finite or non-positive stiffness {ka}"
+        pl = None
         if reason is None and self._p is not None:
-            px, py, pz = (p - self._p).tolist()
+            pl = xl[:3] if xl is not None else p.tolist()
+            p0x, p0y, p0z = self._pl
+            px, py, pz = pl[0] - p0x, pl[1] - p0y, pl[2] - p0z
             jump = math.sqrt(px * px + py * py + pz * pz)
             if jump > self.config.max_translation_jump:
                 reason = f"x_eq: position jump {jump:.3f} m > {self.config.max_translation_jump} m"
@@ -151,13 +162,19 @@ class SafetyGate:
             if self._p is None or self._k is None:
                 raise ValueError(f"SafetyGate: first target refused and no held target to fall back on ({reason})")
             return GateDecision(np.concatenate([self._p, pin.log3(self._R)]), self._k.copy(), False, False, reason)
-        k_ok = np.minimum(np.maximum(ka, self._k_min), self._k_max)  # np.clip, at half the call cost
-        clipped = k_ok.tolist() != kl
+        # Clip to the bounds on floats (same values as np.clip, a fraction of its call cost).
+        k_okl = [lo if v < lo else (hi if v > hi else v) for v, (lo, hi) in zip(kl, self._k_bounds)]
+        clipped = k_okl != kl
         self.n_k_clipped += clipped
+        k_ok = np.array(k_okl)
         self._p, self._R, self._k = p, R, k_ok
-        x_ok = np.empty(6)
-        x_ok[:3] = p
-        x_ok[3:] = pin.log3(R) if rotvec is None else rotvec
+        self._pl = pl if pl is not None else p.tolist()
+        if xl is not None:
+            x_ok = x_eq.astype(float)  # a copy: [p, rotvec] as given
+        else:
+            x_ok = np.empty(6)
+            x_ok[:3] = p
+            x_ok[3:] = pin.log3(R)
         return GateDecision(x_ok, k_ok.copy(), True, clipped, None)
 
     @property
@@ -173,7 +190,8 @@ class SafetyGate:
         f = np.asarray(f_est, dtype=float)
         if f.shape not in ((3,), (6,)):
             raise ValueError(f"f_est: expected shape (3,) or (6,), found {f.shape}")
-        fn = math.sqrt(float(f[:3] @ f[:3]))
+        fx, fy, fz = f.tolist()[:3]
+        fn = math.sqrt(fx * fx + fy * fy + fz * fz)
         if not math.isfinite(fn):
             # An estimator producing NaN is itself a fault: stop.
             fn = math.inf

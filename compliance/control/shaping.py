@@ -197,7 +197,6 @@ class StiffnessShaper:
             e: pose error (6,) [m, rad] in the same frame (prices increases); None -> zero.
             edot: error rate (6,) [m/s, rad/s] in the same frame (refills the tank); None -> zero.
         """
-        c = self.config
         kt = np.asarray(k_target, dtype=float)
         if kt.shape != (6,):
             raise ValueError(f"k_target: expected shape (6,), found {kt.shape}")
@@ -205,35 +204,49 @@ class StiffnessShaper:
         ktl = kt.tolist()
         if not (min(ktl) > 0 and math.isfinite(sum(ktl))):
             raise ValueError(f"k_target: expected finite positive stiffnesses, found {kt}")
-        k_old = self._k_list
-        refill = 0.0
-        if c.tank and edot is not None:
+        edl = None
+        if self.config.tank and edot is not None:
             ed = np.asarray(edot, dtype=float)
             if ed.shape != (6,):
                 raise ValueError(f"edot: expected shape (6,), found {ed.shape}")
-            refill = self._two_zeta_dt * math.sumprod(self._sqrt_k_list, [v * v for v in ed.tolist()])
+            edl = ed.tolist()
+        return self._step(kt, ktl, e, edl).copy()
+
+    def _step(self, kt: np.ndarray, ktl: list[float], e, edl: list[float] | None, e_checked: bool = False) -> np.ndarray:
+        """:meth:`step` on a checked target: ``kt`` (6,) finite > 0 and the same as floats ``ktl``;
+        ``edl`` the error rate as 6 floats (None: no refill). ``e`` is checked here, only when an
+        increase is priced, unless ``e_checked`` (then 6 floats). Returns the applied k (6,), the
+        array also logged and kept in :attr:`last` (copy it before handing it out)."""
+        c = self.config
+        k_old = self._k_list
+        refill = 0.0
+        if edl is not None:
+            refill = self._two_zeta_dt * math.sumprod(self._sqrt_k_list, [v * v for v in edl])
             if not math.isfinite(refill):
-                raise ValueError(f"edot: expected finite values, found {ed}")
+                raise ValueError(f"edot: expected finite values, found {np.array(edl)}")
             self._energy = min(self._energy + refill, c.tank_max)
         bound = self._bound_list
+        state = self._state_list
+        log_min = self._log_min_list
+        log_max = self._log_max_list
         s_new = []
         k_lim = []
         changed = False
         for i, kti in enumerate(ktl):
             si = math.log(kti)
             if bound is not None:
-                lo = self._state_list[i] - bound[i]
+                lo = state[i] - bound[i]
                 if si < lo:
                     si = lo
                 else:
-                    hi = self._state_list[i] + bound[i]
+                    hi = state[i] + bound[i]
                     if si > hi:
                         si = hi
-            lo = self._log_min_list[i]
+            lo = log_min[i]
             if si < lo:
                 si = lo
             else:
-                hi = self._log_max_list[i]
+                hi = log_max[i]
                 if si > hi:
                     si = hi
             ki = math.exp(si)
@@ -250,12 +263,15 @@ class StiffnessShaper:
         cost = 0.0
         vetoed = _NO_VETO
         k_new = k_lim
-        inc = [k_lim[i] > k_old[i] for i in range(6)] if changed else _NO_VETO
+        inc = [a > b for a, b in zip(k_lim, k_old)] if changed else _NO_VETO
         if c.tank and changed and True in inc:
-            e2 = [0.0] * 6 if e is None else [v * v for v in self._vec_list(e, "e")]
+            if e is None:
+                e2 = [0.0] * 6
+            else:
+                e2 = [v * v for v in (e if e_checked else self._vec_list(e, "e"))]
             axis_cost = [0.5 * (k_lim[i] - k_old[i]) * e2[i] if inc[i] else 0.0 for i in range(6)]
             if not math.isfinite(sum(axis_cost)):
-                raise ValueError(f"e: expected finite values, found {e}")
+                raise ValueError(f"e: expected finite values, found {np.array(e) if e_checked else e}")
             if c.tank_mode == "atomic":
                 total = sum(axis_cost)
                 if total <= self._energy:
@@ -281,19 +297,19 @@ class StiffnessShaper:
         if k_new is not k_old:
             self._k_list = k_new
             self._sqrt_k_list = [math.sqrt(v) for v in k_new]
-        k_new = np.array(k_new)
-        k_lim = np.array(k_lim)
-        vetoed = np.array(vetoed, dtype=bool)
-        self._k = k_new
-        self.last = ShapingStep(kt, k_lim, k_new, cost, refill, vetoed, self._energy)
+        k_arr = np.array(k_new)
+        k_lim_arr = k_arr.copy() if k_lim is k_new else np.array(k_lim)
+        vetoed_arr = np.zeros(6, dtype=bool) if vetoed is _NO_VETO else np.array(vetoed, dtype=bool)
+        self._k = k_arr
+        self.last = ShapingStep(kt, k_lim_arr, k_arr, cost, refill, vetoed_arr, self._energy)
         if c.record:
             log = self._log
             log["k_target"].append(kt)
-            log["k_applied"].append(k_new)
+            log["k_applied"].append(k_arr)
             log["energy"].append(self._energy)
             log["cost"].append(cost)
-            log["vetoed"].append(vetoed)
-        return k_new.copy()
+            log["vetoed"].append(vetoed_arr)
+        return k_arr
 
     @staticmethod
     def _vec_list(v, name: str) -> list[float]:
