@@ -558,7 +558,7 @@ class OnlineWrenchEstimator:
         B = self._B  # (7, stages) the joint torques to map to wrenches, one column per stage
         B[:, 0] = tau_pay
         if self._dyn_on:
-            u = tau_pay + pin.computeCoriolisMatrix(pm, pd, q, dq).T @ dq
+            u = tau_pay + dq.dot(pin.computeCoriolisMatrix(pm, pd, q, dq))  # C^T dq
             p = pin.rnea(pm, pd, q, self._zero, dq) - g
             if dt is None:
                 a, k_dt, step = self._a, self._k_dt, self._dt
@@ -578,11 +578,13 @@ class OnlineWrenchEstimator:
                 B[:, 2] = self._tf
         # one solve for every torque: the damped pseudo-inverse applied to each column
         # (J J^T + mu^2 I is SPD: a direct LAPACK Cholesky solve, without numpy's per-call overhead)
-        JJt = Jt @ Jt.T
+        # ndarray.dot: half the call cost of @ on these small shapes
+        JJt = Jt.dot(Jt.T)
         JJt.flat[::7] += self._mu2
-        _, W, info = dposv(JJt, Jt @ B)
+        JB = Jt.dot(B)
+        _, W, info = dposv(JJt, JB)
         if info != 0:
-            W = np.linalg.solve(JJt, Jt @ B)
+            W = np.linalg.solve(JJt, JB)
         self.payload_stage = W[:, 0]
         w = W[:, 0] - self.bias
         if self._dyn_on:
@@ -593,7 +595,7 @@ class OnlineWrenchEstimator:
             x = self._x
             x[:N_JOINTS] = q
             x[N_JOINTS:] = dq
-            w -= np.cos(x @ self._rff_omega + self._rff_phase) @ self._rff_coef + self._rff_intercept
+            w -= np.cos(x.dot(self._rff_omega) + self._rff_phase).dot(self._rff_coef) + self._rff_intercept
         self.n += 1
         return w
 
