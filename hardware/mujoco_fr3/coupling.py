@@ -24,6 +24,10 @@ from numpy._core.umath import clip as _clip  # the ufunc: no Python wrapper per 
 
 from compliance.robot_model import Fr3Model
 
+# np.dot makes the same BLAS calls as ``@`` on these small operands (same bits) at less overhead.
+_dot = np.dot
+
+
 KQ_DEFAULT = (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0)
 DQ_DEFAULT = (30.0, 30.0, 30.0, 30.0, 10.0, 10.0, 5.0)
 
@@ -110,20 +114,31 @@ class BilateralCoupling:
         self.D = np.asarray(config.D_q, dtype=float)
         self.alpha = 1.0 - np.exp(-2.0 * np.pi * config.tau_ext_cutoff_hz * dt)
         self.max_step = config.goal_slew * dt
-        self.q_goal = np.zeros(7)
-        self.tau_ext_l = np.zeros(7)
-        self.tau_ext_f = np.zeros(7)
+        # Per-cycle work as (2, 7) ops on both arms at once: the follower's PD on the goal and
+        # the leader's nullspace PD have the same form, (target - q) * P - D * dq.
+        self._goal_null = np.zeros((2, 7))  # [q_goal, q_null]
+        self.q_goal, self.q_null = self._goal_null[0], self._goal_null[1]
+        self._gain_P = np.stack([self.K, np.full(7, float(config.null_K))])
+        self._gain_D = np.stack([self.D, np.full(7, float(config.null_D))])
+        self._pd = np.zeros((2, 7))
+        self._pd_f, self._pd_l = self._pd[0], self._pd[1]
+        self._pd2 = np.zeros((2, 7))
+        self._q_buf, self._dq_buf = np.zeros((2, 7)), np.zeros((2, 7))
+        # Both estimates in one (2, 7) array (leader, follower): the filter runs as 14-vector ops.
+        self._tau_ext = np.zeros((2, 7))
+        self.tau_ext_l, self.tau_ext_f = self._tau_ext[0], self._tau_ext[1]
+        self._tmp_lf = np.zeros((2, 7))
+        self._tmp_l, self._tmp_f = self._tmp_lf[0], self._tmp_lf[1]
         self.tau_l = np.zeros(7)
         self.tau_f = np.zeros(7)
         self.null_projector = np.zeros((7, 7))  # leader N^T
-        self.q_null = np.zeros(7)
         self.null_enabled = False
         self._tmp = np.zeros(7)
-        self._tmp2 = np.zeros(7)
         self._eye6_reg = 1e-6 * np.eye(6)
         self._eye7 = np.eye(7)
         self._null_K, self._null_D, self._null_cap = config.null_K, config.null_D, config.null_cap
         self._G_ff, self._G_fr = float(config.G_ff), float(config.G_fr)
+        self._neg_G_fr = -self._G_fr
 
     def reset(self, q_leader: np.ndarray, q_follower: np.ndarray, tau_J_leader: np.ndarray, tau_J_follower: np.ndarray) -> None:
         """Start from rest: goal at the follower, filters at the current estimates."""
@@ -142,44 +157,46 @@ class BilateralCoupling:
     def update_null_projector(self, J_leader: np.ndarray) -> None:
         """Recompute the leader nullspace projector N^T = I - J^T (J J^T)^-1 J from its TCP
         Jacobian (6, 7); called at a fraction of the control rate (the posture varies slowly)."""
-        JJt = J_leader @ J_leader.T
+        JJt = _dot(J_leader, J_leader.T)
         JJt += self._eye6_reg
-        self.null_projector[:] = self._eye7 - J_leader.T @ np.linalg.solve(JJt, J_leader)
+        np.subtract(self._eye7, _dot(J_leader.T, np.linalg.solve(JJt, J_leader)), out=self.null_projector)
 
     def update_tau_ext(self, q_l: np.ndarray, tau_J_l: np.ndarray, q_f: np.ndarray, tau_J_f: np.ndarray) -> None:
         """Filter the firmware external-torque estimates from the latest measured torques."""
-        a = self.alpha
-        t = self._tmp
-        np.subtract(tau_J_l, self.fw_leader.gravity(q_l), out=t)
-        t -= self.tau_ext_l
-        t *= a
-        self.tau_ext_l += t
-        np.subtract(tau_J_f, self.fw_follower.gravity(q_f), out=t)
-        t -= self.tau_ext_f
-        t *= a
-        self.tau_ext_f += t
+        t = self._tmp_lf
+        np.subtract(tau_J_l, self.fw_leader.gravity(q_l), out=self._tmp_l)
+        np.subtract(tau_J_f, self.fw_follower.gravity(q_f), out=self._tmp_f)
+        te = self._tau_ext
+        t -= te
+        t *= self.alpha
+        te += t
 
     def compute(self, q_l: np.ndarray, dq_l: np.ndarray, q_f: np.ndarray, dq_f: np.ndarray) -> None:
         """Commands into ``tau_l`` and ``tau_f`` (gravity-free, N m)."""
+        q, dq = self._q_buf, self._dq_buf
+        q[0], q[1], dq[0], dq[1] = q_f, q_l, dq_f, dq_l
+        self.compute_pair(q, dq, q[1])
+
+    def compute_pair(self, q: np.ndarray, dq: np.ndarray, q_l: np.ndarray) -> None:
+        """:meth:`compute` from both arms' joint positions and velocities ``q``, ``dq`` (2, 7)
+        rad, rad/s, follower then leader (e.g. views of MuJoCo's ``qpos[:14]``); ``q_l`` is
+        ``q[1]``."""
         t = self._tmp
-        np.subtract(q_l, self.q_goal, out=t)
+        q_goal = self.q_goal
+        np.subtract(q_l, q_goal, out=t)
         _clip(t, -self.max_step, self.max_step, out=t)
-        self.q_goal += t
-        tf = self.tau_f
-        np.subtract(self.q_goal, q_f, out=tf)
-        tf *= self.K
-        np.multiply(self.D, dq_f, out=t)
-        tf -= t
+        q_goal += t
+        pd, pd2 = self._pd, self._pd2
+        np.subtract(self._goal_null, q, out=pd)
+        pd *= self._gain_P
+        np.multiply(self._gain_D, dq, out=pd2)
+        pd -= pd2
         if self._G_ff == 1.0:
-            tf += self.tau_ext_l
+            np.add(self._pd_f, self.tau_ext_l, out=self.tau_f)
         else:
-            tf += self._G_ff * self.tau_ext_l
+            np.add(self._pd_f, self._G_ff * self.tau_ext_l, out=self.tau_f)
         tl = self.tau_l
-        np.multiply(self.tau_ext_f, -self._G_fr, out=tl)
+        np.multiply(self.tau_ext_f, self._neg_G_fr, out=tl)
         if self.null_enabled:
-            np.subtract(self.q_null, q_l, out=t)
-            t *= self._null_K
-            np.multiply(dq_l, self._null_D, out=self._tmp2)
-            t -= self._tmp2
-            _clip(t, -self._null_cap, self._null_cap, out=t)
-            tl += self.null_projector @ t
+            _clip(self._pd_l, -self._null_cap, self._null_cap, out=t)
+            tl += _dot(self.null_projector, t)

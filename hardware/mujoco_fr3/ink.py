@@ -38,9 +38,10 @@ class InkBoard:
         self.min_force = min_force
         self.ink = {k: np.ones(len(v)) for k, v in self.cells.items()}
         self._last_uv: np.ndarray | None = None
-        # Bounding boxes to skip marks the pad cannot touch.
+        # Bounding boxes to skip marks the pad cannot touch, as floats (u_lo, v_lo, u_hi, v_hi).
         r = float(np.hypot(*self.half))
-        self._bbox = {k: (c.min(axis=0) - r, c.max(axis=0) + r) for k, c in self.cells.items()}
+        self._bbox = {k: (*(c.min(axis=0) - r).tolist(), *(c.max(axis=0) + r).tolist()) for k, c in self.cells.items()}
+        self._half = tuple(self.half.tolist())
 
     def reset(self) -> None:
         for k in self.names:
@@ -59,22 +60,30 @@ class InkBoard:
         self._last_uv = pad_uv.copy()
         if last is None or normal_force < self.min_force:
             return []
-        ds = float(np.hypot(*(pad_uv - last)))
+        # Scalars as Python floats; np.hypot/np.exp kept (libm/numpy results, same bits as before).
+        u, v = pad_uv.tolist()
+        lu, lv = last.tolist()
+        ds = float(np.hypot(u - lu, v - lv))
         if ds <= 0.0:
             return []
-        a = np.asarray(pad_axis_uv, dtype=float)
-        a = a / np.hypot(*a)
-        b = np.array([-a[1], a[0]])
+        a0, a1 = np.asarray(pad_axis_uv, dtype=float).tolist()
+        h = np.hypot(a0, a1)
+        a0, a1 = float(a0 / h), float(a1 / h)
+        a = np.array([a0, a1])
+        b = np.array([-a1, a0])
+        h0, h1 = self._half
         changed = []
         factor = np.exp(-self.rate * normal_force * ds)
         for k in self.names:
-            lo, hi = self._bbox[k]
-            if np.any(pad_uv < lo) or np.any(pad_uv > hi):
+            u_lo, v_lo, u_hi, v_hi = self._bbox[k]
+            if u < u_lo or v < v_lo or u > u_hi or v > v_hi:
                 continue
             d = self.cells[k] - pad_uv
-            under = (np.abs(d @ a) <= self.half[0]) & (np.abs(d @ b) <= self.half[1])
+            under = np.abs(np.dot(d, a)) <= h0
+            under &= np.abs(np.dot(d, b)) <= h1
             if under.any():
-                self.ink[k][under] *= factor
+                ink = self.ink[k]
+                np.multiply(ink, factor, out=ink, where=under)
                 changed.append(k)
         return changed
 
@@ -101,6 +110,7 @@ class BoardInk:
         self._tcp = tcp_body
         self._R = np.asarray(base_R_board, dtype=float)
         self._c = np.asarray(board_center, dtype=float)
+        self._R_uv = self._R[:, :2]
         yaw = np.deg2rad(pad_yaw_deg)
         self._pad_x = np.array([np.cos(yaw), np.sin(yaw), 0.0])
 
@@ -131,16 +141,17 @@ class BoardInk:
         self.state.ink[mark][:] = f
         self.recolour((mark,))
 
-    def wipe(self, xpos: np.ndarray, xmat: np.ndarray, normal_force: float) -> None:
+    def wipe(self, xpos: np.ndarray, xmat: np.ndarray, normal_force: float) -> bool:
         """One ink update from the simulator's body poses (``data.xpos`` (nbody, 3), ``data.xmat``
-        (nbody, 9)) with the pad pressing with ``normal_force`` (N)."""
+        (nbody, 9)) with the pad pressing with ``normal_force`` (N). Returns whether any ink changed."""
         b = self._tcp
         R = self._R
-        uvw = (xpos[b] - self._c) @ R
-        x_pad = xmat[b].reshape(3, 3) @ self._pad_x
-        axis_uv = x_pad @ R[:, :2]
+        # np.dot: the BLAS calls of ``@`` (same bits) at less overhead
+        uvw = np.dot(xpos[b] - self._c, R)
+        axis_uv = np.dot(np.dot(xmat[b].reshape(3, 3), self._pad_x), self._R_uv)
         if uvw[2] > 0.01:  # not at the board: only remember where the pad is
             normal_force = 0.0
         changed = self.state.wipe(uvw[:2], axis_uv, normal_force)
         if changed:
             self.recolour(changed)
+        return bool(changed)

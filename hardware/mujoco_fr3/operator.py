@@ -31,7 +31,6 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from numpy._core.umath import clip as _clip
 from scipy.signal import butter, sosfilt
 
 from compliance.session import MANNERS, REFERENTS, Phase
@@ -339,57 +338,88 @@ class OperatorHand:
         self.felt = 0.0  # N, perceived push into the board
         self._a_felt = 1.0 - np.exp(-2.0 * np.pi * style.perception_hz * dt)
         self._decay = np.exp(-dt / self.RETRACT_TAU)
-        self.correction = np.zeros(6)  # board axes: m, rad
+        self._c = [0.0] * 6  # the correction, board axes: m, rad
         self._ki_dt = style.correction_rate * dt
-        self._neg_max_corr = -self.MAX_CORRECTION
-        self._e = np.zeros(6)
-        self._v = np.zeros(6)
+        self._depth_rate = self.dt * self.style.depth_gain
+        # Per-cycle work on Python floats (6-vectors: cheaper than numpy calls, same IEEE operations).
+        self._Rb = tuple(float(x) for x in self.R_bT.ravel())
+        self._max_corr = tuple(float(x) for x in self.MAX_CORRECTION)
         self._F = np.zeros(6)
+        self._rows: np.ndarray | None = None
+        self._rows_of: tuple = ()
+
+    @property
+    def correction(self) -> np.ndarray:
+        """The operator's accumulated pose correction (6,) on board axes (m, rad); a copy."""
+        return np.array(self._c)
+
+    def _plan_rows(self) -> np.ndarray:
+        """Rows (N, 20) ``[intent_uvw, intent_vel, K, D, force, force_loop]`` of the current plan
+        (rebuilt when the plan's arrays are replaced)."""
+        plan = self.plan
+        src = (plan.intent_uvw, plan.intent_vel, plan.K, plan.D, plan.force, plan.force_loop)
+        if len(self._rows_of) != len(src) or any(a is not b for a, b in zip(src, self._rows_of)):
+            self._rows = np.column_stack(src).astype(float)
+            self._rows_of = src
+        return self._rows
 
     def wrench(self, k: int, p_b: np.ndarray, R_l: np.ndarray, v_b: np.ndarray, p_seen: np.ndarray) -> np.ndarray:
         """Hand wrench (6,) at sample ``k`` given the leader TCP position ``p_b`` (3,) in board
         coordinates, orientation ``R_l`` (3, 3) base frame, twist ``v_b`` (6,) on board axes,
         and the eraser (follower TCP) position the operator sees, ``p_seen`` (3,) board
-        coordinates."""
+        coordinates. The returned array is reused by the next call."""
         plan = self.plan
-        e = self._e
-        np.subtract(plan.intent_uvw[k], p_b, out=e[:3])
-        e[2] -= self.depth
-        E = self.R_intent @ R_l.T
-        r0 = 0.5 * (E[2, 1] - E[1, 2])
-        r1 = 0.5 * (E[0, 2] - E[2, 0])
-        r2 = 0.5 * (E[1, 0] - E[0, 1])
-        Rb = self.R_bT
-        e[3] = Rb[0, 0] * r0 + Rb[0, 1] * r1 + Rb[0, 2] * r2
-        e[4] = Rb[1, 0] * r0 + Rb[1, 1] * r1 + Rb[1, 2] * r2
-        e[5] = Rb[2, 0] * r0 + Rb[2, 1] * r1 + Rb[2, 2] * r2
+        rows = self._rows
+        src = self._rows_of
+        if (rows is None or plan.intent_uvw is not src[0] or plan.intent_vel is not src[1] or plan.K is not src[2]
+                or plan.D is not src[3] or plan.force is not src[4] or plan.force_loop is not src[5]):
+            rows = self._plan_rows()
+        iu0, iu1, iu2, iv0, iv1, iv2, K0, K1, K2, K3, K4, K5, D0, D1, D2, D3, D4, D5, f_k, in_loop = rows[k].tolist()
+        p0, p1, p2 = p_b.tolist()
+        e0 = iu0 - p0
+        e1 = iu1 - p1
+        e2 = iu2 - p2 - self.depth
+        # np.dot: the BLAS call of ``@``, same bits, less overhead
+        (_, E01, E02), (E10, _, E12), (E20, E21, _) = np.dot(self.R_intent, R_l.T).tolist()
+        r0 = 0.5 * (E21 - E12)
+        r1 = 0.5 * (E02 - E20)
+        r2 = 0.5 * (E10 - E01)
+        b00, b01, b02, b10, b11, b12, b20, b21, b22 = self._Rb
+        e3 = b00 * r0 + b01 * r1 + b02 * r2
+        e4 = b10 * r0 + b11 * r1 + b12 * r2
+        e5 = b20 * r0 + b21 * r1 + b22 * r2
         # The operator slowly corrects where it sees the eraser is off the plan (integral
         # action; not the depth while pressing, the felt force governs that).
-        in_loop = plan.force_loop[k]
-        c = self.correction
+        s0, s1, s2 = p_seen.tolist()
+        c = self._c
         ki = self._ki_dt
-        iu = plan.intent_uvw[k]
-        c[0] += ki * (iu[0] - p_seen[0])
-        c[1] += ki * (iu[1] - p_seen[1])
-        if not in_loop:
-            c[2] += ki * (iu[2] - p_seen[2])
-        c[3] += ki * e[3]
-        c[4] += ki * e[4]
-        c[5] += ki * e[5]
-        _clip(c, self._neg_max_corr, self.MAX_CORRECTION, out=c)
-        e += c
+        c0 = c[0] + ki * (iu0 - s0)
+        c1 = c[1] + ki * (iu1 - s1)
+        c2 = c[2] if in_loop else c[2] + ki * (iu2 - s2)
+        c3 = c[3] + ki * e3
+        c4 = c[4] + ki * e4
+        c5 = c[5] + ki * e5
+        m0, m1, m2, m3, m4, m5 = self._max_corr  # clip to [-max, max], as np.clip
+        c0 = -m0 if c0 < -m0 else (m0 if c0 > m0 else c0)
+        c1 = -m1 if c1 < -m1 else (m1 if c1 > m1 else c1)
+        c2 = -m2 if c2 < -m2 else (m2 if c2 > m2 else c2)
+        c3 = -m3 if c3 < -m3 else (m3 if c3 > m3 else c3)
+        c4 = -m4 if c4 < -m4 else (m4 if c4 > m4 else c4)
+        c5 = -m5 if c5 < -m5 else (m5 if c5 > m5 else c5)
+        c[0], c[1], c[2], c[3], c[4], c[5] = c0, c1, c2, c3, c4, c5
+        w0, w1, w2, w3, w4, w5 = v_b.tolist()
+        F2 = K2 * (e2 + c2) + (iv2 - w2) * D2
         F = self._F
-        np.multiply(plan.K[k], e, out=F)
-        v = self._v
-        v[:3] = plan.intent_vel[k]
-        v[3:] = 0.0
-        v -= v_b
-        v *= plan.D[k]
-        F += v
+        F[0] = K0 * (e0 + c0) + (iv0 - w0) * D0
+        F[1] = K1 * (e1 + c1) + (iv1 - w1) * D1
+        F[2] = F2
+        F[3] = K3 * (e3 + c3) + (0.0 - w3) * D3
+        F[4] = K4 * (e4 + c4) + (0.0 - w4) * D4
+        F[5] = K5 * (e5 + c5) + (0.0 - w5) * D5
         # Felt push into the board; the depth loop from contact on, let go on retract.
-        self.felt += self._a_felt * (-F[2] - self.felt)
+        self.felt += self._a_felt * (-F2 - self.felt)
         if in_loop:
-            self.depth += self.dt * self.style.depth_gain * (plan.force[k] - self.felt)
+            self.depth += self._depth_rate * (f_k - self.felt)
             if self.depth < 0.0:
                 self.depth = 0.0
             elif self.depth > self.MAX_DEPTH:
@@ -412,6 +442,5 @@ class OperatorHand:
     def equilibrium_offset(self) -> tuple[np.ndarray, np.ndarray]:
         """Current offset of the hand's equilibrium from the plan: translation (3,) m and
         rotation vector (3,) rad, both on board axes (depth loop and corrections)."""
-        dp = self.correction[:3].copy()
-        dp[2] -= self.depth
-        return dp, self.correction[3:].copy()
+        c = self._c
+        return np.array([c[0], c[1], c[2] - self.depth]), np.array(c[3:])

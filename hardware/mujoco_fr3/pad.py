@@ -14,6 +14,8 @@ import math
 import mujoco
 import numpy as np
 
+_OBJ_BODY = mujoco.mjtObj.mjOBJ_BODY
+
 
 class PadContact:
     """Friction of the board on the pad and the sensed contact wrench, on preallocated arrays.
@@ -31,8 +33,11 @@ class PadContact:
         self._consts = (scene.board_friction, scene.friction_v0, scene.friction_torsion_radius, scene.friction_w0)
         self.drag = np.zeros(6)  # board on pad, about the TCP
         self.drag_on = False
-        self._xfrc = np.zeros(6)
         self._vel6 = np.zeros(6)
+        # Views into MuJoCo's arrays, made once (the buffers live as long as the data).
+        self._xpos, self._xipos = data.xpos[tcp_body], data.xipos[tcp_body]
+        self._xfrc = data.xfrc_applied[tcp_body]
+        self._sensor = data.sensordata[sensor_adr : sensor_adr + 9]
 
     def reset(self) -> None:
         """No friction (after ``mj_resetData``, which clears ``xfrc_applied``)."""
@@ -41,59 +46,60 @@ class PadContact:
 
     def normal_force(self) -> float:
         """Normal force (N) of the pad on the board from the contact sensor (positive: pressing in)."""
-        a = self.sensor_adr
-        return -float(self.data.sensordata[a : a + 3] @ self.n_board)
+        return -float(self._sensor[:3] @ self.n_board)
 
     def friction(self, normal_force: float) -> None:
         """Friction for this cycle from the last normal force (N) and the current TCP twist."""
-        d = self.data
         drag = self.drag
-        b = self.body
         if normal_force <= 0.0:
             if self.drag_on:
                 drag[:] = 0.0
-                d.xfrc_applied[b] = 0.0
+                self._xfrc[:] = 0.0
                 self.drag_on = False
             return
         mu, v0f, rt, w0f = self._consts
         n0, n1, n2 = self._n_tuple
         vel = self._vel6
-        mujoco.mj_objectVelocity(self.model, d, mujoco.mjtObj.mjOBJ_BODY, b, vel, 0)
-        w0, w1, w2, v0, v1, v2 = vel
+        mujoco.mj_objectVelocity(self.model, self.data, _OBJ_BODY, self.body, vel, 0)
+        # Python floats: the same IEEE operations as on numpy scalars, without their overhead.
+        w0, w1, w2, v0, v1, v2 = vel.tolist()
         vn = v0 * n0 + v1 * n1 + v2 * n2
         t0, t1, t2 = v0 - vn * n0, v1 - vn * n1, v2 - vn * n2
         speed = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
         mu_n = mu * normal_force
         if speed > 1e-12:
             g = -mu_n * math.tanh(speed / v0f) / speed
-            drag[0], drag[1], drag[2] = g * t0, g * t1, g * t2
+            d0, d1, d2 = g * t0, g * t1, g * t2
         else:
-            drag[0] = drag[1] = drag[2] = 0.0
+            d0 = d1 = d2 = 0.0
         tq = -mu_n * rt * math.tanh((w0 * n0 + w1 * n1 + w2 * n2) / w0f)
-        drag[3], drag[4], drag[5] = tq * n0, tq * n1, tq * n2
+        d3, d4, d5 = tq * n0, tq * n1, tq * n2
+        drag[0], drag[1], drag[2], drag[3], drag[4], drag[5] = d0, d1, d2, d3, d4, d5
         # xfrc_applied acts at the body's CoM point (xipos), not at the TCP: move the moment.
+        x0, x1, x2 = self._xpos.tolist()
+        i0, i1, i2 = self._xipos.tolist()
+        r0, r1, r2 = x0 - i0, x1 - i1, x2 - i2
         x = self._xfrc
-        x[:] = drag
-        r0, r1, r2 = d.xpos[b] - d.xipos[b]
-        x[3] += r1 * drag[2] - r2 * drag[1]
-        x[4] += r2 * drag[0] - r0 * drag[2]
-        x[5] += r0 * drag[1] - r1 * drag[0]
-        d.xfrc_applied[b] = x
+        x[0], x[1], x[2] = d0, d1, d2
+        x[3] = d3 + (r1 * d2 - r2 * d1)
+        x[4] = d4 + (r2 * d0 - r0 * d2)
+        x[5] = d5 + (r0 * d1 - r1 * d0)
         self.drag_on = True
 
     def wrench(self, out: np.ndarray) -> np.ndarray:
         """The sensed wrench (6,) of the tool on the board this cycle, written into ``out``."""
-        s = self.data.sensordata
-        a = self.sensor_adr
-        F = s[a : a + 3]
-        out[:3] = F
-        if F[0] == 0.0 and F[1] == 0.0 and F[2] == 0.0:
+        F0, F1, F2, s3, s4, s5, c0, c1, c2 = self._sensor.tolist()
+        if F0 == 0.0 and F1 == 0.0 and F2 == 0.0:
             np.negative(self.drag, out=out)
             return out
-        r = s[a + 6 : a + 9] - self.data.xpos[self.body]
-        out[3] = s[a + 3] + r[1] * F[2] - r[2] * F[1]
-        out[4] = s[a + 4] + r[2] * F[0] - r[0] * F[2]
-        out[5] = s[a + 5] + r[0] * F[1] - r[1] * F[0]
+        x0, x1, x2 = self._xpos.tolist()
+        r0, r1, r2 = c0 - x0, c1 - x1, c2 - x2
         # The rig's pad friction acts on the tool; the tool's reaction acts on the board.
-        out -= self.drag
+        d0, d1, d2, d3, d4, d5 = self.drag.tolist()
+        out[0] = F0 - d0
+        out[1] = F1 - d1
+        out[2] = F2 - d2
+        out[3] = s3 + r1 * F2 - r2 * F1 - d3
+        out[4] = s4 + r2 * F0 - r0 * F2 - d4
+        out[5] = s5 + r0 * F1 - r1 * F0 - d5
         return out

@@ -17,10 +17,13 @@ import datetime as _dt
 import json
 import os
 import re
+import struct
 from pathlib import Path
 from typing import Any
 
+import mcap
 import numpy as np
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 from compliance.session import ChannelLayout, Phase, SessionMetadata
@@ -60,6 +63,55 @@ def channel_topic(name: str) -> str:
     if name in ("leader.pose", "follower.pose"):
         return f"/{name.split('.')[0]}/tcp_pose"
     return "/" + name.replace(".", "/")
+
+
+_MESSAGE_RECORD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log and publish time
+_MESSAGE_OPCODE = 0x05
+
+
+def _message_adder(writer: Writer):
+    """``add_message`` of a chunked mcap ``Writer``. For mcap 1.6, a closure doing the same on the
+    writer's own state (statistics, the chunk's message index, the record bytes) in a few Python
+    calls: about 1 us per message instead of 5, byte-identical files. Other versions, or internals
+    that differ, get the library's method."""
+    try:
+        stats = writer._Writer__statistics
+        cb = writer._Writer__chunk_builder
+        maybe_finalize = writer._Writer__maybe_finalize_chunk
+        rb = cb.record_writer
+        rb._buffer, cb.message_indices, cb.num_messages, stats.channel_message_counts  # noqa: B018
+    except AttributeError:
+        cb = None
+    if cb is None or not mcap.__version__.startswith("1.6."):
+        return writer.add_message
+    indices = cb.message_indices
+    pack = _MESSAGE_RECORD.pack
+    counts = stats.channel_message_counts
+
+    def add_message(channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0) -> None:
+        if stats.message_count == 0:
+            stats.message_start_time = log_time
+        else:
+            stats.message_start_time = min(log_time, stats.message_start_time)
+        stats.message_end_time = max(log_time, stats.message_end_time)
+        counts[channel_id] += 1
+        stats.message_count += 1
+        if cb.num_messages == 0:
+            cb.message_start_time = log_time
+        else:
+            cb.message_start_time = min(cb.message_start_time, log_time)
+        cb.message_end_time = max(cb.message_end_time, log_time)
+        index = indices.get(channel_id)
+        if not index:
+            index = indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        buf = rb._buffer
+        index.records.append((log_time, buf.tell()))
+        cb.num_messages += 1
+        buf.write(pack(_MESSAGE_OPCODE, 22 + len(data), channel_id, sequence, log_time, publish_time))
+        buf.write(data)
+        maybe_finalize()
+
+    return add_message
 
 
 class McapSessionWriter:
@@ -138,6 +190,7 @@ class McapSessionWriter:
             enable_crcs=True,
         )
         self._mcap.start(profile=PROFILE, library=f"free-compliance/{metadata.software_version}")
+        self._add = _message_adder(self._mcap)
         self._mcap.add_metadata("session", metadata.to_record())
         self._mcap.add_metadata(
             "layout",
@@ -161,6 +214,7 @@ class McapSessionWriter:
         self._setup_viz()
 
         self._buf = np.empty((self._block_cycles, self._width), dtype="<f8")
+        self._buf_rows = list(self._buf)  # row views, made once
         self._tbuf = np.empty(self._block_cycles, dtype=np.float64)
         self._rows = 0
         self._n = 0  # samples written
@@ -231,18 +285,20 @@ class McapSessionWriter:
             if sample.shape != self._shape:
                 raise ValueError(f"sample: expected shape {self._shape} (layout width), found {sample.shape}")
         r = self._rows
-        self._buf[r] = sample
+        row = self._buf_rows[r]
+        row[...] = sample
         self._tbuf[r] = t
         self._last_t = t
         self._rows = r + 1
-        self._n += 1
-        if (self._n - 1) % self._viz_every == 0:
-            self._write_viz(t, self._buf[r])
-        if self._phase_ch is not None:
-            ph = self._buf[r, self._phase_slice]
+        n = self._n
+        self._n = n + 1
+        if n % self._viz_every == 0:
+            self._write_viz(t, row)
+        if self._phase_slice is not None:
+            ph = row.item(self._phase_slice)
             if ph != self._last_phase:
-                self._write_phase(t, float(ph))
-        if self._rows == self._block_cycles:
+                self._write_phase(t, ph)
+        if r + 1 == self._block_cycles:
             self._write_block()
             if t >= self._next_flush_t:
                 self._mcap.flush()
@@ -269,7 +325,7 @@ class McapSessionWriter:
         msg = m.CompressedImage(frame_id=camera, format="jpeg", data=jpeg.tobytes())
         ns = self._ns(t)
         _stamp(msg.timestamp, ns)
-        self._mcap.add_message(cid, ns, msg.SerializeToString(), ns, self._frames.get(camera, 0))
+        self._add(cid, ns, msg.SerializeToString(), ns, self._frames.get(camera, 0))
         self._frames[camera] = self._frames.get(camera, 0) + 1
 
     def write_event(self, t: float, name: str, payload: dict) -> None:
@@ -283,7 +339,7 @@ class McapSessionWriter:
         msg = m.Event(name=name, payload_json=json.dumps(payload, sort_keys=True))
         ns = self._ns(t)
         _stamp(msg.timestamp, ns)
-        self._mcap.add_message(self._events_ch, ns, msg.SerializeToString(), ns, self._n_events)
+        self._add(self._events_ch, ns, msg.SerializeToString(), ns, self._n_events)
         self._n_events += 1
 
     # -- internals ------------------------------------------------------------------------------
@@ -302,7 +358,7 @@ class McapSessionWriter:
         )
         _stamp(msg.timestamp, self._ns(self._tbuf[0]))
         ns = self._ns(self._tbuf[rows - 1])
-        self._mcap.add_message(self._state_ch, ns, msg.SerializeToString(), ns, first // self._block_cycles)
+        self._add(self._state_ch, ns, msg.SerializeToString(), ns, first // self._block_cycles)
         self._rows = 0
 
     def _write_phase(self, t: float, ph: float) -> None:
@@ -312,12 +368,12 @@ class McapSessionWriter:
         msg = m.PhaseChange(phase=code, name=name)
         ns = self._ns(t)
         _stamp(msg.timestamp, ns)
-        self._mcap.add_message(self._phase_ch, ns, msg.SerializeToString(), ns, 0)
+        self._add(self._phase_ch, ns, msg.SerializeToString(), ns, 0)
 
     def _write_viz(self, t: float, row: np.ndarray) -> None:
         ns = self._ns(t)
         sec, nanos = divmod(ns, 1_000_000_000)
-        add = self._mcap.add_message
+        add = self._add
         values = row.tolist()
         for cid, msg, fill in self._viz:
             fill(values, sec, nanos)
