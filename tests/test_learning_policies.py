@@ -140,6 +140,18 @@ def test_state_velocity_off_hides_dq_and_keeps_q(data, state_velocity):
         assert torch.isfinite(loss)
 
 
+def test_state_proprio_off_hides_the_whole_state(data):
+    cfg, policy, _, _, batch = make(data, "compliance_smolvla", state_proprio=False)
+    noise = torch.randn(6, cfg.chunk_size, cfg.max_action_dim, generator=torch.Generator().manual_seed(4))
+    base = policy.predict_chunk(batch, noise=noise)["x_eq"]
+    b = dict(batch)
+    b["observation.state"] = batch["observation.state"] + 3.0
+    torch.testing.assert_close(policy.predict_chunk(b, noise=noise)["x_eq"], base, rtol=0, atol=0)
+    assert (policy.prepare_state(batch) == 0).all()
+    loss, _ = policy.forward(batch)
+    assert torch.isfinite(loss)
+
+
 def test_masked_huber_all_false_is_exactly_zero():
     pred = torch.randn(4, 32, 6, requires_grad=True)
     target = torch.randn(4, 32, 6)

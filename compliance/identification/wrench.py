@@ -366,7 +366,7 @@ class WrenchEstimator:
             zero = np.zeros(N_JOINTS)
             for i in range(n):
                 qi, vi = q[i], dq[i]
-                ctdq[i] = vi @ pin.computeCoriolisMatrix(pm, pd, qi, vi)  # C^T dq
+                ctdq[i] = vi.dot(pin.computeCoriolisMatrix(pm, pd, qi, vi))  # C^T dq
                 p[i] = pin.rnea(pm, pd, qi, zero, vi)  # M dq + g
             # minus the gravity of the arm with its payload: the nominal one plus the payload's
             p -= g0 if self.payload is None else g0 + self._payload_torque(Jf, R)

@@ -31,6 +31,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="also give the action expert a state token of its own (beside the VLM prefix's)")
     p.add_argument("--no-state-velocity", action="store_true",
                    help="hide the joint velocities dq from the policy (their training mean in their place)")
+    p.add_argument("--no-state", action="store_true",
+                   help="hide the whole state [q, dq, x_f] (images, force history and instruction only)")
     p.add_argument("--x-eq-history", default=None,
                    help="comma-separated past action steps whose x_eq positions the policy reads (e.g. 1,4)")
     p.add_argument("--steps", type=int, default=None, help="override the profile's step count")
@@ -50,6 +52,8 @@ def main(argv: list[str] | None = None) -> int:
         overrides = {**(overrides or {}), "x_eq_history": [int(v) for v in args.x_eq_history.split(",")]}
     if args.no_state_velocity:
         overrides = {**(overrides or {}), "state_velocity": False}
+    if args.no_state:
+        overrides = {**(overrides or {}), "state_proprio": False}
 
     def indices(text):
         return None if not text else tuple(int(v) for v in text.split(","))

@@ -33,6 +33,9 @@ class ComplianceSmolVLAConfig(SmolVLAConfig):
       rollout) enter the action expert as one more suffix token; empty: none (the paper's).
     state_velocity: read the joint velocities dq of the state [q, dq, x_f]; False replaces them
       by their training mean (zero after normalisation) in training and at inference.
+    state_proprio: read the state at all; False puts the whole state [q, dq, x_f] at its training
+      mean, so the policy sees only the images, the force history and the instruction (an ablation
+      of the copycat stall: a policy anchored to its own pose commands about where it is).
     log_k_output: "flow" (log K decoded through the shared flow target), "head" (linear head on the
       suffix features), "none" (pose only; K from ``stiffness_source``).
     force_dropout_p: probability of zeroing the force token in training; wrench_bias_max: the
@@ -54,6 +57,7 @@ class ComplianceSmolVLAConfig(SmolVLAConfig):
     use_force_token: bool = True
     state_in_suffix: bool = False
     state_velocity: bool = True
+    state_proprio: bool = True
     x_eq_history: list[int] = field(default_factory=list)
     log_k_output: str = "flow"
     force_history_len: int = 20
@@ -82,6 +86,9 @@ class ComplianceSmolVLAConfig(SmolVLAConfig):
             raise ValueError(f"x_eq_history: expected distinct integer offsets >= 1, found {self.x_eq_history}")
         if self.action_frame not in ACTION_FRAMES:
             raise ValueError(f"action_frame: expected one of {ACTION_FRAMES}, found {self.action_frame!r}")
+        if not self.state_proprio and self.action_frame == "relative":
+            raise ValueError("state_proprio: False needs action_frame 'absolute' (relative positions are anchored "
+                             "to the TCP position the state carries)")
         if not (self.relative_scale_m > 0 and math.isfinite(self.relative_scale_m)):
             raise ValueError(f"relative_scale_m: expected a finite length > 0 m, found {self.relative_scale_m}")
         if self.stiffness_source not in ("fixed", "fitted"):

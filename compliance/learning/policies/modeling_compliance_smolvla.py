@@ -287,8 +287,11 @@ class _CompliancePolicyBase(SmolVLAPolicy):
         return token
 
     def prepare_state(self, batch: dict[str, Tensor]) -> Tensor:
-        """The padded normalised state (B, max_state_dim); dq at its mean when ``state_velocity`` is off."""
+        """The padded normalised state (B, max_state_dim); dq at its mean when ``state_velocity`` is
+        off, all of it when ``state_proprio`` is off."""
         state = super().prepare_state(batch)
+        if not self.config.state_proprio:
+            return torch.zeros_like(state)
         if not self.config.state_velocity:
             state = state.clone()
             state[:, STATE_JOINT_VEL] = 0.0
