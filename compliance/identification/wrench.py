@@ -527,6 +527,15 @@ class OnlineWrenchEstimator:
             self._k, self._k_dt, self._a = dyn.observer_gain, dyn.observer_gain * dyn.dt, 1.0 - dyn.observer_gain * dyn.dt
             self._dt = dyn.dt
         self._B = np.zeros((N_JOINTS, 1 + self._dyn_on + self._fric_on), order="F")
+        if self._dyn_on:
+            ad = self._ax["dynamics"]
+            mix = [1.0 - ad, ad] + ([-self._ax["friction"]] if self._fric_on else [])
+            self._stage_mix = np.stack(mix, axis=1)  # (6, stages) weights of the columns of W
+        if self._fric_on:
+            fr = estimator.friction
+            self._f_visc = np.asarray(fr.viscous, float)
+            self._f_coul = np.asarray(fr.coulomb, float)
+            self._f_inv_vs = 1.0 / float(fr.v_smooth)
         self.reset()
 
     def reset(self) -> None:
@@ -544,16 +553,13 @@ class OnlineWrenchEstimator:
         ``dt`` (s) the time since the previous sample where the loop's period varies (a real arm's
         missed cycles); None: the configured period, as offline.
         """
-        est = self.est
         q = np.asarray(q, float)
         dq = np.asarray(dq, float)
         # one pinocchio model holds the arm and the payload (a point mass): its gravity torque is the
         # nominal one plus the payload's, as the offline payload stage subtracts
         pm, pd = self._pm, self._pd
         g = pin.computeGeneralizedGravity(pm, pd, q)
-        pin.computeJointJacobians(pm, pd, q)
-        pin.updateFramePlacements(pm, pd)
-        Jt = pin.getFrameJacobian(pm, pd, self._tcp, self._lwa)
+        Jt = pin.computeFrameJacobian(pm, pd, q, self._tcp, self._lwa)
         tau_pay = np.asarray(tau_J, float) - g
         B = self._B  # (7, stages) the joint torques to map to wrenches, one column per stage
         B[:, 0] = tau_pay
@@ -572,7 +578,7 @@ class OnlineWrenchEstimator:
             self._u_prev, self._p_prev = u, p
             B[:, 1] = self._r
             if self._fric_on:
-                tf = est.friction.torque(dq)
+                tf = self._f_visc * dq + self._f_coul * np.tanh(dq * self._f_inv_vs)  # JointFriction.torque
                 self._tf = tf if self._tf is None else a * self._tf + k_dt * self._tf_prev
                 self._tf_prev = tf
                 B[:, 2] = self._tf
@@ -586,11 +592,11 @@ class OnlineWrenchEstimator:
         if info != 0:
             W = np.linalg.solve(JJt, JB)
         self.payload_stage = W[:, 0]
-        w = W[:, 0] - self.bias
         if self._dyn_on:
-            w += self._ax["dynamics"] * (W[:, 1] - self.bias - w)
-            if self._fric_on:
-                w -= self._ax["friction"] * W[:, 2]
+            # per wrench axis: payload stage or dynamics stage, minus friction where selected
+            w = (W * self._stage_mix).sum(1) - self.bias
+        else:
+            w = W[:, 0] - self.bias
         if self._rff_on:
             x = self._x
             x[:N_JOINTS] = q
