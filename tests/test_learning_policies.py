@@ -207,6 +207,31 @@ def test_loss_matches_reference_and_mask(data, policy_type):
     assert all(torch.isfinite(p.grad).all() for p in policy.parameters() if p.grad is not None)
 
 
+def test_unlabelled_log_k_weight_pulls_masked_entries_toward_the_masked_mean(data):
+    cfg, policy, _, _, batch = make(data, "compliance_smolvla", unlabelled_log_k_weight=0.25)
+    policy.eval()
+    b, h = batch["action"].shape[:2]
+    noise = torch.randn(b, h, cfg.max_action_dim, generator=torch.Generator().manual_seed(2))
+    time = torch.full((b,), 0.4)
+    _, info = policy.forward(batch, noise=noise, time=time)
+    images, img_masks = policy.prepare_images(batch)
+    prefix = policy.model.embed_prefix(
+        images, img_masks, batch["observation.language.tokens"], batch["observation.language.attention_mask"],
+        state=policy.prepare_state(batch),
+    )
+    v, u, _ = policy.model.train_outputs(prefix, policy._flow_targets(batch), noise, time,
+                                         policy.force_token(batch, train=False))
+    valid = ~batch["action_is_pad"][..., None]
+    labelled = batch["action.log_k_mask"] & valid
+    unlabelled = ~batch["action.log_k_mask"] & valid
+    assert unlabelled.any() and labelled.any()
+    per = F.huber_loss(v[..., 6:12], u[..., 6:12], reduction="none", delta=1.0)
+    w = labelled.float() + 0.25 * unlabelled.float()
+    assert info["loss_log_k"] == pytest.approx(((per * w).sum() / w.sum()).item(), rel=1e-5)
+    with pytest.raises(ValueError, match="unlabelled_log_k_weight"):
+        make(data, "compliance_smolvla", unlabelled_log_k_weight=2.0)
+
+
 def test_relative_positions_are_displacements_from_the_tcp(data):
     _, _, raw, _ = data
     cfg, policy, _, _, batch = make(data, "compliance_smolvla", action_frame="relative")

@@ -36,6 +36,9 @@ class ComplianceSmolVLAConfig(SmolVLAConfig):
     state_proprio: read the state at all; False puts the whole state [q, dq, x_f] at its training
       mean, so the policy sees only the images, the force history and the instruction (an ablation
       of the copycat stall: a policy anchored to its own pose commands about where it is).
+    unlabelled_log_k_weight: weight in the log K loss of the masked-out entries, whose target is the
+      masked mean (the normalised 0 they are filled with); 0, the paper's: they carry no loss, and the
+      network's K there is whatever it extrapolates (measured: about 57 N/m for K_x, near the floor).
     log_k_output: "flow" (log K decoded through the shared flow target), "head" (linear head on the
       suffix features), "none" (pose only; K from ``stiffness_source``).
     force_dropout_p: probability of zeroing the force token in training; wrench_bias_max: the
@@ -58,6 +61,7 @@ class ComplianceSmolVLAConfig(SmolVLAConfig):
     state_in_suffix: bool = False
     state_velocity: bool = True
     state_proprio: bool = True
+    unlabelled_log_k_weight: float = 0.0
     x_eq_history: list[int] = field(default_factory=list)
     log_k_output: str = "flow"
     force_history_len: int = 20
@@ -86,6 +90,8 @@ class ComplianceSmolVLAConfig(SmolVLAConfig):
             raise ValueError(f"x_eq_history: expected distinct integer offsets >= 1, found {self.x_eq_history}")
         if self.action_frame not in ACTION_FRAMES:
             raise ValueError(f"action_frame: expected one of {ACTION_FRAMES}, found {self.action_frame!r}")
+        if not (0.0 <= self.unlabelled_log_k_weight <= 1.0):
+            raise ValueError(f"unlabelled_log_k_weight: expected a weight in [0, 1], found {self.unlabelled_log_k_weight}")
         if not self.state_proprio and self.action_frame == "relative":
             raise ValueError("state_proprio: False needs action_frame 'absolute' (relative positions are anchored "
                              "to the TCP position the state carries)")

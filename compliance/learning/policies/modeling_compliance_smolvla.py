@@ -398,6 +398,9 @@ class _CompliancePolicyBase(SmolVLAPolicy):
                 pred, target = self.model.log_k_head(feats), batch[ACTION][..., LOG_K].masked_fill(~mask, 0.0)
             # masked_huber, with the per-element terms kept for the per-sample losses.
             m = mask.to(pred.dtype)
+            wu = self.config.unlabelled_log_k_weight
+            if wu > 0:  # masked-out entries pulled toward the masked mean (their target is 0)
+                m = m + wu * (~mask & valid[..., None]).to(pred.dtype)
             per = F.huber_loss(pred, target, reduction="none", delta=self.config.huber_delta) * m
             loss_k = per.sum() / m.sum().clamp_min(1.0)
             per_sample_k = per.sum((1, 2)) / m.sum((1, 2)).clamp_min(1.0)
