@@ -527,6 +527,11 @@ class OnlineWrenchEstimator:
             self._k, self._k_dt, self._a = dyn.observer_gain, dyn.observer_gain * dyn.dt, 1.0 - dyn.observer_gain * dyn.dt
             self._dt = dyn.dt
         self._B = np.zeros((N_JOINTS, 1 + self._dyn_on + self._fric_on), order="F")
+        # column views: payload-stage torque, observer residual r, filtered friction torque
+        self._B0 = self._B[:, 0]
+        self._B1 = self._B[:, 1] if self._dyn_on else None
+        self._B2 = self._B[:, 2] if self._fric_on else None
+        self._mu2I = self._mu2 * np.eye(6)
         if self._dyn_on:
             ad = self._ax["dynamics"]
             mix = [1.0 - ad, ad] + ([-self._ax["friction"]] if self._fric_on else [])
@@ -540,7 +545,7 @@ class OnlineWrenchEstimator:
 
     def reset(self) -> None:
         """Start again at rest (the next sample initialises the observer)."""
-        self._r = self._u_prev = self._p_prev = self._tf = self._tf_prev = None
+        self._u_prev = self._p_prev = self._tf_prev = None
         self.payload_stage = np.zeros(6)
         self.n = 0
 
@@ -560,33 +565,42 @@ class OnlineWrenchEstimator:
         pm, pd = self._pm, self._pd
         g = pin.computeGeneralizedGravity(pm, pd, q)
         Jt = pin.computeFrameJacobian(pm, pd, q, self._tcp, self._lwa)
-        tau_pay = np.asarray(tau_J, float) - g
-        B = self._B  # (7, stages) the joint torques to map to wrenches, one column per stage
-        B[:, 0] = tau_pay
+        # the stages' joint torques go straight into the columns of B (in place: no copies per sample)
+        B, B0, B1, B2 = self._B, self._B0, self._B1, self._B2
+        np.subtract(tau_J, g, out=B0)  # payload stage
         if self._dyn_on:
-            u = tau_pay + dq.dot(pin.computeCoriolisMatrix(pm, pd, q, dq))  # C^T dq
-            p = pin.rnea(pm, pd, q, self._zero, dq) - g
+            u = dq.dot(pin.computeCoriolisMatrix(pm, pd, q, dq))  # C^T dq
+            u += B0
+            p = pin.rnea(pm, pd, q, self._zero, dq)
+            p -= g
             if dt is None:
                 a, k_dt, step = self._a, self._k_dt, self._dt
             else:
                 step = min(float(dt), 0.5 / self._k)  # a long gap: the filter settles, never overshoots
                 a, k_dt = 1.0 - self._k * step, self._k * step
-            if self._r is None:
-                self._r = u  # at rest: r_0 = u_0
-            else:
-                self._r = a * self._r + self._k * (step * self._u_prev - (p - self._p_prev))
+            first = self._u_prev is None
+            if first:
+                B1[:] = u  # at rest: r_0 = u_0
+            else:  # r = a r + K (dt u_prev - (p - p_prev))
+                d = self._p_prev - p
+                d += step * self._u_prev
+                d *= self._k
+                B1 *= a
+                B1 += d
             self._u_prev, self._p_prev = u, p
-            B[:, 1] = self._r
             if self._fric_on:
                 tf = self._f_visc * dq + self._f_coul * np.tanh(dq * self._f_inv_vs)  # JointFriction.torque
-                self._tf = tf if self._tf is None else a * self._tf + k_dt * self._tf_prev
+                if first:
+                    B2[:] = tf
+                else:
+                    B2 *= a
+                    B2 += k_dt * self._tf_prev
                 self._tf_prev = tf
-                B[:, 2] = self._tf
         # one solve for every torque: the damped pseudo-inverse applied to each column
         # (J J^T + mu^2 I is SPD: a direct LAPACK Cholesky solve, without numpy's per-call overhead)
         # ndarray.dot: half the call cost of @ on these small shapes
         JJt = Jt.dot(Jt.T)
-        JJt.flat[::7] += self._mu2
+        JJt += self._mu2I
         JB = Jt.dot(B)
         _, W, info = dposv(JJt, JB)
         if info != 0:
