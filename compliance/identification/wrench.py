@@ -508,6 +508,9 @@ class OnlineWrenchEstimator:
         self._pm, self._pd = (estimator._pm, estimator._pd) if estimator._pm is not None else \
             payload_model(estimator.model, estimator.payload)
         self._tcp = estimator.model.tcp_frame_id
+        self._pm_nog = pin.Model(self._pm)
+        self._pm_nog.gravity.linear = np.zeros(3)
+        self._pd_nog = self._pm_nog.createData()
         self._mu2 = estimator.damping**2
         # stages applied on no axis cost nothing online
         self._dyn_on = dyn is not None and bool(self._ax["dynamics"].any() or estimator.friction is not None)
@@ -536,6 +539,7 @@ class OnlineWrenchEstimator:
             ad = self._ax["dynamics"]
             mix = [1.0 - ad, ad] + ([-self._ax["friction"]] if self._fric_on else [])
             self._stage_mix = np.stack(mix, axis=1)  # (6, stages) weights of the columns of W
+            self._ones_stages = np.ones(len(mix))
         if self._fric_on:
             fr = estimator.friction
             self._f_visc = np.asarray(fr.viscous, float)
@@ -571,8 +575,7 @@ class OnlineWrenchEstimator:
         if self._dyn_on:
             u = dq.dot(pin.computeCoriolisMatrix(pm, pd, q, dq))  # C^T dq
             u += B0
-            p = pin.rnea(pm, pd, q, self._zero, dq)
-            p -= g
+            p = pin.rnea(self._pm_nog, self._pd_nog, q, self._zero, dq)  # M dq (gravity-free copy of the model)
             if dt is None:
                 a, k_dt, step = self._a, self._k_dt, self._dt
             else:
@@ -589,7 +592,8 @@ class OnlineWrenchEstimator:
                 B1 += d
             self._u_prev, self._p_prev = u, p
             if self._fric_on:
-                tf = self._f_visc * dq + self._f_coul * np.tanh(dq * self._f_inv_vs)  # JointFriction.torque
+                tf = self._f_visc * dq  # JointFriction.torque
+                tf += self._f_coul * np.tanh(dq * self._f_inv_vs)
                 if first:
                     B2[:] = tf
                 else:
@@ -608,7 +612,7 @@ class OnlineWrenchEstimator:
         self.payload_stage = W[:, 0]
         if self._dyn_on:
             # per wrench axis: payload stage or dynamics stage, minus friction where selected
-            w = (W * self._stage_mix).sum(1) - self.bias
+            w = (W * self._stage_mix).dot(self._ones_stages) - self.bias  # row sums (dot: cheaper than sum)
         else:
             w = W[:, 0] - self.bias
         if self._rff_on:
