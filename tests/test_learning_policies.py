@@ -167,6 +167,15 @@ def test_masked_huber_all_false_is_exactly_zero():
     assert masked_huber(pred, target, mask, 1.0).item() == pytest.approx(ref, rel=1e-5)
 
 
+def _reference_prefix(policy, batch):
+    """The prefix embedding from the model's own parts (images, instruction, state), for reference losses."""
+    images, img_masks = policy.prepare_images(batch)
+    return policy.model.embed_prefix(
+        images, img_masks, batch["observation.language.tokens"], batch["observation.language.attention_mask"],
+        state=policy.prepare_state(batch),
+    )
+
+
 @pytest.mark.parametrize("policy_type", ["compliance_smolvla", "compliance_hybrid"])
 def test_loss_matches_reference_and_mask(data, policy_type):
     cfg, policy, _, _, batch = make(data, policy_type)
@@ -178,11 +187,7 @@ def test_loss_matches_reference_and_mask(data, policy_type):
     # Reference from the model's raw outputs.
     from lerobot.policies.common.vla_utils import pad_vector
 
-    images, img_masks = policy.prepare_images(batch)
-    prefix = policy.model.embed_prefix(
-        images, img_masks, batch["observation.language.tokens"], batch["observation.language.attention_mask"],
-        state=policy.prepare_state(batch),
-    )
+    prefix = _reference_prefix(policy, batch)
     actions = batch["action"][..., : cfg.flow_action_dim].clone()
     if cfg.flow_action_dim == 12:  # masked log K targets are the normalised masked mean, 0
         actions[..., 6:12] = actions[..., 6:12].masked_fill(~batch["action.log_k_mask"], 0.0)
@@ -214,12 +219,7 @@ def test_unlabelled_log_k_weight_pulls_masked_entries_toward_the_masked_mean(dat
     noise = torch.randn(b, h, cfg.max_action_dim, generator=torch.Generator().manual_seed(2))
     time = torch.full((b,), 0.4)
     _, info = policy.forward(batch, noise=noise, time=time)
-    images, img_masks = policy.prepare_images(batch)
-    prefix = policy.model.embed_prefix(
-        images, img_masks, batch["observation.language.tokens"], batch["observation.language.attention_mask"],
-        state=policy.prepare_state(batch),
-    )
-    v, u, _ = policy.model.train_outputs(prefix, policy._flow_targets(batch), noise, time,
+    v, u, _ = policy.model.train_outputs(_reference_prefix(policy, batch), policy._flow_targets(batch), noise, time,
                                          policy.force_token(batch, train=False))
     valid = ~batch["action_is_pad"][..., None]
     labelled = batch["action.log_k_mask"] & valid
