@@ -135,6 +135,7 @@ def test_scheduler_exact_step_mapping_and_replanning():
     for c in range(3000):
         n, alpha = sch.phase(c)
         assert 0.0 <= alpha < 1.0 and n == sch.action_step(c)
+        assert sch.phase_and_query(c) == (n, alpha, sch.query_due(c))
 
 
 def test_interpolation_linear_and_slerp():

@@ -529,3 +529,33 @@ os._exit(0)
     assert not rec.complete
     assert 1400 <= rec.n_samples <= 1555
     np.testing.assert_array_equal(rec["follower.q"][:, 0], np.arange(rec.n_samples, dtype=float))
+
+
+def test_fast_message_adder_writes_the_library_bytes():
+    """The writer's own add_message (mcap 1.6 internals) against the library's method: the same file,
+    byte for byte, over several chunks, two channels and out-of-order log times."""
+    import io
+
+    from mcap.writer import CompressionType, Writer
+
+    from hardware.recording.writer import _message_adder
+
+    rng = np.random.default_rng(7)
+    payloads = [rng.bytes(int(n)) for n in rng.integers(1, 3000, 600)]
+    times = 10_000_000 + np.cumsum(rng.integers(0, 2_000_000, 600))
+    times[::50] -= 5_000_000  # a few out of order
+    files = []
+    for fast in (False, True):
+        buf = io.BytesIO()
+        w = Writer(buf, chunk_size=64 * 1024, compression=CompressionType.LZ4)
+        w.start(profile="test", library="test")
+        sid = w.register_schema("s", "jsonschema", b"{}")
+        chans = [w.register_channel(f"/c{i}", "json", sid) for i in range(2)]
+        add = _message_adder(w) if fast else w.add_message
+        if fast:
+            assert add is not w.add_message  # the fast path is the one under test (mcap 1.6)
+        for i, (data, t) in enumerate(zip(payloads, times)):
+            add(chans[i % 2], int(t), data, int(t), sequence=i)
+        w.finish()
+        files.append(buf.getvalue())
+    assert files[0] == files[1]

@@ -273,6 +273,14 @@ class ChunkScheduler:
         """Whether ``cycle`` is the first control cycle of its action step."""
         return cycle == 0 or self.action_step(cycle) != self.action_step(cycle - 1)
 
+    def phase_and_query(self, cycle: int) -> tuple[int, float, bool]:
+        """:meth:`phase` and :meth:`query_due` of ``cycle`` in one call (the runner's per-cycle question)."""
+        num, den = self._num, self._den
+        x = cycle * num
+        n = x // den
+        due = (cycle == 0 or ((cycle - 1) * num) // den != n) and n % self.config.replan_every == 0
+        return n, (x - n * den) / den, due
+
     def query_due(self, cycle: int) -> bool:
         """Whether a chunk query is issued at ``cycle`` (step start of every ``replan_every``-th step)."""
         return self.is_step_start(cycle) and self.action_step(cycle) % self.config.replan_every == 0
@@ -392,13 +400,9 @@ class PolicyRunner:
             raise RuntimeError("PolicyRunner.tick: call reset(hold_action) first")
         c = self._cycle
         sch = self.scheduler
-        # ChunkScheduler.phase and .query_due, inlined (integer arithmetic on the rate ratio).
-        num, den = sch._num, sch._den
-        x = c * num
-        n = x // den
-        alpha = (x - n * den) / den
+        n, alpha, due = sch.phase_and_query(c)
         queried = False
-        if (c == 0 or ((c - 1) * num) // den != n) and n % self.config.replan_every == 0:
+        if due:
             chunk = np.asarray(self.policy(observe() if observe is not None else None), dtype=float)
             if chunk.ndim != 2 or chunk.shape[1] != self._hold.shape[0]:
                 raise ValueError(f"policy output: expected shape (H, {self._hold.shape[0]}), found {chunk.shape}")

@@ -349,24 +349,7 @@ class CartesianImpedanceController:
         # nonLinearEffects returns a fresh array (not a view of Data.nle): no copy needed.
         tau_cor = pin.nonLinearEffects(self._model_nog, self._data_nog, q, dq) if c.coriolis else np.zeros(N_JOINTS)
 
-        if c.nullspace_projector == "kinematic":
-            # _nullspace inlined for the default projector (one call frame less per cycle).
-            tau0 = self._kn * (self._q_null - q) - self._dn * dq
-            A = J.dot(J.T)
-            A += self._lam2I
-            _, y, info = dposv(A, J.dot(tau0), overwrite_a=1)
-            if info != 0:
-                raise np.linalg.LinAlgError(f"J J^T is not positive definite (LAPACK info {info}); set pinv_damping > 0")
-            tau_null = tau0 - y.dot(J)  # (I - J^+ J)^T tau0
-            capped = False
-            cap = c.nullspace_cap
-            if cap is not None:
-                size = math.sqrt(tau_null.dot(tau_null)) if c.nullspace_cap_mode == "norm" else float(np.abs(tau_null).max())
-                if size > cap:
-                    tau_null = tau_null * (cap / size)
-                    capped = True
-        else:
-            tau_null, capped = self._nullspace(q, dq, J)
+        tau_null, capped = self._nullspace(q, dq, J)
         tau_des = tau_task + tau_cor + tau_null
 
         tau = tau_des
