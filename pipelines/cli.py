@@ -388,6 +388,8 @@ def main(argv: list[str] | None = None) -> int:
     ro.add_argument("--ensemble-m", type=float, default=0.05, help="temporal ensembling weight decay m")
     ro.add_argument("--weighting", default="newest", choices=("newest", "act"))
     ro.add_argument("--replan-every", type=int, default=3, help="query a chunk every this many executed steps")
+    ro.add_argument("--fixed-noise", action="store_true",
+                    help="one flow-matching start noise for the whole rollout (default: a fresh draw per query)")
     ro.add_argument("--out", type=Path, default=None, help="keep the rollout's MCAP here")
     args = parser.parse_args(argv)
     if args.command == "rollout":
@@ -395,7 +397,7 @@ def main(argv: list[str] | None = None) -> int:
         from pipelines.try_rollout import run_checkpoint_rollout
 
         fig = run_checkpoint_rollout(args.checkpoint, args.cell, args.seed, args.ensemble_m, args.weighting, args.out,
-                                     replan_every=args.replan_every)
+                                     replan_every=args.replan_every, fixed_noise=args.fixed_noise)
         print("\n".join(f"{k:22s} {v:.4g}" for k, v in fig.items()))
         return 0
     if args.command == "open-loop":

@@ -4,7 +4,7 @@ length, the profile's camera size), without re-running the graph: try a checkpoi
 ensembling setting, on one instruction cell and read its task and pose figures.
 
     python -m pipelines.cli rollout --checkpoint DIR [--cell left-firmly] [--seed 100]
-        [--ensemble-m 0.05] [--weighting newest|act] [--out rollout.mcap]
+        [--ensemble-m 0.05] [--weighting newest|act] [--replan-every 3] [--fixed-noise] [--out rollout.mcap]
 
 ``DIR`` is a ``pretrained_model`` folder (``data/policies/<policy>-seed<k>/checkpoints/<step>/pretrained_model``).
 The estimator, contact frames and protocol are read from the project's Dagster instance
@@ -46,7 +46,7 @@ def rollout_with_pose(sim, policy_fn, *, referent: str, manner: str, seed: int, 
 
 def run_checkpoint_rollout(checkpoint: str | Path, cell: str = "left-firmly", seed: int = 100,
                            ensemble_m: float = 0.05, weighting: str = "newest", out: str | Path | None = None,
-                           replan_every: int = 3) -> dict:
+                           replan_every: int = 3, fixed_noise: bool = False) -> dict:
     """:func:`rollout_with_pose` of a checkpoint on one cell ("left-firmly", ...), with the identified
     estimator and contact frame of the instance at ``$DAGSTER_HOME`` (module docstring)."""
     import numpy as np
@@ -83,7 +83,7 @@ def run_checkpoint_rollout(checkpoint: str | Path, cell: str = "left-firmly", se
         estimator = _rollout_estimator(sim, load("payload_calibration"), load("wrench_dynamics"), load("rff_bias_model"),
                                        load("free_space_noise_floor"))
         path = Path(tmp) / "rollout.mcap"
-        figures = rollout_with_pose(sim, predictor_policy(predictor, seed=seed), referent=referent, manner=manner,
+        figures = rollout_with_pose(sim, predictor_policy(predictor, seed=seed, fixed_noise=fixed_noise), referent=referent, manner=manner,
                                     seed=seed, duration_s=float(protocol["durations"][cell]), config=config,
                                     estimator=estimator, contact_frame=_best_contact_frame(load("contact_frames")),
                                     mcap_path=path, constant_k=FIXED_K if cfg_k is None else np.asarray(cfg_k, float),

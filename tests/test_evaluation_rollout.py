@@ -179,3 +179,34 @@ def test_predictor_policy_passes_the_executed_x_eq_history():
     fn(obs)
     assert np.array_equal(seen[0], np.full((2, 3), -1.0))  # before any step: the start pose
     assert np.array_equal(seen[1], np.array([[5.0] * 3, [2.0] * 3]))  # steps 5 (1 back) and 2 (4 back)
+
+
+@pytest.mark.parametrize("fixed", [False, True])
+def test_predictor_policy_noise_is_seeded_and_fixed_on_request(fixed):
+    from types import SimpleNamespace
+
+    from hardware.mujoco_fr3.evaluation.rollout import predictor_policy
+
+    class Fake:
+        config = SimpleNamespace(chunk_size=4, max_action_dim=12)
+        history_offsets = ()
+
+        def __init__(self):
+            self.noises = []
+
+        def predict(self, images, state, force, task, noise=None, x_eq_history=None):
+            self.noises.append(noise.clone())
+            return {"x_eq": np.zeros((4, 6))}
+
+    obs = {"images": {}, "state": None, "force_history": None, "task": "", "x_eq_steps": [np.zeros(3)]}
+    runs = []
+    for _ in range(2):
+        fake = Fake()
+        fn = predictor_policy(fake, seed=7, fixed_noise=fixed)
+        for _ in range(3):
+            fn(obs)
+        runs.append(fake.noises)
+    assert all(a.shape == (1, 4, 12) for a in runs[0])
+    assert all(a.equal(b) for a, b in zip(*runs))  # the same seed draws the same noises
+    same = [runs[0][0].equal(n) for n in runs[0][1:]]
+    assert same == ([True, True] if fixed else [False, False])

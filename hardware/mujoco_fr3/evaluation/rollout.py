@@ -159,22 +159,26 @@ class RolloutResult:
 
 
 # -- policies -----------------------------------------------------------------------------------
-def predictor_policy(predictor, *, seed: int = 0) -> Callable[[Mapping], dict]:
+def predictor_policy(predictor, *, seed: int = 0, fixed_noise: bool = False) -> Callable[[Mapping], dict]:
     """Wrap a :class:`compliance.learning.inference.ChunkPredictor` as a rollout ``policy_fn``.
 
     The flow-matching start noise is drawn from a generator seeded with ``seed``, so a rollout is
-    reproducible.
+    reproducible: a fresh draw per query (SmolVLA's sampling, the default), or with ``fixed_noise``
+    one draw for the whole rollout, so that successive chunks integrate the flow from the same
+    start and, where the policy is multimodal, keep to one mode instead of the ensembling
+    averaging chunks of different modes.
     """
     import torch
 
     gen = torch.Generator().manual_seed(int(seed))
     cfg = predictor.config
     shape = (1, int(cfg.chunk_size), int(cfg.max_action_dim))
+    first = torch.randn(shape, generator=gen) if fixed_noise else None
 
     offsets = predictor.history_offsets
 
     def policy_fn(obs: Mapping) -> dict:
-        noise = torch.randn(shape, generator=gen)
+        noise = first if first is not None else torch.randn(shape, generator=gen)
         hist = None
         if offsets:  # the executed x_eq `o` action steps back; the start pose before the first steps
             steps = obs["x_eq_steps"]
