@@ -126,9 +126,16 @@ class SessionSpec:
     camera_hz: float = 30.0
     camera_width: int = 224  # px, every camera of the session
     camera_height: int = 224
+    #: Demonstration only: the rate (per second of wiping) of follower hold-backs, moments when the
+    #: follower is slowed while the operator wipes on (see :mod:`hardware.mujoco_fr3.sessions`).
+    #: 0: none, the paper's data.
+    holdbacks_per_s: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "kind", SessionKind(self.kind))
+        if not (isinstance(self.holdbacks_per_s, (int, float)) and 0.0 <= self.holdbacks_per_s <= 5.0):
+            raise ValueError(f"session {self.session_id}: holdbacks_per_s: expected a rate in [0, 5] per s, "
+                             f"found {self.holdbacks_per_s!r}")
         if self.kind is SessionKind.DEMONSTRATION:
             instruction_for(self.referent or "", self.manner or "")
             if not self.operator:
@@ -151,10 +158,19 @@ class SessionSpec:
         return cls(**{k: v for k, v in d.items() if k in names})
 
     def fingerprint(self) -> str:
-        """Short hash of every field: an edited spec has another fingerprint (and is re-recorded)."""
+        """Short hash of every field: an edited spec has another fingerprint (and is re-recorded).
+        Fields added later count only away from their default, so older specs keep theirs."""
         import hashlib
 
-        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:12]
+        d = self.to_dict()
+        for name, default in _LATER_FIELDS.items():
+            if d.get(name) == default:
+                d.pop(name, None)
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
+
+
+#: Spec fields added after recordings existed, with the default that leaves a fingerprint unchanged.
+_LATER_FIELDS = {"holdbacks_per_s": 0.0}
 
 
 def _fields_from(cls, d: Any, where: str) -> dict[str, Any]:

@@ -46,6 +46,8 @@ class CampaignPlan:
     cameras: bool = True  # cameras are recorded on demonstrations only
     camera_hz: float = 30.0
     camera_px: int = 224  # square frames of every camera, fixed in each session's spec
+    #: Follower hold-backs per second of wiping in every demonstration (0: none, the paper's collection).
+    holdbacks_per_s: float = 0.0
     extra_tags: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -87,7 +89,8 @@ class CampaignPlan:
                             sid, SessionKind.DEMONSTRATION, derive_seed(self.base_seed, sid),
                             duration_s=self.demonstration_duration_s, operator=op, referent=referent,
                             manner=manner, cameras=self.cameras, camera_hz=self.camera_hz,
-                            camera_width=self.camera_px, camera_height=self.camera_px))
+                            camera_width=self.camera_px, camera_height=self.camera_px,
+                            holdbacks_per_s=self.holdbacks_per_s))
         for s in specs:
             check_session_id(s.session_id)
         return specs

@@ -27,6 +27,7 @@ class CampaignConfig(dg.Config):
     cameras: bool | None = None
     camera_hz: float | None = None
     camera_px: int | None = None
+    holdbacks_per_s: float | None = None
 
     def to_plan(self) -> CampaignPlan:
         if self.plan not in PLANS:

@@ -135,3 +135,84 @@ def test_ending_the_wipe_keeps_the_rows_before_it():
     assert np.abs(cut.intent_uvw[-hold:] - start).max() < 3e-3  # back at the start, up to the tremor
     assert not cut.end_wiping(t_seen)  # the same pass again changes nothing
     assert not full.end_wiping(full.wiping_start_s + (full.n_passes - 0.5) * full.pass_s)  # the last pass anyway
+
+
+def test_holdback_events_are_seeded_inside_the_wiping_and_apart():
+    from hardware.mujoco_fr3.sessions import HOLDBACK_FRACTION, HOLDBACK_RELEASE_S, HOLDBACK_S, holdback_events
+
+    ev = holdback_events(11, 0.5, 10.0, 30.0)
+    assert ev == holdback_events(11, 0.5, 10.0, 30.0) and ev != holdback_events(12, 0.5, 10.0, 30.0)
+    assert len(ev) >= 5  # about 30 s x 0.5 / s, less the events' own time
+    for (t0, t1, f), nxt in zip(ev, ev[1:] + [None]):
+        assert 10.0 <= t0 < t1 <= 40.0
+        assert t1 - t0 <= HOLDBACK_S[1] + 1e-12 and (t1 - t0 >= HOLDBACK_S[0] - 1e-12 or t1 == 40.0)
+        assert HOLDBACK_FRACTION[0] <= f <= HOLDBACK_FRACTION[1]
+        if nxt is not None:
+            assert nxt[0] >= t1 + HOLDBACK_RELEASE_S
+
+
+def test_holdback_offsets_hold_back_a_fraction_of_the_motion_then_release():
+    from hardware.mujoco_fr3.sessions import HOLDBACK_MAX_M, HOLDBACK_RELEASE_S, holdback_offsets
+
+    dt = 1e-3
+    v = np.zeros((3000, 2))
+    v[:, 0] = 0.05  # 5 cm/s along u
+    off, share = holdback_offsets([(0.5, 1.0, 0.8)], v, dt)
+    i0, i1 = 500, 1000
+    assert np.all(off[:i0] == 0.0)
+    # exact answer: -0.8 of the motion since t0 (0.8 x 5 cm/s x 0.5 s = 2 cm at the end)
+    assert np.allclose(off[i0:i1, 0], -0.8 * 0.05 * dt * np.arange(1, i1 - i0 + 1), atol=1e-12)
+    assert off[i1 - 1, 0] == pytest.approx(-0.02, abs=1e-4) and np.all(off[:, 1] == 0.0)
+    i2 = i1 + int(round(HOLDBACK_RELEASE_S / dt))
+    assert np.all(np.diff(off[i1 - 1:i2, 0]) >= 0.0)  # released monotonically
+    assert np.all(off[i2 - 1:] == 0.0)
+    assert np.all(share[:i0] == 0.0) and np.all(share[i0:i1] == 0.8) and np.all(share[i2 - 1:] == 0.0)
+    assert np.all(np.diff(share[i1 - 1:i2]) <= 0.0)
+    fast, _ = holdback_offsets([(0.0, 2.0, 1.0)], v * 10, dt)  # 1 m of motion held back: capped
+    assert np.linalg.norm(fast, axis=1).max() == pytest.approx(HOLDBACK_MAX_M)
+
+
+def test_holdbacks_slow_the_follower_while_the_operator_wipes_on(rig, tmp_path):
+    """Physical check on the rig: in the hold-backs the follower moves slower than the leader and
+    falls behind it; without them (the paper's data) the program has no offset at all."""
+    from hardware.mujoco_fr3.sessions import HOLDBACK_MAX_M
+
+    plain = spec(40.0, seed=7, manner="normally")
+    held = dataclasses.replace(plain, holdbacks_per_s=0.4)
+    assert held.fingerprint() != plain.fingerprint()
+    recs = {}
+    for name, sp in (("plain", plain), ("held", held)):
+        rig.record_session(sp, mcap_sink_factory(tmp_path / f"{name}.mcap"))
+        recs[name] = read_session(tmp_path / f"{name}.mcap")
+    assert "holdbacks" not in recs["plain"].metadata.extra["program"]
+    events = recs["held"].metadata.extra["program"]["holdbacks"]
+    assert len(events) >= 3
+
+    def moved(rec):
+        """Leader and follower displacement (m) summed over each hold-back's first 0.2 s (before the cap)."""
+        xl, xf = rec["leader.pose"][:, :3], rec["follower.pose"][:, :3]
+        wiping = rec["phase"][:, 0] == Phase.WIPING
+        out = np.zeros(2)
+        for t0, t1, _ in events:
+            i0 = int(round(t0 / DT))
+            i1 = min(i0 + 200, int(round(t1 / DT)))
+            if i1 < rec.n_samples and wiping[i0:i1 + 1].all():  # events after an early end never act
+                out += np.linalg.norm(xl[i1] - xl[i0]), np.linalg.norm(xf[i1] - xf[i0])
+        return out
+
+    lp, fp = moved(recs["plain"])
+    lh, fh = moved(recs["held"])
+    assert fp > 0.9 * lp  # the paper's data: the follower keeps up with the leader
+    assert fh < 0.85 * lh  # held back: it falls behind
+    rec = recs["held"]
+    t = rec.t - rec.t[0]
+    xl, xf = rec["leader.pose"][:, :3], rec["follower.pose"][:, :3]
+    lead = np.linalg.norm(xl - xf, axis=1)
+    wiping = rec["phase"][:, 0] == Phase.WIPING
+    inside = np.zeros(t.shape, bool)
+    for t0, t1, _ in events:
+        inside |= (t >= t0) & (t < t1)
+    inside &= wiping
+    # behind by the offset on top of the coupling's own lag (p95 3.5 cm) and the operator's correction
+    assert lead[inside].max() > 0.03 and lead[inside].max() < HOLDBACK_MAX_M + 0.05
+    assert np.percentile(lead[inside], 90) > np.percentile(lead[wiping & ~inside], 90)

@@ -199,6 +199,37 @@ class JointDriver:
         qfrc += tmp7
 
 
+class FollowerHoldback:
+    """A follower hold-back (:func:`hardware.mujoco_fr3.sessions.holdback_offsets`) in the
+    follower's command: its joint goal moved so that its TCP goal is offset from the leader's by
+    ``dx`` (3,) m, base frame (``q_l + J^T (J J^T + lam I)^-1 dx``), and the ``share`` of the
+    operator's in-plane force that the coupling feeds forward withheld (``J^T P F``, ``F`` the
+    feed-forward torque's TCP force by the same damped inverse, ``P`` the board-plane projector).
+    Both are commands, not external forces: the wrench the torques measure stays the contact's."""
+
+    LAM = 1e-4
+
+    def __init__(self, model, data, tcp_body: int, board_normal: np.ndarray) -> None:
+        self.m, self.d, self.body = model, data, tcp_body
+        self.jacp = np.zeros((3, model.nv))
+        self.q_goal = np.zeros(7)
+        self.withheld = np.zeros(7)
+        self._lam = self.LAM * np.eye(3)
+        n = np.asarray(board_normal, float)
+        self._P = np.eye(3) - np.outer(n, n)
+
+    def goal(self, q_l: np.ndarray, dx: np.ndarray, share: float, tau_ff: np.ndarray) -> np.ndarray:
+        """The follower's joint goal (7,) for the leader's ``q_l``; sets :attr:`withheld` (7,) N m,
+        the torque to take off the follower's command."""
+        mujoco.mj_jacBody(self.m, self.d, self.jacp, None, self.body)
+        J = self.jacp[:, 0:7]
+        A = J.dot(J.T) + self._lam
+        np.add(q_l, J.T.dot(np.linalg.solve(A, dx)), out=self.q_goal)
+        F = np.linalg.solve(A, J.dot(tau_ff))  # translational TCP force of the feed-forward torque
+        np.multiply(J.T.dot(self._P.dot(F)), share, out=self.withheld)
+        return self.q_goal
+
+
 @dataclass
 class LoopEnd:
     """The rig's state when the loop ends, and what it reports."""
@@ -296,6 +327,11 @@ def run_session(rig, spec: SessionSpec, program: SessionProgram, sink, layout: C
     write_state = sink.write_state
     mj_step1, mj_step2 = mujoco.mj_step1, mujoco.mj_step2
     fn = 0.0
+    off, wiping = program.follower_offset, int(Phase.WIPING)
+    holdback = FollowerHoldback(m, d, b_f, rig.scene.base_R_board[:, 2]) if off is not None else None
+    share = program.follower_share_withheld
+    held = (np.any(off != 0.0, axis=1) | (share != 0.0)) if off is not None else None
+    n_off = 0 if off is None else off.shape[0]
 
     for k in range(n):
         if k >= n:  # the operator ended the session early
@@ -321,7 +357,11 @@ def run_session(rig, spec: SessionSpec, program: SessionProgram, sink, layout: C
 
         # coupling, from the torques measured last cycle
         update_tau_ext(ql, tJl, qf, tJf)
-        compute_pair(q_fl, dq_fl, ql)  # writes straight into ctrl (clamped by MuJoCo)
+        if holdback is not None and ph == wiping and k < n_off and held[k]:  # the follower held back
+            compute_pair(q_fl, dq_fl, holdback.goal(ql, off[k], share[k], coupling.tau_ext_l))
+            ctrl_f -= holdback.withheld
+        else:
+            compute_pair(q_fl, dq_fl, ql)  # writes straight into ctrl (clamped by MuJoCo)
         s_tc[...] = ctrl_lf
         if fn > 0.0 or pad.drag_on:
             pad.friction(fn)

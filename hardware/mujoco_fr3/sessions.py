@@ -32,6 +32,16 @@ SWEEP_HOLD_S = 1.0
 WORKSPACE_BOX = np.array([[0.30, -0.40, 0.12], [0.85, 0.40, 0.85]])
 START_UVW = np.array([0.0, -0.02, 0.10])  # hover pose the demonstrations start from
 SWEEP_CENTER_UVW = np.array([0.0, 0.0, 0.20])
+#: Follower hold-backs (disturbance injection in the demonstrations, as DART does, Laskey et al.
+#: 2017): for a moment the follower's goal keeps only a fraction of the leader's motion, so the
+#: follower slows while the operator wipes on, then catches up. The data then show the leader
+#: leading a slowed follower, the state a learned policy stalls in. Drawn uniformly: the slowed
+#: interval (s) and the fraction of the motion held back; the catch-up time (s) and the largest
+#: offset (m).
+HOLDBACK_S = (0.3, 0.8)
+HOLDBACK_FRACTION = (0.7, 1.0)
+HOLDBACK_RELEASE_S = 0.4
+HOLDBACK_MAX_M = 0.03
 
 
 def solve_ik(fr3: Fr3Model, T_target: np.ndarray, q0: np.ndarray, q_pref: np.ndarray, iters: int = 400) -> np.ndarray:
@@ -155,6 +165,12 @@ class SessionProgram:
     null_posture: np.ndarray | None = None
     info: dict = field(default_factory=dict)
     watch: WipeWatch | None = None
+    #: (N, 3) offset (m, base frame) of the follower's goal from the leader's TCP during the
+    #: wiping, the follower hold-backs (None: none).
+    follower_offset: np.ndarray | None = None
+    #: (N,) share of the operator's in-plane force the coupling does not feed forward to the
+    #: follower during the hold-backs (with ``follower_offset``).
+    follower_share_withheld: np.ndarray | None = None
 
     @property
     def n_steps(self) -> int:
@@ -426,7 +442,55 @@ def demonstration_program(spec: SessionSpec, scene: SceneConfig, fr3: Fr3Model, 
     )
     program.watch = WipeWatch(program, plan, scene, Rotation.from_matrix(R_tool).as_quat(), duration, dt)
     program.hand = OperatorHand(plan, style, scene.base_R_board, dt)
+    if spec.holdbacks_per_s > 0.0:
+        events = holdback_events(spec.seed, spec.holdbacks_per_s, plan.wiping_start_s, plan.wiping_s)
+        offset_uv, share = holdback_offsets(events, plan.intent_vel[:, :2], dt)
+        program.follower_offset = offset_uv @ scene.base_R_board[:, :2].T
+        program.follower_share_withheld = share
+        program.info["holdbacks"] = [[round(a, 4), round(b, 4), round(f, 4)] for a, b, f in events]
     return program
+
+
+def holdback_events(seed: int, rate_per_s: float, start_s: float, wiping_s: float) -> list[tuple[float, float, float]]:
+    """Follower hold-backs ``(t0, t1, fraction)`` (s, s, -) in a demonstration's wiping ``[start_s,
+    start_s + wiping_s)``: a Poisson process of ``rate_per_s``, apart from each other by at least
+    the catch-up time, lengths in :data:`HOLDBACK_S`, fractions in :data:`HOLDBACK_FRACTION` (seeded;
+    a stream of its own, so the operator's plan is the same with or without them)."""
+    rng = np.random.default_rng([int(seed), 0x401D])
+    out: list[tuple[float, float, float]] = []
+    t = start_s + float(rng.exponential(1.0 / rate_per_s))
+    while t < start_s + wiping_s:
+        length = float(rng.uniform(*HOLDBACK_S))
+        fraction = float(rng.uniform(*HOLDBACK_FRACTION))
+        out.append((t, min(t + length, start_s + wiping_s), fraction))
+        t += length + HOLDBACK_RELEASE_S + float(rng.exponential(1.0 / rate_per_s))
+    return out
+
+
+def holdback_offsets(events: list[tuple[float, float, float]], intent_vel_uv: np.ndarray,
+                     dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """The follower goal's in-plane offset (N, 2) m, board axes, and the share (N,) of the
+    operator's in-plane force withheld from the follower, from hold-back events and the operator's
+    intended in-plane velocity ``intent_vel_uv`` (N, 2) m/s: during ``[t0, t1)`` the offset
+    accumulates ``-fraction`` of the intended motion (at most :data:`HOLDBACK_MAX_M` long) and the
+    share is ``fraction``; then both return to 0 (min-jerk) within :data:`HOLDBACK_RELEASE_S`."""
+    n = intent_vel_uv.shape[0]
+    off = np.zeros((n, 2))
+    share = np.zeros(n)
+    release = int(round(HOLDBACK_RELEASE_S / dt))
+    for t0, t1, fraction in events:
+        i0, i1 = int(round(t0 / dt)), min(int(round(t1 / dt)), n)
+        if i1 <= i0:
+            continue
+        acc = -fraction * np.cumsum(intent_vel_uv[i0:i1], axis=0) * dt
+        norm = np.linalg.norm(acc, axis=1, keepdims=True)
+        off[i0:i1] = acc * np.minimum(1.0, HOLDBACK_MAX_M / np.maximum(norm, 1e-12))
+        i2 = min(i1 + release, n)
+        s = min_jerk((np.arange(i1, i2) - i1 + 1) / release)
+        off[i1:i2] = off[i1 - 1] * (1.0 - s)[:, None]
+        share[i0:i1] = fraction
+        share[i1:i2] = fraction * (1.0 - s)
+    return off, share
 
 
 PROGRAMS = {
