@@ -382,7 +382,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="also the policy's lead with the state's dq zeroed and reversed (moving frames)")
     ro = sub.add_parser("rollout", help="one closed-loop rollout of a checkpoint on the simulated rig, with the "
                         "instance's estimator and protocol: task and pose figures (stalls, lead, strokes)")
-    ro.add_argument("--checkpoint", required=True, type=Path, help="a pretrained_model folder")
+    ro.add_argument("--checkpoint", required=True, type=Path,
+                    help="a pretrained_model folder, or a training run's folder (data/policies/ours-seed0: its best checkpoint)")
     ro.add_argument("--cell", default="left-firmly", help="referent-manner (left|right)-(firmly|normally)")
     ro.add_argument("--seed", type=int, default=100)
     ro.add_argument("--ensemble-m", type=float, default=0.05, help="temporal ensembling weight decay m")

@@ -6,7 +6,8 @@ ensembling setting, on one instruction cell and read its task and pose figures.
     python -m pipelines.cli rollout --checkpoint DIR [--cell left-firmly] [--seed 100]
         [--ensemble-m 0.05] [--weighting newest|act] [--replan-every 3] [--fixed-noise] [--out rollout.mcap]
 
-``DIR`` is a ``pretrained_model`` folder (``data/policies/<policy>-seed<k>/checkpoints/<step>/pretrained_model``).
+``DIR`` is a ``pretrained_model`` folder (``data/policies/<policy>-seed<k>/checkpoints/<step>/pretrained_model``)
+or a training run's folder (``data/policies/ours-seed0``: its best checkpoint).
 The estimator, contact frames and protocol are read from the project's Dagster instance
 (``$DAGSTER_HOME``): materialize the graph once (``python -m pipelines.cli demo``) first.
 """

@@ -426,3 +426,23 @@ def test_masked_and_constant_log_k_axes_keep_inputs_and_loss_bounded(data):
             loss, info = p.forward(bt, noise=noise, time=time)
             assert torch.isfinite(loss) and 0 < loss.item() < 10, (policy_type, t, info)
             assert info["loss_log_k"] < 5
+
+
+def test_checkpoint_paths_resolve_through_the_run_folder_and_its_pointers(tmp_path):
+    from compliance.learning.inference import resolve_checkpoint_dir
+
+    run = tmp_path / "ours-seed0"
+    for step in ("000250", "000500"):
+        (run / "checkpoints" / step / "pretrained_model").mkdir(parents=True)
+        (run / "checkpoints" / step / "pretrained_model" / "config.json").write_text("{}")
+    (run / "checkpoints" / "best").write_text("000250")
+    (run / "checkpoints" / "last").write_text("000500")
+    best = run / "checkpoints" / "000250" / "pretrained_model"
+    assert resolve_checkpoint_dir(best) == best
+    assert resolve_checkpoint_dir(run) == best  # the run's best checkpoint
+    assert resolve_checkpoint_dir(run / "checkpoints" / "best" / "pretrained_model") == best
+    assert resolve_checkpoint_dir(run / "checkpoints" / "last") == run / "checkpoints" / "000500" / "pretrained_model"
+    (run / "checkpoints" / "best").unlink()
+    assert resolve_checkpoint_dir(run) == run / "checkpoints" / "000500" / "pretrained_model"  # no best: the last
+    with pytest.raises(FileNotFoundError, match="no config.json"):
+        resolve_checkpoint_dir(tmp_path / "nothing")

@@ -10,6 +10,28 @@ import torch
 from .episode import CAMERAS, FORCE_HISTORY_LEN, STATE_DIM, WRENCH_DIM
 
 
+def resolve_checkpoint_dir(path: str | Path) -> Path:
+    """The ``save_pretrained`` folder (with ``config.json``) that ``path`` names: that folder itself;
+    a training run's folder (``data/policies/<policy>-seed<k>``: its best checkpoint, else its last);
+    or a path through a ``checkpoints/best`` or ``checkpoints/last`` pointer file
+    (``.../checkpoints/best/pretrained_model``: the step that pointer names)."""
+    p = Path(path)
+    if (p / "config.json").is_file():
+        return p
+    for name in ("best", "last"):  # a training run's folder
+        pointer = p / "checkpoints" / name
+        if pointer.is_file():
+            return resolve_checkpoint_dir(p / "checkpoints" / pointer.read_text().strip() / "pretrained_model")
+    parts = p.parts
+    for i in range(len(parts) - 1, 0, -1):  # through a pointer file
+        head = Path(*parts[: i + 1])
+        if head.name in ("best", "last") and head.is_file() and head.parent.name == "checkpoints":
+            rest = parts[i + 1:] or ("pretrained_model",)
+            return resolve_checkpoint_dir(head.parent / head.read_text().strip() / Path(*rest))
+    raise FileNotFoundError(f"{p}: no config.json (expected a save_pretrained directory such as "
+                            "data/policies/<policy>-seed<k>/checkpoints/<step>/pretrained_model, or a training run's folder)")
+
+
 def load_policy(checkpoint_dir: str | Path, device: str | None = None):
     """(policy, preprocessor, postprocessor) from a ``pretrained_model`` directory written by training.
 
@@ -21,9 +43,7 @@ def load_policy(checkpoint_dir: str | Path, device: str | None = None):
 
     from . import policies  # noqa: F401  (registers the compliance policy types)
 
-    checkpoint_dir = Path(checkpoint_dir)
-    if not (checkpoint_dir / "config.json").is_file():
-        raise FileNotFoundError(f"{checkpoint_dir}: no config.json (expected a save_pretrained directory)")
+    checkpoint_dir = resolve_checkpoint_dir(checkpoint_dir)
     dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
     cfg = PreTrainedConfig.from_pretrained(checkpoint_dir)
     cfg.device = dev
