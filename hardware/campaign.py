@@ -58,6 +58,8 @@ class CampaignPlan:
             )
         if self.camera_px < 8:
             raise ValueError(f"camera_px: expected >= 8, found {self.camera_px}")
+        if not 0.0 <= self.holdbacks_per_s <= 5.0:
+            raise ValueError(f"holdbacks_per_s: expected a rate in [0, 5] per s, found {self.holdbacks_per_s}")
         for name in ("calibration_sessions", "sweeps_per_speed", "episodes_per_cell"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: expected >= 0, found {getattr(self, name)}")

@@ -9,6 +9,7 @@ Partitions run side by side, one run each, through the executor ``$FREE_COMPLIAN
 
 import argparse
 import contextlib
+import dataclasses
 import os
 import sys
 import time
@@ -296,7 +297,10 @@ def run_stages(stages: list[Stage], instance, seeds: list[str], term, log_path: 
     return ok and len(done) == len(stages)
 
 
-def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None = None, resume: bool = False) -> int:
+def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None = None, resume: bool = False,
+             holdbacks_per_s: float | None = None) -> int:
+    """Record ``plan_name``'s campaign and materialize every asset; ``holdbacks_per_s`` replaces the
+    plan's follower hold-back rate (its sessions then get their own fingerprints and recordings)."""
     home = ensure_dagster_home()
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -317,6 +321,8 @@ def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None 
     instance = dg.DagsterInstance.get()
     storage = ProjectStorage(base_dir=default_data_dir())
     plan = PLANS[plan_name]
+    if holdbacks_per_s is not None:
+        plan = dataclasses.replace(plan, holdbacks_per_s=holdbacks_per_s)
     ids = register_plan(plan, storage, instance)
     session_key = dg.AssetKey("recorded_session")
     done = set() if force else _materialized_partitions(instance, session_key)
@@ -348,7 +354,8 @@ def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None 
     if report is not None:
         first = campaign_started(instance, ids)
         span = None if first is None else time.time() - first
-        print(f"  report:                              {write_report(storage, report, plan_name, wall, span)}")
+        label = plan_name if holdbacks_per_s is None else f"{plan_name} --holdbacks-per-s {holdbacks_per_s:g}"
+        print(f"  report:                              {write_report(storage, report, label, wall, span)}")
     print(f"\ndone in {wall:.0f} s")
     print(f"  recordings (MCAP, open in Foxglove): {storage.root / 'sessions'}")
     print(f"  figures and tables:                  {storage.root / 'artifacts'}")
@@ -371,6 +378,9 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--resume", action="store_true",
                       help="after a stopped or failed command: materialize only what has no materialization yet "
                            "(sessions already recorded are always kept unless --force)")
+    demo.add_argument("--holdbacks-per-s", type=float, default=None,
+                      help="follower hold-backs per second of wiping in the demonstrations (DART-style disturbance "
+                           "injection; default: the plan's, 0)")
     demo.add_argument("--seeds", default=None, help="training/evaluation seeds, comma separated "
                       "(default: 0 for the demo and repro plans, 0,1,2 for the full plan)")
     ol = sub.add_parser("open-loop", help="a trained policy's strokes on held-out demonstrations, chunk by chunk "
@@ -423,7 +433,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "demo":
         seeds = (args.seeds or ("0,1,2" if args.plan == "full" else "0")).split(",")
-        return run_demo(args.plan, args.force, [s.strip() for s in seeds], args.report, resume=args.resume)
+        return run_demo(args.plan, args.force, [s.strip() for s in seeds], args.report, resume=args.resume,
+                        holdbacks_per_s=args.holdbacks_per_s)
     return 2
 
 

@@ -1,6 +1,7 @@
 """The Dagster code location: graph shape, campaign registration, one partition end to end."""
 
 import contextlib
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -9,6 +10,7 @@ import dagster as dg
 import numpy as np
 import pytest
 
+from compliance.session import SessionKind
 from hardware.campaign import CampaignPlan
 from pipelines.campaign import register_plan
 from pipelines.cli import QUIET
@@ -58,6 +60,16 @@ def test_campaign_ids_are_stable_and_unique():
     assert [s.seed for s in plan.sessions()] == [s.seed for s in CampaignPlan().sessions()]
     assert sum(s.held_out for s in plan.sessions()) == 2
     assert ids[0] == "calib-s000" and "demo-op1-right-firmly-e00" in ids
+
+
+def test_campaign_holdbacks_reach_demonstrations_only_and_are_validated():
+    specs = dataclasses.replace(CampaignPlan(), holdbacks_per_s=0.4).sessions()
+    assert {s.holdbacks_per_s for s in specs if s.kind is SessionKind.DEMONSTRATION} == {0.4}
+    assert {s.holdbacks_per_s for s in specs if s.kind is not SessionKind.DEMONSTRATION} == {0.0}
+    # Hold-backs change what a demonstration records, so its fingerprint too.
+    assert CampaignPlan().sessions()[-1].fingerprint() != specs[-1].fingerprint()
+    with pytest.raises(ValueError, match="holdbacks_per_s: expected a rate in \\[0, 5\\] per s, found -1"):
+        CampaignPlan(holdbacks_per_s=-1.0)
 
 
 @pytest.fixture()
