@@ -67,18 +67,22 @@ def chain(model, payload, dynamics, train, held):
 
 
 def label_metrics(rig, demos, est, sigma_f, replay: bool):
-    """Labels from ``est``'s wrench: coverage in contact, fraction of masked-in labels at a bound,
-    and of those the share whose window straddles a stroke reversal; label replay RMS error."""
+    """Labels from ``est``'s wrench (None: the simulator's true eraser wrench): coverage in contact,
+    fraction of masked-in labels at a bound, and of those the share whose window straddles a stroke
+    reversal; label replay RMS error and mean demonstrated and replayed normal force (N)."""
     from compliance.session import Phase
     from hardware.mujoco_fr3.evaluation.replay import replay_labels
 
     wrenches = []
     for r in demos:
+        if est is None:
+            wrenches.append(r["truth.contact_wrench"])
+            continue
         q, dq, tau, hold = inputs(r)
         wrenches.append(est.estimate(q, dq, tau, hold=hold).final)
     frame = ident.fit_contact_frame(np.concatenate([r["follower.pose"][:, :3] for r in demos]),
                                     np.concatenate([w[:, :3] for w in wrenches]))
-    cov, at_bound, at_rev, rms = [], [], [], []
+    cov, at_bound, at_rev, rms, means = [], [], [], [], []
     for rec, wrench in zip(demos, wrenches):
         lab = ident.labels_from_recording(rec, sigma_f=sigma_f, wrench=wrench, contact_frame=frame)
         phase = np.rint(rec["phase"][lab.frame_index, 0])
@@ -96,8 +100,11 @@ def label_metrics(rig, demos, est, sigma_f, replay: bool):
         b0 = bound[:, 0] & lab.mask[:, 0]
         at_rev.append(float((b0 & straddle).sum() / max(b0.sum(), 1)))
         if replay:
-            rms.append(replay_labels(rig, rec, lab).rms_error)
-    return np.mean(cov, 0), np.mean(at_bound, 0), float(np.mean(at_rev)), (float(np.mean(rms)) if rms else None)
+            res = replay_labels(rig, rec, lab)
+            rms.append(res.rms_error)
+            means.append((res.mean_demo, res.mean_replay))
+    return (np.mean(cov, 0), np.mean(at_bound, 0), float(np.mean(at_rev)), (float(np.mean(rms)) if rms else None),
+            (np.mean(means, 0) if means else None))
 
 
 def stiction_split(est, demos, v_stick: float | None = None) -> None:
@@ -197,10 +204,13 @@ def main() -> int:
     stiction_split(est, demos)
     print("\n== labels (contact frame x y z rx ry rz): coverage in contact, masked-in labels at a bound, "
           "at-bound K_x labels whose window straddles a stroke reversal, label replay RMS error")
-    for name, e, sig in (("paper (static)", pest, pnf.sigma), ("dynamic (chosen)", est, nf.sigma)):
-        cov, bound, rev, rep = label_metrics(rig, demos, e, sig, replay=True)
+    # the truth row (chosen noise floor) is the best any estimator can do on this metric
+    for name, e, sig in (("paper (static)", pest, pnf.sigma), ("dynamic (chosen)", est, nf.sigma),
+                         ("true wrench", None, nf.sigma)):
+        cov, bound, rev, rep, (f_demo, f_rep) = label_metrics(rig, demos, e, sig, replay=True)
         print(f"{name:17s} coverage " + " ".join(f"{v:.2f}" for v in cov) + "  at bound "
-              + " ".join(f"{v:.2f}" for v in bound) + f"  reversal share {rev:.2f}  replay RMS {rep:.2f} N")
+              + " ".join(f"{v:.2f}" for v in bound) + f"  reversal share {rev:.2f}  replay RMS {rep:.2f} N"
+              + f"  (mean normal force demonstrated {f_demo:.2f}, replayed {f_rep:.2f} N)")
     print("\nratios paper / chosen (final stage, in contact): " + " ".join(
         f"{a} {p / c:.2f}x" for a, p, c in zip(AXES[:3], prmse["rff"][:3], rmse["rff"][:3])))
     print("noise floor paper / chosen: " + " ".join(f"{a} {p / c:.2f}x" for a, p, c in zip(AXES[:3], pnf.sigma[:3],
