@@ -320,7 +320,8 @@ def evaluation_tables(context: dg.AssetExecutionContext, policy_rollouts: dict[s
     notes = {"e1_task_performance": f"Protective stops (`stops`) counted post hoc: peak estimated force > "
                                     f"{tables.STOP_FORCE_N:.0f} N; `live_stops`: rollouts a live stop ended.",
              "simulator_truth": "From the simulator: ink-grid removal, true contact force and in-contact fraction "
-                                "(|f| > 2 N, 10 ms means) against the estimate's.",
+                                "(|f| > 2 N, 10 ms means) against the estimate's; `false_contact_free`: share of the "
+                                "free-motion time (no eraser contact) the estimate reads as contact.",
              "per_instruction": "Live rollouts per instruction cell; `demo_k_x`: the cell's demonstrations (geometric "
                                 "mean of per-episode K_x), `grid_other_pct`: ink removed from the other mark.",
              "closed_loop_pose": "From each rollout's recording, in the demonstrations' contact frame: fraction of the "

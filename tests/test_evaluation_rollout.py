@@ -210,3 +210,19 @@ def test_predictor_policy_noise_is_seeded_and_fixed_on_request(fixed):
     assert all(a.equal(b) for a, b in zip(*runs))  # the same seed draws the same noises
     same = [runs[0][0].equal(n) for n in runs[0][1:]]
     assert same == ([True, True] if fixed else [False, False])
+
+
+def test_rollout_metrics_count_false_contact_in_free_motion_only():
+    from hardware.mujoco_fr3.evaluation import rollout_metrics
+
+    # 10 samples: 4 in true contact, 6 in free motion of which 2 read above 2 N by the estimate
+    f_true = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 5.0, 6.0, 1.0, 7.0])
+    f_est = np.array([0.5, 2.5, 1.9, 3.0, 0.0, 0.1, 4.0, 1.0, 2.4, 7.5])
+    traces = {"f_est_norm": f_est, "f_est_normal": f_est, "f_true_norm": f_true, "f_true_normal": f_true,
+              "cmd_log_k": np.log(np.full((3, 6), 100.0))}
+    m = rollout_metrics(traces)
+    assert m["false_contact_free"] == pytest.approx(2 / 6)
+    assert m["contact_frac_est"] == pytest.approx(5 / 10) and m["contact_frac_true"] == pytest.approx(3 / 10)
+    assert m["cmd_k_x"] == pytest.approx(100.0)
+    traces["f_true_norm"] = np.full(10, 3.0)  # never free: no free motion to judge
+    assert np.isnan(rollout_metrics(traces)["false_contact_free"])

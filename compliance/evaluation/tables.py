@@ -253,7 +253,8 @@ def table_truth(results, policies: Sequence[str] | None = None) -> pd.DataFrame:
 
     Columns: ink-grid removal of the instructed mark (mean %), ink removed from the other mark
     (mean %), true RMS contact force (N), fraction of time in true contact, in estimated contact,
-    the largest |estimated - true| contact fraction of a rollout, fraction of time another follower
+    the largest |estimated - true| contact fraction of a rollout, the share of free-motion time read as
+    contact by the estimate (``false_contact_free``), fraction of time another follower
     geom touches anything, fraction of time a joint is at its limit.
     """
     df = results_frame(results)
@@ -269,6 +270,7 @@ def table_truth(results, policies: Sequence[str] | None = None) -> pd.DataFrame:
             "rms_true_N": float(col(g, "rms_true").mean()),
             "contact_true": float(ct.mean()), "contact_est": float(ce.mean()),
             "contact_gap_max": float((ce - ct).abs().max()),
+            "false_contact_free": float(col(g, "false_contact_free").mean()),
             "other_geom_contact": float(col(g, "other_contact_frac").mean()),
             "joint_limit": float(col(g, "joint_limit_frac").mean()), "n": len(g),
         })

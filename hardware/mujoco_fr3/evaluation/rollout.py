@@ -250,8 +250,13 @@ def _peak_rms(f: np.ndarray, contact: np.ndarray) -> tuple[float, float]:
 
 def rollout_metrics(traces: Mapping[str, np.ndarray], contact_force: float = 2.0) -> dict[str, float]:
     """Peak and in-contact RMS (|f| > ``contact_force``) of the estimated and true force norms and
-    normal components, in-contact fraction, and geometric means of the commanded K (6 axes)."""
+    normal components, in-contact fraction, the share of free-motion samples (true force exactly 0:
+    no eraser contact in the whole 10 ms mean) read as contact by the estimate (``false_contact_free``,
+    NaN without free motion), and geometric means of the commanded K (6 axes)."""
     out: dict[str, float] = {}
+    free = np.asarray(traces["f_true_norm"], float) == 0.0
+    est_c = np.asarray(traces["f_est_norm"], float) > contact_force
+    out["false_contact_free"] = float(est_c[free].mean()) if free.any() else float("nan")
     for src in ("est", "true"):
         fn = np.asarray(traces[f"f_{src}_norm"], float)
         fz = np.asarray(traces[f"f_{src}_normal"], float)
