@@ -159,27 +159,39 @@ def campaign_started(instance, session_ids) -> float | None:
     return min(ts) if ts else None
 
 
-def write_report(storage, report_dir: Path, plan_name: str, wall_s: float, campaign_wall_s: float | None = None) -> Path:
-    """Copy the evaluation's tables, figures and summary.json into ``report_dir`` (e.g.
-    ``docs/results/repro``), with the plan, commit, machine and wall time that made them:
-    ``wall_s`` of this command and ``campaign_wall_s`` since the campaign's first recording (they
-    differ when an earlier command recorded the sessions)."""
-    import json
-    import platform
-    import shutil
+def source_commit() -> str | None:
+    """The checkout's short commit (``-dirty`` with uncommitted changes to tracked files), None
+    outside a git checkout."""
     import subprocess
 
-    src = storage.artifact_path("evaluation_tables", "summary.json")
-    if not src.exists():
-        raise FileNotFoundError(f"{src}: no evaluation summary to report (did evaluation_tables materialize?)")
     try:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=PROJECT_ROOT, capture_output=True,
                                 text=True, check=True).stdout.strip()
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=PROJECT_ROOT,
                                capture_output=True, text=True, check=True).stdout.strip()
-        commit += "-dirty" if dirty else ""
     except (OSError, subprocess.CalledProcessError):
-        commit = None
+        return None
+    return commit + ("-dirty" if dirty else "")
+
+
+def write_report(storage, report_dir: Path, plan_name: str, wall_s: float, campaign_wall_s: float | None = None,
+                 commit: str | None = None) -> Path:
+    """Copy the evaluation's tables, figures and summary.json into ``report_dir`` (e.g.
+    ``docs/results/repro``), with the plan, commit, machine and wall time that made them:
+    ``wall_s`` of this command and ``campaign_wall_s`` since the campaign's first recording (they
+    differ when an earlier command recorded the sessions). ``commit``: the one the command started
+    at (its child processes import the code once, at the start); a checkout that moved while the
+    command ran is named beside it."""
+    import json
+    import platform
+    import shutil
+
+    src = storage.artifact_path("evaluation_tables", "summary.json")
+    if not src.exists():
+        raise FileNotFoundError(f"{src}: no evaluation summary to report (did evaluation_tables materialize?)")
+    now = source_commit()
+    commit = now if commit is None else commit
+    moved = f" (the checkout was at `{now}` when the report was written)" if now != commit else ""
     machine = f"{platform.machine()}, {os.cpu_count()} CPU cores, {platform.system()} (no GPU)"
     try:
         import torch
@@ -202,7 +214,7 @@ def write_report(storage, report_dir: Path, plan_name: str, wall_s: float, campa
     tmp.replace(report_dir / "summary.json")
     cmd = f"python -m pipelines.cli demo --plan {plan_name} --report {report_dir}"
     (report_dir / "README.md").write_text(
-        f"# Evaluation report: plan `{plan_name}`\n\nMade by `{cmd}` at commit `{commit}` on {machine}, "
+        f"# Evaluation report: plan `{plan_name}`\n\nMade by `{cmd}` at commit `{commit}`{moved} on {machine}, "
         f"{campaign_wall_s / 60:.1f} min wall from the first recording to the report "
         f"({wall_s / 60:.1f} min in the last command).\n\n- [tables](tables.md)\n- [summary.json](summary.json)\n"
         + "".join(f"- ![{f.stem}]({f.name})\n" for f in sorted(report_dir.glob("*.png"))))
@@ -318,6 +330,7 @@ def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None 
     from resources.compute import default_concurrency
     from resources.storage import ProjectStorage
 
+    commit = source_commit()
     instance = dg.DagsterInstance.get()
     storage = ProjectStorage(base_dir=default_data_dir())
     plan = PLANS[plan_name]
@@ -355,7 +368,7 @@ def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None 
         first = campaign_started(instance, ids)
         span = None if first is None else time.time() - first
         label = plan_name if holdbacks_per_s is None else f"{plan_name} --holdbacks-per-s {holdbacks_per_s:g}"
-        print(f"  report:                              {write_report(storage, report, label, wall, span)}")
+        print(f"  report:                              {write_report(storage, report, label, wall, span, commit)}")
     print(f"\ndone in {wall:.0f} s")
     print(f"  recordings (MCAP, open in Foxglove): {storage.root / 'sessions'}")
     print(f"  figures and tables:                  {storage.root / 'artifacts'}")

@@ -432,3 +432,29 @@ def test_policy_partitions_with_a_frozen_force_variant_start_first(monkeypatch):
     monkeypatch.setenv("FREE_COMPLIANCE_PROFILE", "full")  # all three force policies freeze there
     assert [k.keys_by_dimension["policy"] for k in longest_first(keys)][-2:] == ["fixed_k", "fixed_k"]
     assert longest_first(["a", "b"]) == ["a", "b"]  # single-dimension keys keep their order
+
+
+def test_report_names_the_commit_the_command_started_at(tmp_path):
+    from pipelines.cli import source_commit, write_report
+
+    art = tmp_path / "artifacts"
+    art.mkdir()
+    (art / "summary.json").write_text(json.dumps({"policies": {}}))
+    (art / "tables.md").write_text("## e1\n")
+
+    class Storage:
+        def artifact_path(self, asset, name):
+            return art / name
+
+    now = source_commit()
+    out = write_report(Storage(), tmp_path / "report", "repro", 60.0, 120.0, commit="0000000")
+    s = json.loads((out / "summary.json").read_text())
+    assert s["commit"] == "0000000" and s["wall_s"] == 120.0 and s["command_wall_s"] == 60.0
+    readme = (out / "README.md").read_text()
+    assert "at commit `0000000`" in readme and (out / "tables.md").exists()
+    assert (f"the checkout was at `{now}`" in readme) == (now is not None)
+    readme = (write_report(Storage(), tmp_path / "report", "repro", 60.0) / "README.md").read_text()
+    assert f"at commit `{now}` on" in readme and "the checkout was at" not in readme
+    (art / "summary.json").unlink()
+    with pytest.raises(FileNotFoundError, match="summary.json"):
+        write_report(Storage(), tmp_path / "r2", "repro", 1.0)
