@@ -21,7 +21,8 @@ from pathlib import Path
 __all__ = ["rollout_with_pose", "run_checkpoint_rollout"]
 
 #: Rollout metrics printed beside the pose figures.
-METRICS = ("success", "removal", "grid_mean_removal", "rms_est", "rms_true", "contact_frac_est", "contact_frac_true")
+METRICS = ("success", "removal", "grid_mean_removal", "rms_est", "rms_true", "contact_frac_est", "contact_frac_true",
+           "false_contact_free")
 
 
 def rollout_with_pose(sim, policy_fn, *, referent: str, manner: str, seed: int, duration_s: float, config,
