@@ -191,7 +191,7 @@ def write_report(storage, report_dir: Path, plan_name: str, wall_s: float, campa
         raise FileNotFoundError(f"{src}: no evaluation summary to report (did evaluation_tables materialize?)")
     now = source_commit()
     commit = now if commit is None else commit
-    moved = f" (the checkout was at `{now}` when the report was written)" if now != commit else ""
+    moved = f" (the checkout was at `{now}` when the report was written)" if now not in (None, commit) else ""
     machine = f"{platform.machine()}, {os.cpu_count()} CPU cores, {platform.system()} (no GPU)"
     try:
         import torch

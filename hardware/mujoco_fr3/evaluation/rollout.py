@@ -254,16 +254,16 @@ def rollout_metrics(traces: Mapping[str, np.ndarray], contact_force: float = 2.0
     no eraser contact in the whole 10 ms mean) read as contact by the estimate (``false_contact_free``,
     NaN without free motion), and geometric means of the commanded K (6 axes)."""
     out: dict[str, float] = {}
-    free = np.asarray(traces["f_true_norm"], float) == 0.0
-    est_c = np.asarray(traces["f_est_norm"], float) > contact_force
-    out["false_contact_free"] = float(est_c[free].mean()) if free.any() else float("nan")
+    contact = {}
     for src in ("est", "true"):
         fn = np.asarray(traces[f"f_{src}_norm"], float)
         fz = np.asarray(traces[f"f_{src}_normal"], float)
-        c = fn > contact_force
+        c = contact[src] = fn > contact_force
         out[f"peak_{src}"], out[f"rms_{src}"] = _peak_rms(fn, c)
         out[f"peak_{src}_normal"], out[f"rms_{src}_normal"] = _peak_rms(fz, c)
         out[f"contact_frac_{src}"] = float(c.mean()) if c.size else 0.0
+    free = np.asarray(traces["f_true_norm"], float) == 0.0
+    out["false_contact_free"] = float(contact["est"][free].mean()) if free.any() else float("nan")
     lk = np.asarray(traces["cmd_log_k"], float)
     axes = ("x", "y", "z", "rx", "ry", "rz")
     for i, a in enumerate(axes):
