@@ -220,15 +220,21 @@ def main() -> int:
     q, dq, tau, hold = inputs(rec)
     n = min(5000, q.shape[0])
     on = est.online()
-    t1 = time.perf_counter()
-    for i in range(n):
-        on.update(q[i], dq[i], tau[i])
-    online_us = (time.perf_counter() - t1) / n * 1e6
+    on.update(q[0], dq[0], tau[0])  # the compiled kernel loads (or compiles) on first use
+    passes = []
+    for _ in range(5):  # the median pass: a busy machine slows some passes, not the estimator
+        on.reset()
+        t1 = time.perf_counter()
+        for i in range(n):
+            on.update(q[i], dq[i], tau[i])
+        passes.append((time.perf_counter() - t1) / n * 1e6)
+    online_us = float(np.median(passes))
     t1 = time.perf_counter()
     est.estimate(q, dq, tau, hold=hold)
     offline_s = time.perf_counter() - t1
     per_hour = offline_s / (q.shape[0] / 1000.0) * 3600.0
-    print(f"\nonline: {online_us:.1f} us per 1 kHz sample ({online_us / 20.0:.2f}x the 20 us goal)")
+    print(f"\nonline: {online_us:.1f} us per 1 kHz sample, median of 5 passes of {n} samples (range "
+          f"{min(passes):.1f}-{max(passes):.1f}; {online_us / 20.0:.2f}x the 20 us goal)")
     print(f"offline: {q.shape[0] / offline_s / 1000:.0f}x real time, one hour of 1 kHz data in {per_hour:.0f} s "
           f"({per_hour / 60.0:.2f}x the 60 s goal)")
     print(f"recording the campaign: {t_rec:.0f} s; total {time.perf_counter() - t0:.0f} s")

@@ -144,6 +144,75 @@ def test_online_estimator_equals_the_offline_one_sample_for_sample(model):
         WrenchEstimator(model, pay, dynamics=DynamicsConfig(method="rnea")).online()
 
 
+@pytest.mark.parametrize("variant", ["paper", "dynamics only", "dynamics on no axis"])
+def test_online_estimator_equals_the_offline_one_for_each_stage_set(model, variant):
+    pay = _payload()
+    n = 600
+    _, q, dq, qdd = _trajectory(n, seed=7)
+    w = np.zeros((n, 6))
+    w[:, 2] = 4.0
+    tau = _link_torque(model, pay, q, dq, qdd, w) + np.random.default_rng(2).normal(0, 0.05, (n, 7))
+    kw = {"paper": {}, "dynamics only": {"dynamics": DynamicsConfig()},
+          "dynamics on no axis": {"dynamics": DynamicsConfig(), "stage_axes": {"dynamics": [0] * 6}}}[variant]
+    est = WrenchEstimator(model, pay, **kw)
+    bias = np.array([0.1, 0.2, -0.3, 0.0, 0.01, 0.0])
+    off = est.estimate(q, dq, tau, bias=bias)
+    on = est.online(bias=bias)
+    out = np.array([on.update(q[i], dq[i], tau[i]) for i in range(n)])
+    np.testing.assert_allclose(out, off.final, atol=1e-9)
+    np.testing.assert_allclose(on.payload_stage, off.payload[-1], atol=1e-9)
+
+
+def _reference_online(model, payload, friction, gain, q, dq, tau, steps, mu=1e-3):
+    """Slow reference of the online observer with friction, a period per sample: the formulas
+    written out with pinocchio's mass matrix and a dense solve."""
+    pm, pd = payload_model(model, payload)
+    out, r, tf_f, u_prev, p_prev, tf_prev = [], None, None, None, None, None
+    for i in range(q.shape[0]):
+        g = pin.computeGeneralizedGravity(pm, pd, q[i])
+        J = pin.computeFrameJacobian(pm, pd, q[i], model.tcp_frame_id, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        C = pin.computeCoriolisMatrix(pm, pd, q[i], dq[i])
+        M = pin.crba(pm, pd, q[i])
+        M = np.triu(M) + np.triu(M, 1).T
+        u = C.T @ dq[i] + tau[i] - g
+        p = M @ dq[i]
+        tf = friction.torque(dq[i])
+        if r is None:
+            r, tf_f = u.copy(), tf.copy()
+        else:
+            h = min(steps[i], 0.5 / gain)
+            r = (1 - gain * h) * r + gain * (h * u_prev - (p - p_prev))
+            tf_f = (1 - gain * h) * tf_f + gain * h * tf_prev
+        u_prev, p_prev, tf_prev = u, p, tf
+        out.append(np.linalg.solve(J @ J.T + mu**2 * np.eye(6), J @ (r - tf_f)))
+    return np.array(out)
+
+
+def test_online_estimator_with_irregular_periods_equals_a_slow_reference(model):
+    """A real arm's loop misses cycles: each sample's own period, and a long gap clipped to 0.5 / K."""
+    pay = _payload()
+    n = 400
+    _, q, dq, qdd = _trajectory(n, seed=9)
+    tau = _link_torque(model, pay, q, dq, qdd, np.zeros((n, 6))) + np.random.default_rng(3).normal(0, 0.05, (n, 7))
+    fr = JointFriction(viscous=np.full(7, 0.1), coulomb=np.full(7, 0.1), v_smooth=0.02,
+                       rms_before=np.zeros(7), rms_after=np.zeros(7), n_samples=0)
+    steps = np.random.default_rng(4).choice([1e-3, 2e-3, 3e-3], n)
+    steps[200] = 0.05  # a gap longer than the observer's time constant
+    cfg = DynamicsConfig()
+    on = WrenchEstimator(model, pay, dynamics=cfg, friction=fr).online()
+    out = np.array([on.update(q[i], dq[i], tau[i], dt=steps[i]) for i in range(n)])
+    ref = _reference_online(model, pay, fr, cfg.observer_gain, q, dq, tau, steps)
+    np.testing.assert_allclose(out, ref, atol=1e-8)
+    # back on the nominal period, the same as a fresh estimator told the period each sample
+    on2 = WrenchEstimator(model, pay, dynamics=cfg, friction=fr).online()
+    on.reset()
+    a = np.array([on.update(q[i], dq[i], tau[i]) for i in range(50)])
+    b = np.array([on2.update(q[i], dq[i], tau[i], dt=DT) for i in range(50)])
+    np.testing.assert_allclose(a, b, atol=1e-12)
+    with pytest.raises(ValueError, match=r"shape \(7,\)"):
+        on.update(q[0][:6], dq[0], tau[0])
+
+
 def test_paper_estimator_repeats_the_session_bias_stage(model):
     _, q, dq, qdd = _trajectory(200)
     tau = _link_torque(model, None, q, dq, qdd, np.zeros((200, 6)))

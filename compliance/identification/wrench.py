@@ -27,7 +27,6 @@ from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
-from scipy.linalg.lapack import dposv
 from scipy.signal import lfilter
 
 from compliance.identification.dynamics import (
@@ -38,6 +37,7 @@ from compliance.identification.dynamics import (
     payload_model,
     rnea_acceleration,
 )
+from compliance.identification import online_kernel as _kernel
 from compliance.identification.payload import PayloadEstimate
 from compliance.robot_model import N_JOINTS, Fr3Model
 
@@ -492,8 +492,10 @@ class OnlineWrenchEstimator:
     ``update(q, dq, tau_J)`` returns the final stage (6,) for that sample: the same numbers as the
     offline :meth:`WrenchEstimator.estimate` over the same sequence (tested). The session bias is
     ``bias`` or, when None, set later with :meth:`set_bias`: the mean of :meth:`update`'s output over
-    an initial hold while no bias was set, as the offline estimate defines it. Only the ``"observer"`` dynamics run online (``"rnea"``'s acceleration
-    filter is the rejected alternative).
+    an initial hold while no bias was set, as the offline estimate defines it. Only the ``"observer"``
+    dynamics run online (``"rnea"``'s acceleration filter is the rejected alternative). A sample
+    costs four pinocchio calls and one compiled kernel (:mod:`~compliance.identification.online_kernel`)
+    for the filters, the damped pseudo-inverse and the stage mix; RFF, where selected, stays numpy.
     """
 
     def __init__(self, estimator: WrenchEstimator, bias: np.ndarray | None = None) -> None:
@@ -526,30 +528,38 @@ class OnlineWrenchEstimator:
             self._rff_coef = np.sqrt(2.0 / rff.n_features) * rff.coef_ * ax
             self._rff_intercept = rff.intercept_ * ax
             self._x = np.empty(2 * N_JOINTS)
+        # the per-sample arithmetic runs compiled (online_kernel): its state and settings live in
+        # preallocated arrays, so a sample costs the pinocchio calls and one kernel call
+        self._st = np.zeros((6, N_JOINTS))
+        self._par = np.zeros(9)
+        self._par[_kernel.P_MU2] = self._mu2
+        self._par[_kernel.P_DYN] = float(self._dyn_on)
+        self._par[_kernel.P_FRIC] = float(self._fric_on)
+        self._fric = np.zeros((2, N_JOINTS))
+        self._mix = np.zeros((6, 3))
+        self._out = np.zeros((2, 6))
+        self._nodyn = (np.zeros((N_JOINTS, N_JOINTS)), np.zeros(N_JOINTS))  # C and p without a dynamics stage
+        self._custom_step = False  # par holds another period than the configured one
         if dyn is not None:
-            self._k, self._k_dt, self._a = dyn.observer_gain, dyn.observer_gain * dyn.dt, 1.0 - dyn.observer_gain * dyn.dt
-            self._dt = dyn.dt
-        self._B = np.zeros((N_JOINTS, 1 + self._dyn_on + self._fric_on), order="F")
-        # column views: payload-stage torque, observer residual r, filtered friction torque
-        self._B0 = self._B[:, 0]
-        self._B1 = self._B[:, 1] if self._dyn_on else None
-        self._B2 = self._B[:, 2] if self._fric_on else None
-        self._mu2I = self._mu2 * np.eye(6)
+            self._k, self._dt = dyn.observer_gain, dyn.dt
+            self._nominal = (1.0 - self._k * self._dt, self._k * self._dt, self._dt)
+            self._par[_kernel.P_K] = self._k
+            self._par[_kernel.P_A], self._par[_kernel.P_KDT], self._par[_kernel.P_STEP] = self._nominal
         if self._dyn_on:
             ad = self._ax["dynamics"]
-            mix = [1.0 - ad, ad] + ([-self._ax["friction"]] if self._fric_on else [])
-            self._stage_mix = np.stack(mix, axis=1)  # (6, stages) weights of the columns of W
-            self._ones_stages = np.ones(len(mix))
+            self._mix[:, 0], self._mix[:, 1] = 1.0 - ad, ad  # per wrench axis: payload or dynamics stage
+            if self._fric_on:
+                self._mix[:, 2] = -self._ax["friction"]  # minus friction where selected
         if self._fric_on:
             fr = estimator.friction
-            self._f_visc = np.asarray(fr.viscous, float)
-            self._f_coul = np.asarray(fr.coulomb, float)
-            self._f_inv_vs = 1.0 / float(fr.v_smooth)
+            self._fric[0], self._fric[1] = fr.viscous, fr.coulomb
+            self._par[_kernel.P_INV_VS] = 1.0 / float(fr.v_smooth)
         self.reset()
 
     def reset(self) -> None:
         """Start again at rest (the next sample initialises the observer)."""
-        self._u_prev = self._p_prev = self._tf_prev = None
+        self._st[:] = 0.0
+        self._par[_kernel.P_FIRST] = 1.0
         self.payload_stage = np.zeros(6)
         self.n = 0
 
@@ -564,57 +574,32 @@ class OnlineWrenchEstimator:
         """
         q = np.asarray(q, float)
         dq = np.asarray(dq, float)
+        tau_J = np.asarray(tau_J, float)
+        if q.shape != (N_JOINTS,) or dq.shape != (N_JOINTS,) or tau_J.shape != (N_JOINTS,):
+            raise ValueError(f"OnlineWrenchEstimator.update: expected q, dq, tau_J of shape ({N_JOINTS},), "
+                             f"found {q.shape}, {dq.shape}, {tau_J.shape}")
         # one pinocchio model holds the arm and the payload (a point mass): its gravity torque is the
         # nominal one plus the payload's, as the offline payload stage subtracts
-        pm, pd = self._pm, self._pd
+        pm, pd, par = self._pm, self._pd, self._par
         g = pin.computeGeneralizedGravity(pm, pd, q)
         Jt = pin.computeFrameJacobian(pm, pd, q, self._tcp, self._lwa)
-        # the stages' joint torques go straight into the columns of B (in place: no copies per sample)
-        B, B0, B1, B2 = self._B, self._B0, self._B1, self._B2
-        np.subtract(tau_J, g, out=B0)  # payload stage
         if self._dyn_on:
-            u = dq.dot(pin.computeCoriolisMatrix(pm, pd, q, dq))  # C^T dq
-            u += B0
+            C = pin.computeCoriolisMatrix(pm, pd, q, dq)
             p = pin.rnea(self._pm_nog, self._pd_nog, q, self._zero, dq)  # M dq (gravity-free copy of the model)
-            if dt is None:
-                a, k_dt, step = self._a, self._k_dt, self._dt
-            else:
+            if dt is not None:
                 step = min(float(dt), 0.5 / self._k)  # a long gap: the filter settles, never overshoots
-                a, k_dt = 1.0 - self._k * step, self._k * step
-            first = self._u_prev is None
-            if first:
-                B1[:] = u  # at rest: r_0 = u_0
-            else:  # r = a r + K (dt u_prev - (p - p_prev))
-                d = self._p_prev - p
-                d += step * self._u_prev
-                d *= self._k
-                B1 *= a
-                B1 += d
-            self._u_prev, self._p_prev = u, p
-            if self._fric_on:
-                tf = self._f_visc * dq  # JointFriction.torque
-                tf += self._f_coul * np.tanh(dq * self._f_inv_vs)
-                if first:
-                    B2[:] = tf
-                else:
-                    B2 *= a
-                    B2 += k_dt * self._tf_prev
-                self._tf_prev = tf
-        # one solve for every torque: the damped pseudo-inverse applied to each column
-        # (J J^T + mu^2 I is SPD: a direct LAPACK Cholesky solve, without numpy's per-call overhead)
-        # ndarray.dot: half the call cost of @ on these small shapes
-        JJt = Jt.dot(Jt.T)
-        JJt += self._mu2I
-        JB = Jt.dot(B)
-        _, W, info = dposv(JJt, JB)
-        if info != 0:
-            W = np.linalg.solve(JJt, JB)
-        self.payload_stage = W[:, 0]
-        if self._dyn_on:
-            # per wrench axis: payload stage or dynamics stage, minus friction where selected
-            w = (W * self._stage_mix).dot(self._ones_stages) - self.bias  # row sums (dot: cheaper than sum)
+                par[_kernel.P_A], par[_kernel.P_KDT], par[_kernel.P_STEP] = 1.0 - self._k * step, self._k * step, step
+                self._custom_step = True
+            elif self._custom_step:
+                par[_kernel.P_A], par[_kernel.P_KDT], par[_kernel.P_STEP] = self._nominal
+                self._custom_step = False
         else:
-            w = W[:, 0] - self.bias
+            C, p = self._nodyn
+        out = self._out
+        _kernel.online_step(Jt, C, p, tau_J, g, dq, self._st, par, self._fric, self._mix, self.bias, out)
+        par[_kernel.P_FIRST] = 0.0
+        self.payload_stage = out[1].copy()
+        w = out[0].copy()
         if self._rff_on:
             x = self._x
             x[:N_JOINTS] = q

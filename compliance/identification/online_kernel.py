@@ -1,0 +1,109 @@
+"""The per-sample arithmetic of :class:`~compliance.identification.wrench.OnlineWrenchEstimator`,
+compiled: one call per 1 kHz sample instead of about twenty numpy calls.
+
+At these sizes (7 joints, a 6x6 solve) numpy's per-call overhead, not the arithmetic, sets the cost;
+pinocchio's calls stay outside. The compiled code is cached on disk next to this file (numba's
+``cache=True``), so only the first process on a machine pays the compilation (a few seconds).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+#: Rows of the state array ``st`` (6, 7): the three torque columns the solve maps to wrenches
+#: (payload stage, observer residual r, filtered friction torque), then the previous sample's
+#: observer input u, momentum p and friction torque.
+ST_B0, ST_B1, ST_B2, ST_U_PREV, ST_P_PREV, ST_TF_PREV = range(6)
+#: Entries of the scalar array ``par``: observer factor a = 1 - K dt, K, K dt, dt, first sample
+#: (1.0 or 0.0), mu^2 of the damped pseudo-inverse, 1 / v_smooth of the friction's tanh, stage
+#: switches (dynamics, friction; 1.0 or 0.0).
+P_A, P_K, P_KDT, P_STEP, P_FIRST, P_MU2, P_INV_VS, P_DYN, P_FRIC = range(9)
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def online_step(Jt, C, p, tau_J, g, dq, st, par, fric, mix, bias, out):  # pragma: no cover - compiled
+    """One sample: update the observer and friction filters in ``st`` and write the final wrench
+    into ``out[0]`` and the payload stage into ``out[1]`` ((2, 6) N, N m).
+
+    ``Jt`` (6, 7) TCP Jacobian (local world aligned), ``C`` (7, 7) Coriolis matrix, ``p`` (7,) the
+    momentum M dq, ``tau_J`` (7,) measured torque, ``g`` (7,) gravity and payload torque, ``dq``
+    (7,) rad/s; ``fric`` (2, 7) viscous and Coulomb coefficients; ``mix`` (6, 3) the weight of each
+    torque column in each wrench axis; ``bias`` (6,) the session bias.
+    """
+    n = 7
+    dyn = par[P_DYN] != 0.0
+    frc = par[P_FRIC] != 0.0
+    first = par[P_FIRST] != 0.0
+    a, k, k_dt, step = par[P_A], par[P_K], par[P_KDT], par[P_STEP]
+    for j in range(n):
+        st[ST_B0, j] = tau_J[j] - g[j]
+    ncol = 1
+    if dyn:
+        ncol = 2
+        for j in range(n):
+            s = 0.0
+            for i in range(n):
+                s += dq[i] * C[i, j]  # (C^T dq)_j
+            u = s + st[ST_B0, j]
+            if first:
+                st[ST_B1, j] = u  # at rest: r_0 = u_0
+            else:  # r = a r + K (dt u_prev - (p - p_prev))
+                st[ST_B1, j] = a * st[ST_B1, j] + k * ((st[ST_P_PREV, j] - p[j]) + step * st[ST_U_PREV, j])
+            st[ST_U_PREV, j] = u
+            st[ST_P_PREV, j] = p[j]
+        if frc:
+            ncol = 3
+            inv_vs = par[P_INV_VS]
+            for j in range(n):
+                tf = fric[0, j] * dq[j] + fric[1, j] * np.tanh(dq[j] * inv_vs)
+                if first:
+                    st[ST_B2, j] = tf
+                else:
+                    st[ST_B2, j] = a * st[ST_B2, j] + k_dt * st[ST_TF_PREV, j]
+                st[ST_TF_PREV, j] = tf
+    # W = (J J^T + mu^2 I)^-1 J B: Cholesky of the SPD 6x6, then two triangular solves per column
+    L = np.empty((6, 6))
+    for r in range(6):
+        for c in range(r + 1):
+            s = 0.0
+            for j in range(n):
+                s += Jt[r, j] * Jt[c, j]
+            if r == c:
+                s += par[P_MU2]
+            L[r, c] = s
+    for c in range(6):
+        s = L[c, c]
+        for m in range(c):
+            s -= L[c, m] * L[c, m]
+        d = np.sqrt(s)
+        L[c, c] = d
+        for r in range(c + 1, 6):
+            s = L[r, c]
+            for m in range(c):
+                s -= L[r, m] * L[c, m]
+            L[r, c] = s / d
+    W = np.empty((6, 3))
+    for col in range(ncol):
+        y = np.empty(6)
+        for r in range(6):
+            s = 0.0
+            for j in range(n):
+                s += Jt[r, j] * st[col, j]
+            for m in range(r):
+                s -= L[r, m] * y[m]
+            y[r] = s / L[r, r]
+        for r in range(5, -1, -1):
+            s = y[r]
+            for m in range(r + 1, 6):
+                s -= L[m, r] * W[m, col]
+            W[r, col] = s / L[r, r]
+    for r in range(6):
+        out[1, r] = W[r, 0]
+        if dyn:
+            s = 0.0
+            for col in range(ncol):
+                s += W[r, col] * mix[r, col]
+            out[0, r] = s - bias[r]
+        else:
+            out[0, r] = W[r, 0] - bias[r]
