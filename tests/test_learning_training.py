@@ -290,3 +290,65 @@ def test_x_eq_history_gathers_past_leader_positions_and_reaches_inference(datase
     assert np.isfinite(a).all() and not np.array_equal(a, b)  # the history is read
     with pytest.raises(ValueError, match=r"expected shape \(B, 2, 3\)"):
         pred.predict(*args, noise=noise, x_eq_history=np.zeros((3, 3)))
+
+
+def _nearest_fill_by_search(log_k, mask, episode):
+    """Brute force: for each row and axis, scan its episode for the closest masked-in row."""
+    out = np.zeros_like(log_k)
+    for i in range(len(log_k)):
+        same = np.flatnonzero(episode == episode[i])
+        for a in range(log_k.shape[1]):
+            cand = [j for j in same if mask[j, a]]
+            if cand:
+                j = min(cand, key=lambda j: (abs(j - i), j))  # the earlier of two equally near
+                out[i, a] = log_k[j, a]
+    return out
+
+
+def test_nearest_label_fill_matches_a_brute_force_search():
+    from compliance.learning.frame_cache import nearest_label_fill
+
+    rng = np.random.default_rng(0)
+    episode = np.repeat([0, 1, 2], [40, 25, 31])
+    log_k = rng.normal(size=(96, 6)).astype(np.float32)
+    mask = rng.random((96, 6)) < 0.3
+    mask[40:65, 4] = False  # an axis episode 1 never identifies: the masked mean, 0
+    mask[[10, 12], 1] = True  # a row exactly between two labels takes the earlier one
+    mask[11, 1] = False
+    got = nearest_label_fill(log_k, mask, episode)
+    np.testing.assert_array_equal(got, _nearest_fill_by_search(log_k, mask, episode))
+    assert np.all(got[40:65, 4] == 0.0)
+    np.testing.assert_array_equal(got[mask], log_k[mask])  # labelled entries are their own fill
+    with pytest.raises(ValueError, match=r"expected log_k \(N, A\)"):
+        nearest_label_fill(log_k, mask[:5], episode)
+
+
+def test_nearest_fill_reaches_the_cache_batches_and_the_flow_targets(dataset):
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+
+    from compliance.learning.frame_cache import FrameFeatureCache, nearest_label_fill
+    from compliance.learning.policies.modeling_compliance_smolvla import LOG_K_FILL_KEY
+    from compliance.learning.training import build_policy, training_stats
+
+    eps, root = dataset
+    meta = LeRobotDatasetMetadata(REPO, root=root)
+    over = {"unlabelled_log_k_weight": 0.5, "unlabelled_log_k_fill": "nearest"}
+    _, policy, pre, _ = build_policy("compliance_smolvla", meta, training_stats(meta, root), "cpu", over)
+    ds = open_dataset(root, REPO, episodes=[0, 2])
+    cache = FrameFeatureCache(ds, policy, pre, 32, "cpu", decode_batch=16)
+    rows = [0, 10, 40, 79]
+    batch = cache.batch(rows)
+    ep = torch.cat([torch.full((len(eps[0].action),), 0), torch.full((len(eps[2].action),), 2)]).numpy()
+    fill = nearest_label_fill(cache.action[:, 6:12].numpy(), cache.mask.numpy(), ep)
+    chunk = torch.tensor([[min(r + j, (39 if r < 40 else 79)) for j in range(32)] for r in rows])
+    torch.testing.assert_close(batch[LOG_K_FILL_KEY], torch.from_numpy(fill)[chunk], rtol=0, atol=0)
+    target = policy._flow_targets(batch)[..., 6:12]
+    mask = batch["action.log_k_mask"].bool()
+    torch.testing.assert_close(target[mask], batch["action"][..., 6:12][mask])
+    torch.testing.assert_close(target[~mask], batch[LOG_K_FILL_KEY][~mask])
+    assert (~mask).any() and not torch.all(target[~mask] == 0)
+    del batch[LOG_K_FILL_KEY]
+    with pytest.raises(KeyError, match="needs the fill targets"):
+        policy._flow_targets(batch)
+    with pytest.raises(ValueError, match="needs unlabelled_log_k_weight > 0"):
+        build_policy("compliance_smolvla", meta, training_stats(meta, root), "cpu", {"unlabelled_log_k_fill": "nearest"})

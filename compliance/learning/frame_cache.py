@@ -13,7 +13,9 @@ the vision tower; here that happens once per frame, and a step gathers tensors.
   state (N, 20) normalised, force (N, 20, 6) raw N | N m, action (N, 12) normalised, mask (N, 6)
 and builds batches equal to what ``prepare_batch`` makes of the chunked dataset's items:
 ``action`` (B, H, 12) and ``action.log_k_mask`` (B, H, 6) repeat the episode's last frame past its
-end, flagged in ``action_is_pad`` (B, H), as lerobot's ``delta_timestamps`` query does.
+end, flagged in ``action_is_pad`` (B, H), as lerobot's ``delta_timestamps`` query does. Under the
+policy's ``unlabelled_log_k_fill`` "nearest" it also holds the fill targets of the masked-out log K
+entries (:func:`nearest_label_fill`) and gives them as ``action.log_k_fill`` (B, H, 6).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from .policies.modeling_compliance_smolvla import (
     IMAGE_PAD_KEY,
     LANG_EMBS_KEY,
     LANG_PAD_KEY,
+    LOG_K_FILL_KEY,
     X_EQ_HISTORY_KEY,
 )
 
@@ -145,6 +148,10 @@ class FrameFeatureCache:
         self.image_pad = torch.cat(image_pad)
         self.state, self.force = torch.cat(state), torch.cat(force)
         self.action, self.mask = torch.cat(action), torch.cat(mask)
+        self.log_k_fill = None
+        if getattr(policy.config, "unlabelled_log_k_fill", "masked_mean") == "nearest":
+            fill = nearest_label_fill(self.action[:, 6:12].numpy(), self.mask.numpy().astype(bool), episode.numpy())
+            self.log_k_fill = torch.from_numpy(fill).to(self.action.dtype)
         # Instruction tokens per task, right-padded with masked zeros to one length.
         width = max(v[0].shape[0] for v in lang.values())
         dim = next(iter(lang.values()))[0].shape[1]
@@ -180,7 +187,7 @@ class FrameFeatureCache:
         """Host memory held by the cache, bytes."""
         tensors = (self.image_embs, self.image_pad, self.lang_embs, self.lang_pad, self.state, self.force,
                    self.action, self.mask, self.abs_index, self.ep_start, self.ep_end, self.row_offset,
-                   self.task_index, self.x_eq_pos)
+                   self.task_index, self.x_eq_pos) + ((self.log_k_fill,) if self.log_k_fill is not None else ())
         return int(sum(t.numel() * t.element_size() for t in tensors))
 
     def batch(self, rows: Sequence[int] | Tensor) -> dict[str, Tensor]:
@@ -202,6 +209,8 @@ class FrameFeatureCache:
             past = torch.maximum(self.abs_index[rows, None] - torch.tensor(self.history)[None, :],
                                  self.ep_start[rows, None])
             out[X_EQ_HISTORY_KEY] = self.x_eq_pos[past + self.row_offset[rows, None]].to(dev)
+        if self.log_k_fill is not None:
+            out[LOG_K_FILL_KEY] = self.log_k_fill[chunk_rows].to(dev)
         return out | {
             STATE_KEY: self.state[rows].to(dev),
             FORCE_KEY: self.force[rows].to(dev),
@@ -213,6 +222,34 @@ class FrameFeatureCache:
             LANG_EMBS_KEY: self.lang_embs[task].to(dev),
             LANG_PAD_KEY: self.lang_pad[task].to(dev),
         }
+
+
+def nearest_label_fill(log_k: np.ndarray, mask: np.ndarray, episode: np.ndarray) -> np.ndarray:
+    """Per row and axis, the masked-in label of the same episode nearest in time (the earlier of
+    two equally near); 0, the normalised masked mean, on an axis the episode never identifies.
+
+    log_k (N, 6) normalised labels, mask (N, 6) bool, episode (N,) episode index; each episode's
+    rows contiguous and in time order, as the dataset stores them. Returns (N, 6) float32.
+    """
+    log_k = np.asarray(log_k, np.float32)
+    mask = np.asarray(mask, bool)
+    episode = np.asarray(episode)
+    if log_k.ndim != 2 or mask.shape != log_k.shape or episode.shape != log_k.shape[:1]:
+        raise ValueError(f"nearest_label_fill: expected log_k (N, A), mask (N, A), episode (N,), found "
+                         f"{log_k.shape}, {mask.shape}, {episode.shape}")
+    out = np.zeros_like(log_k)
+    bounds = np.flatnonzero(np.diff(episode)) + 1
+    for lo, hi in zip(np.r_[0, bounds], np.r_[bounds, len(episode)]):
+        for a in range(log_k.shape[1]):
+            have = np.flatnonzero(mask[lo:hi, a])
+            if have.size == 0:
+                continue
+            t = np.arange(hi - lo)
+            right = np.clip(np.searchsorted(have, t), 0, have.size - 1)
+            left = np.clip(right - 1, 0, have.size - 1)
+            pick = np.where(np.abs(t - have[left]) <= np.abs(have[right] - t), have[left], have[right])
+            out[lo:hi, a] = log_k[lo + pick, a]
+    return out
 
 
 def evenly_spaced_rows(n: int, k: int) -> np.ndarray:

@@ -34,7 +34,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-state", action="store_true",
                    help="hide the whole state [q, dq, x_f] (images, force history and instruction only)")
     p.add_argument("--unlabelled-log-k-weight", type=float, default=None,
-                   help="loss weight of the masked-out log K entries toward the masked mean (default 0)")
+                   help="loss weight of the masked-out log K entries toward their fill (default 0)")
+    p.add_argument("--unlabelled-log-k-fill", default=None, choices=("masked_mean", "nearest"),
+                   help="the fill: the masked mean (default) or the episode's nearest masked-in label in time")
     p.add_argument("--x-eq-history", default=None,
                    help="comma-separated past action steps whose x_eq positions the policy reads (e.g. 1,4)")
     p.add_argument("--steps", type=int, default=None, help="override the profile's step count")
@@ -56,6 +58,8 @@ def main(argv: list[str] | None = None) -> int:
         overrides = {**(overrides or {}), "state_velocity": False}
     if args.unlabelled_log_k_weight is not None:
         overrides = {**(overrides or {}), "unlabelled_log_k_weight": args.unlabelled_log_k_weight}
+    if args.unlabelled_log_k_fill is not None:
+        overrides = {**(overrides or {}), "unlabelled_log_k_fill": args.unlabelled_log_k_fill}
     if args.no_state:
         overrides = {**(overrides or {}), "state_proprio": False}
 

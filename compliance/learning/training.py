@@ -570,6 +570,9 @@ def _train(config: TrainConfig, prof: TrainProfile, log_fn: Callable[[str], None
     if cache is None and cfg.x_eq_history:
         raise ValueError(f"x_eq_history {list(cfg.x_eq_history)}: needs the feature cache (it gathers the past "
                          "x_eq from the cached frames); train with feature_cache on")
+    if cache is None and getattr(cfg, "unlabelled_log_k_fill", "masked_mean") != "masked_mean":
+        raise ValueError(f"unlabelled_log_k_fill {cfg.unlabelled_log_k_fill!r}: needs the feature cache (it builds "
+                         "the fill targets per episode); train with feature_cache on")
     train_batches = _Batches(dataset, cache, pre, dev, prof.num_workers)
     val = None
     if config.val_episodes and main:

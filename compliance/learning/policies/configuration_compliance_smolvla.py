@@ -16,6 +16,7 @@ from ..backbone import TinySmolVLMSpec, resolve_backbone
 FIXED_STIFFNESS = [300.0, 300.0, 300.0, 20.0, 20.0, 20.0]  # N/m, N m/rad (Fixed-K baseline)
 LOG_K_OUTPUTS = ("flow", "head", "none")
 ACTION_FRAMES = ("absolute", "relative")
+LOG_K_FILLS = ("masked_mean", "nearest")
 
 
 @PreTrainedConfig.register_subclass("compliance_smolvla")
@@ -39,6 +40,12 @@ class ComplianceSmolVLAConfig(SmolVLAConfig):
     unlabelled_log_k_weight: weight in the log K loss of the masked-out entries, whose target is the
       masked mean (the normalised 0 they are filled with); 0, the paper's: they carry no loss, and the
       network's K there is whatever it extrapolates (measured: about 57 N/m for K_x, near the floor).
+    unlabelled_log_k_fill: the target of those masked-out entries: "masked_mean" (the dataset's
+      masked mean) or "nearest" (the nearest masked-in label of the same episode and axis in time;
+      the masked mean on an axis the episode never identifies). A deliberate departure from the
+      paper, which never imputes a label: an unidentified frame in contact (the still press, a
+      stroke reversal) keeps the stiffness the operator showed just before or after it. Needs the
+      feature cache and a weight above 0.
     log_k_output: "flow" (log K decoded through the shared flow target), "head" (linear head on the
       suffix features), "none" (pose only; K from ``stiffness_source``).
     force_dropout_p: probability of zeroing the force token in training; wrench_bias_max: the
@@ -62,6 +69,7 @@ class ComplianceSmolVLAConfig(SmolVLAConfig):
     state_velocity: bool = True
     state_proprio: bool = True
     unlabelled_log_k_weight: float = 0.0
+    unlabelled_log_k_fill: str = "masked_mean"
     x_eq_history: list[int] = field(default_factory=list)
     log_k_output: str = "flow"
     force_history_len: int = 20
@@ -92,6 +100,11 @@ class ComplianceSmolVLAConfig(SmolVLAConfig):
             raise ValueError(f"action_frame: expected one of {ACTION_FRAMES}, found {self.action_frame!r}")
         if not (0.0 <= self.unlabelled_log_k_weight <= 1.0):
             raise ValueError(f"unlabelled_log_k_weight: expected a weight in [0, 1], found {self.unlabelled_log_k_weight}")
+        if self.unlabelled_log_k_fill not in LOG_K_FILLS:
+            raise ValueError(f"unlabelled_log_k_fill: expected one of {LOG_K_FILLS}, found {self.unlabelled_log_k_fill!r}")
+        if self.unlabelled_log_k_fill != "masked_mean" and self.unlabelled_log_k_weight == 0.0:
+            raise ValueError(f"unlabelled_log_k_fill {self.unlabelled_log_k_fill!r}: needs unlabelled_log_k_weight > 0 "
+                             "(at 0 the masked-out entries carry no loss, whatever their target)")
         if not self.state_proprio and self.action_frame == "relative":
             raise ValueError("state_proprio: False needs action_frame 'absolute' (relative positions are anchored "
                              "to the TCP position the state carries)")

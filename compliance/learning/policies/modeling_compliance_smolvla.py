@@ -46,6 +46,9 @@ STATE_TCP_POS = slice(14, 17)  # x_f position in observation.state [q, dq, x_f]
 STATE_JOINT_VEL = slice(7, 14)  # dq in observation.state
 #: (B, n, 3) m, base frame: the commanded x_eq positions ``x_eq_history`` action steps before the query.
 X_EQ_HISTORY_KEY = "observation.x_eq_history"
+#: (B, H, 6) normalised: the target of the masked-out log K entries under ``unlabelled_log_k_fill``
+#: "nearest" (the feature cache builds it); absent: the masked mean, 0.
+LOG_K_FILL_KEY = "action.log_k_fill"
 
 
 def masked_huber(pred: Tensor, target: Tensor, mask: Tensor, delta: float) -> Tensor:
@@ -357,15 +360,26 @@ class _CompliancePolicyBase(SmolVLAPolicy):
     def _flow_targets(self, batch: dict[str, Tensor]) -> Tensor:
         """Flow-matching targets (B, H, max_action_dim): normalised [x_eq, log K] (or x_eq only), padded.
 
-        Masked-out log K entries carry no label; they are set to 0, the normalised masked mean, so
-        that whatever filler the dataset holds never enters the noisy input x_t. Positions are relative
-        to the query's TCP position where the config says so (:meth:`to_relative`).
+        Masked-out log K entries carry no label; they are set to 0, the normalised masked mean (or
+        to the batch's ``LOG_K_FILL_KEY``, :meth:`log_k_target`), so that whatever filler the dataset
+        holds never enters the noisy input x_t. Positions are relative to the query's TCP position
+        where the config says so (:meth:`to_relative`).
         """
         actions = self.to_relative(batch[ACTION][..., : self.config.flow_action_dim], self.tcp_position(batch))
         if self.config.flow_action_dim == 12 and MASK_KEY in batch:
-            mask = batch[MASK_KEY].to(torch.bool)
-            actions = torch.cat([actions[..., X_EQ], actions[..., LOG_K].masked_fill(~mask, 0.0)], dim=-1)
+            actions = torch.cat([actions[..., X_EQ], self.log_k_target(batch, actions[..., LOG_K])], dim=-1)
         return pad_vector(actions, self.config.max_action_dim)
+
+    def log_k_target(self, batch: dict[str, Tensor], log_k: Tensor) -> Tensor:
+        """``log_k`` (B, H, 6) normalised with its masked-out entries replaced by their fill: the
+        masked mean (0), or under ``unlabelled_log_k_fill`` "nearest" the batch's ``LOG_K_FILL_KEY``."""
+        mask = batch[MASK_KEY].to(torch.bool)
+        if self.config.unlabelled_log_k_fill == "masked_mean":
+            return log_k.masked_fill(~mask, 0.0)
+        if LOG_K_FILL_KEY not in batch:
+            raise KeyError(f"batch[{LOG_K_FILL_KEY!r}]: unlabelled_log_k_fill {self.config.unlabelled_log_k_fill!r} "
+                           "needs the fill targets the feature cache builds (train with the feature cache)")
+        return torch.where(mask, log_k, batch[LOG_K_FILL_KEY].to(log_k.dtype))
 
     # ----- training -----------------------------------------------------------------------------
     def forward(self, batch: dict[str, Tensor], noise=None, time=None, reduction: str = "mean"):
@@ -395,11 +409,11 @@ class _CompliancePolicyBase(SmolVLAPolicy):
             if self.config.log_k_output == "flow":
                 pred, target = v_t[..., LOG_K], u_t[..., LOG_K]
             else:
-                pred, target = self.model.log_k_head(feats), batch[ACTION][..., LOG_K].masked_fill(~mask, 0.0)
+                pred, target = self.model.log_k_head(feats), self.log_k_target(batch, batch[ACTION][..., LOG_K])
             # masked_huber, with the per-element terms kept for the per-sample losses.
             m = mask.to(pred.dtype)
             wu = self.config.unlabelled_log_k_weight
-            if wu > 0:  # masked-out entries pulled toward the masked mean (their target is 0)
+            if wu > 0:  # masked-out entries pulled toward their fill (log_k_target)
                 m = m + wu * (~mask & valid[..., None]).to(pred.dtype)
             per = F.huber_loss(pred, target, reduction="none", delta=self.config.huber_delta) * m
             loss_k = per.sum() / m.sum().clamp_min(1.0)
