@@ -377,6 +377,19 @@ def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None 
     return 0
 
 
+def _six(text: str | None, option: str) -> list[float] | None:
+    """A comma-separated option of 6 numbers, or None."""
+    if text is None:
+        return None
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise SystemExit(f"{option}: expected 6 comma-separated numbers (x y z rx ry rz), found {text!r}") from None
+    if len(vals) != 6:
+        raise SystemExit(f"{option}: expected 6 comma-separated numbers (x y z rx ry rz), found {len(vals)}: {text!r}")
+    return vals
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m pipelines.cli", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -407,22 +420,63 @@ def main(argv: list[str] | None = None) -> int:
                         "instance's estimator and protocol: task and pose figures (stalls, lead, strokes)")
     ro.add_argument("--checkpoint", required=True, type=Path,
                     help="a pretrained_model folder, or a training run's folder (data/policies/ours-seed0: its best checkpoint)")
-    ro.add_argument("--cell", default="left-firmly", help="referent-manner (left|right)-(firmly|normally)")
+    ro.add_argument("--cell", default="left-firmly",
+                    help="referent-manner (left|right)-(firmly|normally), or all: the evaluation's cells and seeds")
     ro.add_argument("--seed", type=int, default=100)
     ro.add_argument("--ensemble-m", type=float, default=0.05, help="temporal ensembling weight decay m")
     ro.add_argument("--weighting", default="newest", choices=("newest", "act"))
     ro.add_argument("--replan-every", type=int, default=3, help="query a chunk every this many executed steps")
     ro.add_argument("--fixed-noise", action="store_true",
                     help="one flow-matching start noise for the whole rollout (default: a fresh draw per query)")
-    ro.add_argument("--out", type=Path, default=None, help="keep the rollout's MCAP here")
+    ro.add_argument("--out", type=Path, default=None,
+                    help="keep the rollout's MCAP here (with --cell all: a folder, one MCAP per rollout)")
+    ro.add_argument("--repeats", type=int, default=4, help="with --cell all: rollouts per cell")
+    ro.add_argument("--csv", type=Path, default=None, help="with --cell all: write every rollout's figures here")
+    ro.add_argument("--stiffness-scale", default=None,
+                    help="6 comma-separated factors on the policy's K per contact-frame axis (a diagnostic; "
+                         "default: the policy's K)")
+    ro.add_argument("--stiffness-floor", default=None,
+                    help="6 comma-separated lower bounds on the policy's K, N/m x3, N m/rad x3 (0: none; a diagnostic)")
     args = parser.parse_args(argv)
     if args.command == "rollout":
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
-        from pipelines.try_rollout import run_checkpoint_rollout
+        from pipelines.try_rollout import evaluation_seeds, manner_summary, run_checkpoint_rollouts
 
-        fig = run_checkpoint_rollout(args.checkpoint, args.cell, args.seed, args.ensemble_m, args.weighting, args.out,
-                                     replan_every=args.replan_every, fixed_noise=args.fixed_noise)
-        print("\n".join(f"{k:22s} {v:.4g}" for k, v in fig.items()))
+        adjust = {"stiffness_scale": _six(args.stiffness_scale, "--stiffness-scale"),
+                  "stiffness_floor": _six(args.stiffness_floor, "--stiffness-floor")}
+        if args.cell != "all":
+            fig = run_checkpoint_rollouts(args.checkpoint, [(args.cell, args.seed)], args.ensemble_m, args.weighting,
+                                          args.out, replan_every=args.replan_every, fixed_noise=args.fixed_noise,
+                                          **adjust)[0]
+            print("\n".join(f"{k:22s} {v:.4g}" for k, v in fig.items()))
+            return 0
+        rows: list[dict] = []
+        cells = evaluation_seeds(args.repeats)
+
+        def report(i, cell, seed, fig):
+            rows.append({"cell": cell, "seed": seed, **fig})
+            print(f"[{i + 1}/{len(cells)}] {cell} seed {seed}: success {fig['success']:.0f}, removal "
+                  f"{fig['removal']:.2f}, grid {fig['grid_mean_removal']:.2f}, stalled {fig.get('stalled_frac', nan):.2f}, "
+                  f"K_x at the board {fig.get('board_k_x', nan):.0f} N/m, RMS force {fig['rms_est']:.2f} N", flush=True)
+            if args.csv is not None:
+                import pandas as pd
+
+                args.csv.parent.mkdir(parents=True, exist_ok=True)
+                tmp = args.csv.with_name(args.csv.name + ".tmp")
+                pd.DataFrame(rows).to_csv(tmp, index=False)
+                tmp.replace(args.csv)
+
+        nan = float("nan")
+        run_checkpoint_rollouts(args.checkpoint, cells, args.ensemble_m, args.weighting, args.out,
+                                replan_every=args.replan_every, fixed_noise=args.fixed_noise, on_result=report,
+                                **adjust)
+        s = manner_summary(rows)
+        print(f"\nsuccess {s['success']}/{s['n']}, removal {s['removal']:.3f}, grid removal {s['grid_mean_removal']:.3f}, "
+              f"stalled {s['stalled_frac']:.3f}, K_x at the board {s['board_k_x']:.1f} N/m")
+        for name in ("realized_force", "commanded_kx"):
+            c = s[name]
+            print(f"{name}: firmly {c['firmly']:.4g}, normally {c['normally']:.4g} (n {c['n_firmly']}, {c['n_normally']}), "
+                  f"d {c['d']:.3g}, p {c['p']:.3g}")
         return 0
     if args.command == "open-loop":
         os.environ.setdefault("HF_HUB_OFFLINE", "1")

@@ -5,6 +5,11 @@ ensembling setting, on one instruction cell and read its task and pose figures.
 
     python -m pipelines.cli rollout --checkpoint DIR [--cell left-firmly] [--seed 100]
         [--ensemble-m 0.05] [--weighting newest|act] [--replan-every 3] [--fixed-noise] [--out rollout.mcap]
+        [--stiffness-scale 3,3,1,1,1,1] [--stiffness-floor 300,300,0,0,0,0]
+    python -m pipelines.cli rollout --checkpoint DIR --cell all --repeats 4 [--csv rollouts.csv] ...
+
+``--cell all`` runs the evaluation's cells and rollout seeds (train seed 0), ``--repeats`` per cell,
+and ends with the success count and the manner contrasts of the realized force and commanded K_x.
 
 ``DIR`` is a ``pretrained_model`` folder (``data/policies/<policy>-seed<k>/checkpoints/<step>/pretrained_model``)
 or a training run's folder (``data/policies/ours-seed0``: its best checkpoint).
@@ -18,11 +23,11 @@ import shutil
 import tempfile
 from pathlib import Path
 
-__all__ = ["rollout_with_pose", "run_checkpoint_rollout"]
+__all__ = ["evaluation_seeds", "rollout_with_pose", "run_checkpoint_rollout", "run_checkpoint_rollouts"]
 
 #: Rollout metrics printed beside the pose figures.
 METRICS = ("success", "removal", "grid_mean_removal", "rms_est", "rms_true", "contact_frac_est", "contact_frac_true",
-           "false_contact_free")
+           "false_contact_free", "cmd_k_x")
 
 
 def rollout_with_pose(sim, policy_fn, *, referent: str, manner: str, seed: int, duration_s: float, config,
@@ -48,20 +53,68 @@ def rollout_with_pose(sim, policy_fn, *, referent: str, manner: str, seed: int, 
 
 def run_checkpoint_rollout(checkpoint: str | Path, cell: str = "left-firmly", seed: int = 100,
                            ensemble_m: float = 0.05, weighting: str = "newest", out: str | Path | None = None,
-                           replan_every: int = 3, fixed_noise: bool = False) -> dict:
+                           replan_every: int = 3, fixed_noise: bool = False, stiffness_scale=None,
+                           stiffness_floor=None) -> dict:
     """:func:`rollout_with_pose` of a checkpoint on one cell ("left-firmly", ...), with the identified
     estimator and contact frame of the instance at ``$DAGSTER_HOME`` (module docstring)."""
+    return run_checkpoint_rollouts(checkpoint, [(cell, seed)], ensemble_m, weighting, out, replan_every=replan_every,
+                                   fixed_noise=fixed_noise, stiffness_scale=stiffness_scale,
+                                   stiffness_floor=stiffness_floor)[0]
+
+
+def manner_summary(rows: list[dict]) -> dict:
+    """Over rollouts (dicts with ``cell`` and the figures): success count, mean removal and stall,
+    and the firmly-vs-normally contrasts of the realized force (``rms_est``, linear) and the
+    commanded K_x (``cmd_k_x``, on log K), as the evaluation tables compute them."""
+    import numpy as np
+
+    from compliance.identification.stats import contrast
+
+    firm = [r for r in rows if r["cell"].endswith("-firmly")]
+    normal = [r for r in rows if r["cell"].endswith("-normally")]
+
+    def col(rs, k):
+        return np.array([r[k] for r in rs if k in r and np.isfinite(r[k])], float)
+
+    out = {"n": len(rows), "success": int(sum(r.get("success", 0.0) >= 1.0 for r in rows))}
+    for k in ("removal", "grid_mean_removal", "stalled_frac", "board_k_x"):
+        v = col(rows, k)
+        out[k] = float(v.mean()) if v.size else float("nan")
+    out["realized_force"] = contrast(col(firm, "rms_est"), col(normal, "rms_est"), log=False)
+    out["commanded_kx"] = contrast(col(firm, "cmd_k_x"), col(normal, "cmd_k_x"), log=True)
+    return out
+
+
+def evaluation_seeds(repeats: int, train_seed: int = 0) -> list[tuple[str, int]]:
+    """The evaluation's (cell, rollout seed) pairs for ``repeats`` rollouts per cell, as
+    :func:`~compliance.evaluation.profiles.evaluation_cells` draws them for ``train_seed``."""
+    from compliance.evaluation.profiles import CELLS
+
+    if repeats < 1:
+        raise ValueError(f"repeats: expected >= 1, found {repeats}")
+    return [(f"{ref}-{man}", int(train_seed) * 1000 + ci * 100 + rep)
+            for ci, (ref, man) in enumerate(CELLS) for rep in range(repeats)]
+
+
+def run_checkpoint_rollouts(checkpoint: str | Path, cells: list[tuple[str, int]], ensemble_m: float = 0.05,
+                            weighting: str = "newest", out: str | Path | None = None, *, replan_every: int = 3,
+                            fixed_noise: bool = False, stiffness_scale=None, stiffness_floor=None,
+                            on_result=None) -> list[dict]:
+    """:func:`rollout_with_pose` of a checkpoint on each (cell, seed) of ``cells``, the policy, rig
+    and estimator loaded once; ``out`` keeps the MCAP of a single rollout, or is a folder for
+    several (``<cell>-r<seed>.mcap``). ``stiffness_scale`` / ``stiffness_floor``: see
+    :func:`~hardware.mujoco_fr3.evaluation.rollout.predictor_policy`. ``on_result(i, cell, seed,
+    figures)`` is called after each rollout."""
     import numpy as np
     from dagster import DagsterInstance
 
     from assets.evaluation import _best_contact_frame, _rollout_estimator, _simulated_rig
     from compliance.evaluation.profiles import PROFILES
     from compliance.learning.inference import ChunkPredictor
-    from hardware.mujoco_fr3.evaluation.rollout import FIXED_K, RolloutConfig, predictor_policy
+    from hardware.mujoco_fr3.evaluation.rollout import FIXED_K, RolloutConfig, _stiffness_adjustment, predictor_policy
     from pipelines.definitions import defs
     from resources.rig import MujocoRigResource
 
-    referent, _, manner = cell.partition("-")
     instance = DagsterInstance.get()
 
     def load(key: str):
@@ -72,8 +125,10 @@ def run_checkpoint_rollout(checkpoint: str | Path, cell: str = "left-firmly", se
                                f"first ({err})") from err
 
     protocol = load("evaluation_protocol")
-    if cell not in protocol["durations"]:
-        raise ValueError(f"cell: expected one of {sorted(protocol['durations'])}, found {cell!r}")
+    for cell, _ in cells:
+        if cell not in protocol["durations"]:
+            raise ValueError(f"cell: expected one of {sorted(protocol['durations'])}, found {cell!r}")
+    _stiffness_adjustment(stiffness_scale, stiffness_floor)  # bad settings fail before anything loads
     profile = PROFILES[protocol["profile"]]
     predictor = ChunkPredictor(checkpoint, device="cpu")
     cfg_k = predictor.config.execution_stiffness()
@@ -81,16 +136,26 @@ def run_checkpoint_rollout(checkpoint: str | Path, cell: str = "left-firmly", se
     config = RolloutConfig(bias_hold_s=profile.bias_hold_s, image_size=(profile.camera_size, profile.camera_size),
                            ensemble_m=float(ensemble_m), ensemble_weighting=weighting,
                            replan_every=int(replan_every))
+    results = []
     with sim, tempfile.TemporaryDirectory() as tmp:
         estimator = _rollout_estimator(sim, load("payload_calibration"), load("wrench_dynamics"), load("rff_bias_model"),
                                        load("free_space_noise_floor"))
-        path = Path(tmp) / "rollout.mcap"
-        figures = rollout_with_pose(sim, predictor_policy(predictor, seed=seed, fixed_noise=fixed_noise), referent=referent, manner=manner,
-                                    seed=seed, duration_s=float(protocol["durations"][cell]), config=config,
-                                    estimator=estimator, contact_frame=_best_contact_frame(load("contact_frames")),
-                                    mcap_path=path, constant_k=FIXED_K if cfg_k is None else np.asarray(cfg_k, float),
-                                    policy_name=str(predictor.config.type))
-        if out is not None:  # a complete recording only: moved into place once the rollout has ended
-            Path(out).parent.mkdir(parents=True, exist_ok=True)
-            shutil.move(str(path), str(out))
-        return figures
+        frame = _best_contact_frame(load("contact_frames"))
+        for i, (cell, seed) in enumerate(cells):
+            referent, _, manner = cell.partition("-")
+            path = Path(tmp) / f"{cell}-r{seed}.mcap"
+            policy = predictor_policy(predictor, seed=seed, fixed_noise=fixed_noise, stiffness_scale=stiffness_scale,
+                                      stiffness_floor=stiffness_floor)
+            figures = rollout_with_pose(sim, policy, referent=referent, manner=manner, seed=seed,
+                                        duration_s=float(protocol["durations"][cell]), config=config,
+                                        estimator=estimator, contact_frame=frame, mcap_path=path,
+                                        constant_k=FIXED_K if cfg_k is None else np.asarray(cfg_k, float),
+                                        policy_name=str(predictor.config.type))
+            if out is not None:  # a complete recording only: moved into place once the rollout has ended
+                dest = Path(out) if len(cells) == 1 else Path(out) / path.name
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                shutil.move(str(path), str(dest))
+            results.append(figures)
+            if on_result is not None:
+                on_result(i, cell, seed, figures)
+    return results

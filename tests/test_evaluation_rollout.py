@@ -212,6 +212,34 @@ def test_predictor_policy_noise_is_seeded_and_fixed_on_request(fixed):
     assert same == ([True, True] if fixed else [False, False])
 
 
+def test_predictor_policy_scales_and_floors_the_emitted_stiffness():
+    from types import SimpleNamespace
+
+    from hardware.mujoco_fr3.evaluation.rollout import predictor_policy
+
+    k = np.array([[100.0, 40.0, 600.0, 5.0, 6.0, 7.0], [250.0, 80.0, 500.0, 5.0, 6.0, 7.0]])
+
+    class Fake:
+        config = SimpleNamespace(chunk_size=2, max_action_dim=12)
+        history_offsets = ()
+
+        def predict(self, images, state, force, task, noise=None, x_eq_history=None):
+            return {"x_eq": np.zeros((2, 6)), "log_k": np.log(k)}
+
+    obs = {"images": {}, "state": None, "force_history": None, "task": "", "x_eq_steps": [np.zeros(3)]}
+    np.testing.assert_array_equal(predictor_policy(Fake())(obs)["log_k"], np.log(k))  # default: as emitted
+    got = np.exp(predictor_policy(Fake(), stiffness_scale=[3, 3, 1, 1, 1, 1])(obs)["log_k"])
+    np.testing.assert_allclose(got, k * [3, 3, 1, 1, 1, 1], rtol=1e-12)
+    got = np.exp(predictor_policy(Fake(), stiffness_floor=[300, 300, 0, 0, 0, 0])(obs)["log_k"])
+    np.testing.assert_allclose(got, [[300, 300, 600, 5, 6, 7], [300, 300, 500, 5, 6, 7]], rtol=1e-12)
+    got = np.exp(predictor_policy(Fake(), stiffness_scale=[2] + [1] * 5, stiffness_floor=[300] + [0] * 5)(obs)["log_k"])
+    np.testing.assert_allclose(got[:, 0], [300, 500], rtol=1e-12)  # the floor after the scale
+    with pytest.raises(ValueError, match="stiffness_scale: expected 6 finite factors > 0"):
+        predictor_policy(Fake(), stiffness_scale=[0, 1, 1, 1, 1, 1])
+    with pytest.raises(ValueError, match="stiffness_floor: expected 6 finite values >= 0"):
+        predictor_policy(Fake(), stiffness_floor=[300, 300])
+
+
 def test_rollout_metrics_count_false_contact_in_free_motion_only():
     from hardware.mujoco_fr3.evaluation import rollout_metrics
 
@@ -226,3 +254,27 @@ def test_rollout_metrics_count_false_contact_in_free_motion_only():
     assert m["cmd_k_x"] == pytest.approx(100.0)
     traces["f_true_norm"] = np.full(10, 3.0)  # never free: no free motion to judge
     assert np.isnan(rollout_metrics(traces)["false_contact_free"])
+
+
+def test_rollout_cli_cells_are_the_evaluations_and_summarise_by_manner():
+    from compliance.evaluation.profiles import PROFILES, evaluation_cells
+    from pipelines.cli import _six
+    from pipelines.try_rollout import evaluation_seeds, manner_summary
+
+    prof = PROFILES["repro"]
+    want = [(f"{c['referent']}-{c['manner']}", c["seed"]) for c in evaluation_cells(prof, ["ours"], [0], [])]
+    assert evaluation_seeds(prof.n_per_cell) == want
+    rows = [{"cell": "left-firmly", "success": 1.0, "removal": 0.6, "rms_est": 8.0, "cmd_k_x": 200.0},
+            {"cell": "right-firmly", "success": 0.0, "removal": 0.2, "rms_est": 6.0, "cmd_k_x": 50.0},
+            {"cell": "left-normally", "success": 1.0, "removal": 0.8, "rms_est": 5.0, "cmd_k_x": 100.0},
+            {"cell": "right-normally", "success": 0.0, "removal": 0.4, "rms_est": 3.0, "cmd_k_x": 25.0}]
+    s = manner_summary(rows)
+    assert s["n"] == 4 and s["success"] == 2 and s["removal"] == pytest.approx(0.5)
+    assert s["realized_force"]["firmly"] == pytest.approx(7.0) and s["realized_force"]["normally"] == pytest.approx(4.0)
+    assert s["realized_force"]["d"] == pytest.approx(3.0 / np.sqrt(2.0))  # pooled SD sqrt(2)
+    assert s["commanded_kx"]["firmly"] == pytest.approx(100.0) and s["commanded_kx"]["normally"] == pytest.approx(50.0)
+    assert _six("3,3,1,1,1,1", "--x") == [3, 3, 1, 1, 1, 1] and _six(None, "--x") is None
+    with pytest.raises(SystemExit, match="--stiffness-floor: expected 6 comma-separated numbers"):
+        _six("300,300", "--stiffness-floor")
+    with pytest.raises(ValueError, match="repeats: expected >= 1"):
+        evaluation_seeds(0)

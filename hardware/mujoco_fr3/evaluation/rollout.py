@@ -159,7 +159,8 @@ class RolloutResult:
 
 
 # -- policies -----------------------------------------------------------------------------------
-def predictor_policy(predictor, *, seed: int = 0, fixed_noise: bool = False) -> Callable[[Mapping], dict]:
+def predictor_policy(predictor, *, seed: int = 0, fixed_noise: bool = False, stiffness_scale=None,
+                     stiffness_floor=None) -> Callable[[Mapping], dict]:
     """Wrap a :class:`compliance.learning.inference.ChunkPredictor` as a rollout ``policy_fn``.
 
     The flow-matching start noise is drawn from a generator seeded with ``seed``, so a rollout is
@@ -167,6 +168,11 @@ def predictor_policy(predictor, *, seed: int = 0, fixed_noise: bool = False) -> 
     one draw for the whole rollout, so that successive chunks integrate the flow from the same
     start and, where the policy is multimodal, keep to one mode instead of the ensembling
     averaging chunks of different modes.
+
+    ``stiffness_scale`` (6,) multiplies and ``stiffness_floor`` (6,) N/m | N m/rad bounds from below
+    the stiffness the policy emits, per contact-frame axis (a diagnostic of the closed loop, not the
+    paper's protocol: None, the default, leaves the policy's K as it is; a floor of 0 bounds nothing).
+    The shaper's rate limit, bounds and energy tank still apply after it.
     """
     import torch
 
@@ -174,6 +180,7 @@ def predictor_policy(predictor, *, seed: int = 0, fixed_noise: bool = False) -> 
     cfg = predictor.config
     shape = (1, int(cfg.chunk_size), int(cfg.max_action_dim))
     first = torch.randn(shape, generator=gen) if fixed_noise else None
+    log_scale, log_floor = _stiffness_adjustment(stiffness_scale, stiffness_floor)
 
     offsets = predictor.history_offsets
 
@@ -183,10 +190,36 @@ def predictor_policy(predictor, *, seed: int = 0, fixed_noise: bool = False) -> 
         if offsets:  # the executed x_eq `o` action steps back; the start pose before the first steps
             steps = obs["x_eq_steps"]
             hist = np.stack([steps[max(len(steps) - o, 0)] for o in offsets])
-        return predictor.predict(obs["images"], obs["state"], obs["force_history"], obs["task"], noise=noise,
-                                 x_eq_history=hist)
+        out = predictor.predict(obs["images"], obs["state"], obs["force_history"], obs["task"], noise=noise,
+                                x_eq_history=hist)
+        if (log_scale is not None or log_floor is not None) and out.get("log_k") is not None:
+            lk = np.array(out["log_k"], dtype=float)
+            if log_scale is not None:
+                lk += log_scale
+            if log_floor is not None:
+                np.maximum(lk, log_floor, out=lk)
+            out = {**out, "log_k": lk}
+        return out
 
     return policy_fn
+
+
+def _stiffness_adjustment(scale, floor) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(log scale, log floor) (6,) each or None, validated: scales > 0, floors >= 0 (0: none)."""
+    log_scale = log_floor = None
+    if scale is not None:
+        s = np.asarray(scale, float)
+        if s.shape != (6,) or not np.all(np.isfinite(s)) or np.any(s <= 0):
+            raise ValueError(f"stiffness_scale: expected 6 finite factors > 0 (x y z rx ry rz), found {scale}")
+        log_scale = np.log(s)
+    if floor is not None:
+        f = np.asarray(floor, float)
+        if f.shape != (6,) or not np.all(np.isfinite(f)) or np.any(f < 0):
+            raise ValueError(f"stiffness_floor: expected 6 finite values >= 0 (N/m x3, N m/rad x3; 0: no floor), "
+                             f"found {floor}")
+        with np.errstate(divide="ignore"):
+            log_floor = np.log(f)  # log 0 = -inf: no floor on that axis
+    return log_scale, log_floor
 
 
 def scripted_press_policy(rig, mark: str, *, depth: float = 0.01, k: np.ndarray | None = None, horizon: int = 32,
