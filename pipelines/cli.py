@@ -212,13 +212,46 @@ def write_report(storage, report_dir: Path, plan_name: str, wall_s: float, campa
     tmp = report_dir / "summary.json.tmp"
     tmp.write_text(json.dumps(summary, indent=2) + "\n")
     tmp.replace(report_dir / "summary.json")
+    labels = write_label_report(storage, report_dir)
     cmd = f"python -m pipelines.cli demo --plan {plan_name} --report {report_dir}"
     (report_dir / "README.md").write_text(
         f"# Evaluation report: plan `{plan_name}`\n\nMade by `{cmd}` at commit `{commit}`{moved} on {machine}, "
         f"{campaign_wall_s / 60:.1f} min wall from the first recording to the report "
         f"({wall_s / 60:.1f} min in the last command).\n\n- [tables](tables.md)\n- [summary.json](summary.json)\n"
+        + ("- [the labels against the simulated operator](labels.md)\n" if labels else "")
         + "".join(f"- ![{f.stem}]({f.name})\n" for f in sorted(report_dir.glob("*.png"))))
     return report_dir
+
+
+def write_label_report(storage, report_dir: Path) -> Path | None:
+    """``labels.md`` (and its figure) in ``report_dir``: ``label_validation``'s comparison of the
+    labels with the operator's hand, the coupling and the two in series (simulator truth); None
+    where the instance has none (a real arm's campaign)."""
+    import shutil
+
+    import pandas as pd
+
+    src = Path(str(storage.artifact_path("label_validation", "labels_vs_operator.parquet")))
+    if not src.exists():
+        return None
+    df = pd.read_parquet(src)
+    cols = [c for c in ("axis", "n", "label", "hand", "coupling", "series", "ratio_hand", "ratio_coupling",
+                        "ratio_series", "corr_hand", "corr_series") if c in df.columns]
+    out = report_dir / "labels.md"
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(
+        "# The labels against the simulated operator\n\n"
+        "Per contact-frame axis over the demonstrations: geometric means of the per-episode labels and of the "
+        "stiffness the simulator knows at the same label times (N/m, N m/rad): the operator's hand, the "
+        "coupling's Cartesian stiffness at the follower, the two in series (what the operator's intended pose "
+        "sees); `ratio_*` the geometric mean over episodes of label / source, `corr_*` the correlation over "
+        "episodes of the log values (`label_validation`'s `labels_vs_operator`).\n\n"
+        + df[cols].to_markdown(index=False, floatfmt=".3g") + "\n")
+    tmp.replace(out)
+    png = Path(str(storage.artifact_path("label_validation", "labels_vs_operator.png")))
+    if png.exists():
+        shutil.copyfile(png, report_dir / png.name)
+    return out
 
 
 def missing_assets(instance, asset_keys, partition_key) -> list:

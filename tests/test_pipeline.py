@@ -455,6 +455,15 @@ def test_report_names_the_commit_the_command_started_at(tmp_path):
     assert (f"the checkout was at `{now}`" in readme) == (now is not None)
     readme = (write_report(Storage(), tmp_path / "report", "repro", 60.0) / "README.md").read_text()
     assert f"at commit `{now}` on" in readme and "the checkout was at" not in readme
+    assert not (out / "labels.md").exists() and "labels against" not in readme  # no label validation here
+    import pandas as pd
+
+    pd.DataFrame({"axis": ["x", "z"], "n": [4, 4], "label": [128.0, 633.0], "hand": [658.0, 484.0],
+                  "series": [381.0, 363.0], "ratio_series": [0.336, 1.74]}).to_parquet(art / "labels_vs_operator.parquet")
+    readme = (write_report(Storage(), tmp_path / "report", "repro", 60.0) / "README.md").read_text()
+    labels = (tmp_path / "report" / "labels.md").read_text()
+    assert "[the labels against the simulated operator](labels.md)" in readme
+    assert "| x      |   4 |     128 |    658 |      381 |          0.336 |" in labels
     (art / "summary.json").unlink()
     with pytest.raises(FileNotFoundError, match="summary.json"):
         write_report(Storage(), tmp_path / "r2", "repro", 1.0)
