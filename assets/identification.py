@@ -109,13 +109,13 @@ def _sweep_inputs(ref: SessionRef):
         hold = ident.initial_hold_mask(rec["phase"], rec.t, still_phases=STILL)
     except ValueError:
         hold = None
-    return rec, (rec["follower.q"], rec["follower.dq"], rec["follower.tau_J"], hold)
+    return rec, (rec["follower.q"], rec["follower.dq"], rec["follower.tau_J"], hold, rec.t)
 
 
 def _sweep_stages(ref: SessionRef, payload, rff, dynamics: ident.WrenchDynamicsModel, rff_axes=None):
-    rec, (q, dq, tau, hold) = _sweep_inputs(ref)
+    rec, (q, dq, tau, hold, t) = _sweep_inputs(ref)
     est = dynamics.estimator(Fr3Model(tcp_offset=_tcp_offset(rec)), payload, rff, rff_axes)
-    return rec, est.estimate(q, dq, tau, hold=hold)
+    return rec, est.estimate(q, dq, tau, hold=hold, t=t)
 
 
 def _axes_row(axes) -> str:
@@ -238,7 +238,8 @@ def session_wrench_bias(context: dg.AssetExecutionContext, recorded_session: Ses
         hold = ident.initial_hold_mask(rec["phase"], rec.t)
     est = wrench_dynamics.estimator(Fr3Model(tcp_offset=_tcp_offset(rec)), payload_calibration, rff_bias_model,
                                     free_space_noise_floor.used_corrected)
-    stages = est.estimate(rec["follower.q"][hold], rec["follower.dq"][hold], rec["follower.tau_J"][hold])
+    stages = est.estimate(rec["follower.q"][hold], rec["follower.dq"][hold], rec["follower.tau_J"][hold],
+                          t=rec.t[hold])
     bias = stages.final.mean(0)
     context.add_output_metadata({"bias": json_metadata(bias.round(4)), "hold_samples": int(hold.sum())})
     return bias
@@ -256,7 +257,8 @@ def estimated_wrench(context: dg.AssetExecutionContext, recorded_session: Sessio
     est = wrench_dynamics.estimator(Fr3Model(tcp_offset=_tcp_offset(rec)), payload_calibration, rff_bias_model,
                                     free_space_noise_floor.used_corrected)
     with session_errors(recorded_session.session_id, "wrench estimate"):
-        stages = est.estimate(rec["follower.q"], rec["follower.dq"], rec["follower.tau_J"], bias=session_wrench_bias)
+        stages = est.estimate(rec["follower.q"], rec["follower.dq"], rec["follower.tau_J"], bias=session_wrench_bias,
+                              t=rec.t)
     meta = {"samples": int(rec.n_samples)}
     truth = rec.channels.get("truth.contact_wrench")
     if truth is not None:

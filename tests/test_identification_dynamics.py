@@ -213,6 +213,65 @@ def test_online_estimator_with_irregular_periods_equals_a_slow_reference(model):
         on.update(q[0][:6], dq[0], tau[0])
 
 
+def test_offline_estimator_on_irregular_sample_times_equals_the_online_one(model):
+    """A real arm's recording misses cycles: given the sample times, the offline observer and friction
+    filters step by each sample's period, sample for sample what the online estimator does with dt."""
+    from compliance.identification.dynamics import observer_steps
+
+    pay = _payload()
+    n = 800
+    _, q, dq, qdd = _trajectory(n, seed=11)
+    tau = _link_torque(model, pay, q, dq, qdd, np.zeros((n, 6))) + np.random.default_rng(5).normal(0, 0.05, (n, 7))
+    fr = JointFriction(viscous=np.full(7, 0.1), coulomb=np.full(7, 0.1), v_smooth=0.02,
+                       rms_before=np.zeros(7), rms_after=np.zeros(7), n_samples=0)
+    steps = np.random.default_rng(6).choice([1e-3, 1e-3, 2e-3, 4e-3], n)
+    steps[300] = 0.03  # longer than 0.5 / K: clipped, as online
+    t = 2.0 + np.cumsum(steps)
+    est = WrenchEstimator(model, pay, dynamics=DynamicsConfig(), friction=fr)
+    bias = np.array([0.2, 0.0, -0.1, 0.0, 0.0, 0.01])
+    off = est.estimate(q, dq, tau, bias=bias, t=t)
+    on = est.online(bias=bias)
+    out = np.array([on.update(q[i], dq[i], tau[i], dt=None if i == 0 else t[i] - t[i - 1]) for i in range(n)])
+    np.testing.assert_allclose(out, off.final, atol=1e-9)
+    # at the configured period the sample times change nothing, bit for bit
+    regular = est.estimate(q, dq, tau, bias=bias)
+    np.testing.assert_array_equal(est.estimate(q, dq, tau, bias=bias, t=np.arange(n) * DT).final, regular.final)
+    assert observer_steps(np.arange(n) * DT, DynamicsConfig()) is None
+    assert np.abs(off.final - regular.final).max() > 0.05  # the periods matter where they vary
+    with pytest.raises(ValueError, match="t: expected non-decreasing finite sample times"):
+        est.estimate(q, dq, tau, t=t[::-1].copy())
+    with pytest.raises(ValueError, match=r"t: expected shape \(800,\)"):
+        est.estimate(q, dq, tau, t=t[:10])
+
+
+def test_friction_fit_on_irregular_sessions_recovers_the_coefficients():
+    from compliance.identification.dynamics import observer_steps
+
+    rng = np.random.default_rng(7)
+    true = JointFriction(viscous=rng.uniform(0.05, 0.3, 7), coulomb=rng.uniform(0.05, 0.2, 7), v_smooth=0.02,
+                         rms_before=np.zeros(7), rms_after=np.zeros(7), n_samples=0)
+    cfg = DynamicsConfig(observer_gain=50.0)
+    lp = ObserverFilter(cfg.observer_gain, cfg.dt)
+    dqs, res, steps = [], [], []
+    for s in range(2):
+        _, _, dq, _ = _trajectory(3000, seed=s)
+        h = observer_steps(np.cumsum(rng.choice([1e-3, 3e-3], 3000)), cfg)
+        dqs.append(dq)
+        res.append(lp.filter(true.torque(dq), h) + rng.normal(0, 0.1, 7))
+        steps.append(h)
+    fit = fit_joint_friction(dqs, res, v_smooth=0.02, lowpass=lp, steps=steps)
+    np.testing.assert_allclose(fit.viscous, true.viscous, atol=1e-9)
+    np.testing.assert_allclose(fit.coulomb, true.coulomb, atol=1e-9)
+    # the filter with each sample's own period, against its recursion written out
+    x = rng.normal(size=(50, 3))
+    h = np.r_[1e-3, rng.uniform(5e-4, 4e-3, 49)]
+    ref = np.empty_like(x)
+    ref[0] = x[0]
+    for i in range(1, 50):
+        ref[i] = (1 - 50.0 * h[i]) * ref[i - 1] + 50.0 * h[i] * x[i - 1]
+    np.testing.assert_allclose(lp.filter(x, h), ref, rtol=1e-12, atol=1e-14)
+
+
 def test_paper_estimator_repeats_the_session_bias_stage(model):
     _, q, dq, qdd = _trajectory(200)
     tau = _link_torque(model, None, q, dq, qdd, np.zeros((200, 6)))

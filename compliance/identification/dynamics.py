@@ -32,6 +32,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.signal import butter, lfilter
 
+from compliance.identification.online_kernel import varstep_lowpass
 from compliance.identification.payload import PayloadEstimate
 from compliance.robot_model import N_JOINTS, Fr3Model
 
@@ -99,13 +100,21 @@ class ObserverFilter:
     :meth:`step`."""
 
     def __init__(self, gain: float, dt: float) -> None:
+        self.dt = float(dt)
         self.k_dt = float(gain) * float(dt)
         self.a = 1.0 - self.k_dt
 
-    def filter(self, x: np.ndarray) -> np.ndarray:
+    def filter(self, x: np.ndarray, steps: np.ndarray | None = None) -> np.ndarray:
+        """``x`` (N, d) filtered; ``steps`` (N,) s the period before each sample where they vary
+        (:func:`observer_steps`; ``steps[0]`` unused), None: the configured one."""
         x = np.asarray(x, float)
         if x.shape[0] == 0:
             return x.copy()
+        if steps is not None:
+            flat = np.ascontiguousarray(x.reshape(x.shape[0], -1))
+            out = np.empty_like(flat)
+            varstep_lowpass(flat, np.ascontiguousarray(steps, dtype=float), self.k_dt / self.dt, out)
+            return out.reshape(x.shape)
         prev = np.empty_like(x)
         prev[0] = x[0]
         prev[1:] = x[:-1]
@@ -114,6 +123,26 @@ class ObserverFilter:
 
     def step(self, y_prev: np.ndarray, x_prev: np.ndarray) -> np.ndarray:
         return self.a * y_prev + self.k_dt * x_prev
+
+
+def observer_steps(t: np.ndarray | None, config: DynamicsConfig) -> np.ndarray | None:
+    """The period before each sample (N,) s of a recording with sample times ``t`` (N,) s, for the
+    observer's filters: each clipped to 0.5 / K as online (a long gap settles the filter, never
+    overshoots). None where ``t`` is None or every period is the configured ``dt`` (to 1e-6 s): the
+    constant-coefficient filters apply, bit for bit as before. Raises on times that go back."""
+    if t is None:
+        return None
+    t = np.asarray(t, float).reshape(-1)
+    if t.size < 2:
+        return None
+    d = np.diff(t)
+    if not np.all(np.isfinite(d)) or np.any(d < 0):
+        i = int(np.flatnonzero(~(d >= 0))[0])
+        raise ValueError(f"t: expected non-decreasing finite sample times, found {t[i]!r} then {t[i + 1]!r} "
+                         f"at sample {i + 1}")
+    if np.all(np.abs(d - config.dt) < 1e-6):
+        return None
+    return np.concatenate([[config.dt], np.minimum(d, 0.5 / config.observer_gain)])
 
 
 def rnea_acceleration(dq: np.ndarray, cutoff_hz: float, dt: float) -> np.ndarray:
@@ -155,13 +184,14 @@ class JointFriction:
 
 
 def fit_joint_friction(dq: list[np.ndarray], residual: list[np.ndarray], *, v_smooth: float = 0.02,
-                       lowpass: ObserverFilter | None = None) -> JointFriction:
+                       lowpass: ObserverFilter | None = None, steps: list | None = None) -> JointFriction:
     """Least-squares friction from free-space sessions.
 
     ``dq`` and ``residual`` lists of per-session (N_s, 7) arrays: joint velocities (rad/s) and the
     dynamics-stage joint torque residual (N m), where friction and a constant offset per session
     are all that is left. ``lowpass`` the filter the residual went through (the observer's), applied
-    to the regressors too; None for an unfiltered residual.
+    to the regressors too; None for an unfiltered residual. ``steps`` per session the periods
+    (:func:`observer_steps`, None: the configured one) the filter ran with.
     """
     if len(dq) != len(residual) or not dq:
         raise ValueError(f"dq, residual: expected equal non-empty lists of sessions, found {len(dq)} and {len(residual)}")
@@ -175,7 +205,8 @@ def fit_joint_friction(dq: list[np.ndarray], residual: list[np.ndarray], *, v_sm
             raise ValueError(f"session {i}: expected dq and residual of shape (N, {N_JOINTS}), found {v.shape} and {r.shape}")
         a_v, a_c = v, np.tanh(v / v_smooth)
         if lowpass is not None:
-            a_v, a_c = lowpass.filter(a_v), lowpass.filter(a_c)
+            h = None if steps is None else steps[i]
+            a_v, a_c = lowpass.filter(a_v, h), lowpass.filter(a_c, h)
         regs.append((a_v, a_c, i))
         ys.append(r)
     n = sum(y.shape[0] for y in ys)

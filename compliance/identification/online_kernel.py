@@ -1,5 +1,7 @@
 """The per-sample arithmetic of :class:`~compliance.identification.wrench.OnlineWrenchEstimator`,
-compiled: one call per 1 kHz sample instead of about twenty numpy calls.
+compiled: one call per 1 kHz sample instead of about twenty numpy calls; and the observer's filters
+over a recording whose samples have their own periods (a real arm's missed cycles), which no
+constant-coefficient filter expresses.
 
 At these sizes (7 joints, a 6x6 solve) numpy's per-call overhead, not the arithmetic, sets the cost;
 pinocchio's calls stay outside. The compiled code is cached on disk next to this file (numba's
@@ -107,3 +109,35 @@ def online_step(Jt, C, p, tau_J, g, dq, st, par, fric, mix, bias, out):  # pragm
             out[0, r] = s - bias[r]
         else:
             out[0, r] = W[r, 0] - bias[r]
+
+
+@njit(cache=True, nogil=True)
+def varstep_lowpass(x, h, k, out):  # pragma: no cover - compiled
+    """The observer's low-pass over samples with their own periods: ``y_0 = x_0``,
+    ``y_i = (1 - k h_i) y_{i-1} + k h_i x_{i-1}``; ``x`` (N, d), ``h`` (N,) s (``h_0`` unused),
+    ``k`` 1/s; writes ``out`` (N, d)."""
+    n, d = x.shape
+    if n == 0:
+        return
+    for j in range(d):
+        out[0, j] = x[0, j]
+    for i in range(1, n):
+        kh = k * h[i]
+        for j in range(d):
+            out[i, j] = (1.0 - kh) * out[i - 1, j] + kh * x[i - 1, j]
+
+
+@njit(cache=True, nogil=True)
+def varstep_observer(u, p, h, k, out):  # pragma: no cover - compiled
+    """Momentum-observer residual over samples with their own periods, as the online update:
+    ``r_0 = u_0``, ``r_i = (1 - k h_i) r_{i-1} + k (h_i u_{i-1} - (p_i - p_{i-1}))``; ``u`` (N, 7)
+    the observer input, ``p`` (N, 7) the momentum, ``h`` (N,) s; writes ``out`` (N, 7)."""
+    n, d = u.shape
+    if n == 0:
+        return
+    for j in range(d):
+        out[0, j] = u[0, j]
+    for i in range(1, n):
+        a = 1.0 - k * h[i]
+        for j in range(d):
+            out[i, j] = a * out[i - 1, j] + k * (h[i] * u[i - 1, j] - (p[i, j] - p[i - 1, j]))

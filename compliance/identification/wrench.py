@@ -34,10 +34,12 @@ from compliance.identification.dynamics import (
     JointFriction,
     ObserverFilter,
     fit_joint_friction,
+    observer_steps,
     payload_model,
     rnea_acceleration,
 )
 from compliance.identification import online_kernel as _kernel
+from compliance.identification.online_kernel import varstep_observer
 from compliance.identification.payload import PayloadEstimate
 from compliance.robot_model import N_JOINTS, Fr3Model
 
@@ -398,11 +400,17 @@ class WrenchEstimator:
         """Damped least-squares wrench (N, 6) with ``J^T w ~ tau_ext``; J (N, 6, 7), tau_ext (N, 7)."""
         return np.einsum("nij,nj->ni", self.pseudo_inverse(J), tau_ext)
 
-    def observer_torque(self, tau_payload: np.ndarray, terms: _Terms) -> np.ndarray:
-        """Momentum-observer residual (N, 7) from the payload-stage joint torque residual (N, 7)."""
+    def observer_torque(self, tau_payload: np.ndarray, terms: _Terms, steps: np.ndarray | None = None) -> np.ndarray:
+        """Momentum-observer residual (N, 7) from the payload-stage joint torque residual (N, 7);
+        ``steps`` (N,) s the period before each sample where they vary (:func:`observer_steps`)."""
         cfg = self.dynamics
         K, dt = cfg.observer_gain, cfg.dt
         u = tau_payload + terms.ctdq
+        if steps is not None:
+            r = np.empty_like(u)
+            varstep_observer(np.ascontiguousarray(u), np.ascontiguousarray(terms.p, dtype=float),
+                             np.ascontiguousarray(steps, dtype=float), float(K), r)
+            return r
         x = np.empty_like(u)
         x[0] = dt * u[0]
         x[1:] = dt * u[:-1] - np.diff(terms.p, axis=0)
@@ -411,8 +419,11 @@ class WrenchEstimator:
         return r
 
     def estimate(self, q: np.ndarray, dq: np.ndarray, tau_J: np.ndarray, *, hold: np.ndarray | None = None,
-                 bias: np.ndarray | None = None, rff_axes: np.ndarray | None = None) -> WrenchStages:
-        """All stages for a recording: ``q``, ``dq``, ``tau_J`` (N, 7), consecutive 1 kHz samples.
+                 bias: np.ndarray | None = None, rff_axes: np.ndarray | None = None,
+                 t: np.ndarray | None = None) -> WrenchStages:
+        """All stages for a recording: ``q``, ``dq``, ``tau_J`` (N, 7), consecutive samples at the
+        dynamics' period, or at the sample times ``t`` (N,) s where given (a real arm misses cycles:
+        the observer's filters then step by each sample's own period, as online with ``dt``).
 
         The session bias is ``bias`` (6,) when given, else the mean of the fully corrected estimate
         (before any bias) over the samples selected by ``hold`` (bool (N,) or indices), else zero. ``rff_axes`` (6,) bool
@@ -424,6 +435,11 @@ class WrenchEstimator:
         n = q.shape[0]
         dq = _check_joint("dq", dq, n)
         tau_J = _check_joint("tau_J", tau_J, n)
+        if t is not None and np.asarray(t).shape != (n,):
+            raise ValueError(f"t: expected shape ({n},) like q, found {np.asarray(t).shape}")
+        steps = None
+        if self.dynamics is not None and self.dynamics.method == "observer":
+            steps = observer_steps(t, self.dynamics)
         terms = self._terms(q, dq)
         P = terms.pinv
         raw = np.einsum("nij,nj->ni", P, tau_J - terms.g0)
@@ -448,7 +464,7 @@ class WrenchEstimator:
         prev = sb
         if self.dynamics is not None:
             if self.dynamics.method == "observer":
-                tau_dyn = self.observer_torque(tau_pay, terms)
+                tau_dyn = self.observer_torque(tau_pay, terms, steps)
             else:
                 tau_dyn = tau_pay - terms.tau_inertial
             ax = self.axes_of("dynamics")
@@ -458,7 +474,7 @@ class WrenchEstimator:
             if self.friction is not None:
                 tf = self.friction.torque(dq)
                 if self.dynamics.method == "observer":
-                    tf = ObserverFilter(self.dynamics.observer_gain, self.dynamics.dt).filter(tf)
+                    tf = ObserverFilter(self.dynamics.observer_gain, self.dynamics.dt).filter(tf, steps)
                 ax = self.axes_of("friction")
                 fric = dyn - np.einsum("nij,nj->ni", P, tf) * ax
                 applied["friction_axes"] = ax.tolist()
@@ -760,21 +776,30 @@ class WrenchDynamicsModel:
                 "alternatives": {k: np.asarray(v).tolist() for k, v in self.alternatives.items()}}
 
 
+def _session(s) -> tuple:
+    """``(q, dq, tau_J, hold, t)`` of a session tuple ``(q, dq, tau_J, hold)`` or ``(..., t)``."""
+    if len(s) not in (4, 5):
+        raise ValueError(f"session: expected (q, dq, tau_J, hold) or (q, dq, tau_J, hold, t), found {len(s)} items")
+    return tuple(s) if len(s) == 5 else (*s, None)
+
+
 def _fit_friction(model, payload, config, train, v_smooth) -> JointFriction:
     est = WrenchEstimator(model, payload, dynamics=config)
-    dqs, residuals = [], []
-    for q, dq, tau, _ in train:
+    dqs, residuals, steps = [], [], []
+    for q, dq, tau, _, t in map(_session, train):
         terms = est._terms(_check_joint("q", q), _check_joint("dq", dq))
         tau_pay = _check_joint("tau_J", tau) - terms.g0
         if payload is not None:
             tau_pay = tau_pay - est._payload_torque(terms.Jf, terms.R)
+        h = observer_steps(t, config) if config.method == "observer" else None
         if config.method == "observer":
-            residuals.append(est.observer_torque(tau_pay, terms))
+            residuals.append(est.observer_torque(tau_pay, terms, h))
         else:
             residuals.append(tau_pay - terms.tau_inertial)
         dqs.append(dq)
+        steps.append(h)
     lowpass = ObserverFilter(config.observer_gain, config.dt) if config.method == "observer" else None
-    return fit_joint_friction(dqs, residuals, v_smooth=v_smooth, lowpass=lowpass)
+    return fit_joint_friction(dqs, residuals, v_smooth=v_smooth, lowpass=lowpass, steps=steps)
 
 
 def identify_wrench_dynamics(model: Fr3Model, payload: PayloadEstimate | None, train: list, held_out: list,
@@ -782,7 +807,8 @@ def identify_wrench_dynamics(model: Fr3Model, payload: PayloadEstimate | None, t
     """Fit joint friction on free-space ``train`` sessions and select the dynamics and friction
     stages per axis on ``held_out`` ones.
 
-    Sessions are ``(q, dq, tau_J, hold)`` tuples ((N, 7) arrays and the initial-hold mask or None).
+    Sessions are ``(q, dq, tau_J, hold)`` tuples ((N, 7) arrays and the initial-hold mask or None),
+    or ``(q, dq, tau_J, hold, t)`` with the sample times (N,) s (see :meth:`WrenchEstimator.estimate`).
     ``config`` the dynamics (default the observer). The other variant (``"rnea"`` beside the
     observer) is fitted the same way and its held-out RMS of the friction stage on every axis is
     reported beside the chosen one's in ``alternatives``.
@@ -798,7 +824,7 @@ def identify_wrench_dynamics(model: Fr3Model, payload: PayloadEstimate | None, t
                                        dt=config.dt)):
         friction = _fit_friction(model, payload, cfg, train, v_smooth)
         full = WrenchEstimator(model, payload, dynamics=cfg, friction=friction)
-        held = [full.estimate(q, dq, tau, hold=hold) for q, dq, tau, hold in held_out]
+        held = [full.estimate(q, dq, tau, hold=hold, t=t) for q, dq, tau, hold, t in map(_session, held_out)]
         alternatives[cfg.method] = np.sqrt(np.mean(np.concatenate([h.friction for h in held]) ** 2, 0))
         if chosen is None:
             chosen = friction, held
@@ -831,4 +857,4 @@ def estimate_wrench_from_recording(recording, estimator: WrenchEstimator, *, hol
             raise
         hold = None
     return estimator.estimate(recording["follower.q"], recording["follower.dq"], recording["follower.tau_J"],
-                              hold=hold)
+                              hold=hold, t=recording.t)
