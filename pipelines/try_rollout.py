@@ -85,6 +85,25 @@ def manner_summary(rows: list[dict]) -> dict:
     return out
 
 
+def rollout_constant_k(policy_k, stiffness_scale=None, stiffness_floor=None):
+    """The rollout's constant K (6,): a pose-only policy's own (``policy_k``, adjusted by the scale
+    and floor as :func:`~hardware.mujoco_fr3.evaluation.rollout.predictor_policy` adjusts an emitted
+    K), or Fixed-K's for the initial hold of a policy that emits K (``policy_k`` None; unadjusted)."""
+    import numpy as np
+
+    from hardware.mujoco_fr3.evaluation.rollout import FIXED_K, _stiffness_adjustment
+
+    if policy_k is None:
+        return np.asarray(FIXED_K, float).copy()
+    log_scale, log_floor = _stiffness_adjustment(stiffness_scale, stiffness_floor)
+    lk = np.log(np.asarray(policy_k, float))
+    if log_scale is not None:
+        lk = lk + log_scale
+    if log_floor is not None:
+        lk = np.maximum(lk, log_floor)
+    return np.exp(lk)
+
+
 def evaluation_seeds(repeats: int, train_seed: int = 0) -> list[tuple[str, int]]:
     """The evaluation's (cell, rollout seed) pairs for ``repeats`` rollouts per cell, as
     :func:`~compliance.evaluation.profiles.evaluation_cells` draws them for ``train_seed``."""
@@ -103,15 +122,15 @@ def run_checkpoint_rollouts(checkpoint: str | Path, cells: list[tuple[str, int]]
     """:func:`rollout_with_pose` of a checkpoint on each (cell, seed) of ``cells``, the policy, rig
     and estimator loaded once; ``out`` keeps the MCAP of a single rollout, or is a folder for
     several (``<cell>-r<seed>.mcap``). ``stiffness_scale`` / ``stiffness_floor``: see
-    :func:`~hardware.mujoco_fr3.evaluation.rollout.predictor_policy`. ``on_result(i, cell, seed,
+    :func:`~hardware.mujoco_fr3.evaluation.rollout.predictor_policy` (a pose-only policy's constant K
+    gets the same, :func:`rollout_constant_k`). ``on_result(i, cell, seed,
     figures)`` is called after each rollout."""
-    import numpy as np
     from dagster import DagsterInstance
 
     from assets.evaluation import _best_contact_frame, _rollout_estimator, _simulated_rig
     from compliance.evaluation.profiles import PROFILES
     from compliance.learning.inference import ChunkPredictor
-    from hardware.mujoco_fr3.evaluation.rollout import FIXED_K, RolloutConfig, _stiffness_adjustment, predictor_policy
+    from hardware.mujoco_fr3.evaluation.rollout import RolloutConfig, _stiffness_adjustment, predictor_policy
     from pipelines.definitions import defs
     from resources.rig import MujocoRigResource
 
@@ -132,6 +151,7 @@ def run_checkpoint_rollouts(checkpoint: str | Path, cells: list[tuple[str, int]]
     profile = PROFILES[protocol["profile"]]
     predictor = ChunkPredictor(checkpoint, device="cpu")
     cfg_k = predictor.config.execution_stiffness()
+    constant_k = rollout_constant_k(cfg_k, stiffness_scale, stiffness_floor)
     sim = _simulated_rig(MujocoRigResource(), profile.camera_size)
     config = RolloutConfig(bias_hold_s=profile.bias_hold_s, image_size=(profile.camera_size, profile.camera_size),
                            ensemble_m=float(ensemble_m), ensemble_weighting=weighting,
@@ -149,7 +169,7 @@ def run_checkpoint_rollouts(checkpoint: str | Path, cells: list[tuple[str, int]]
             figures = rollout_with_pose(sim, policy, referent=referent, manner=manner, seed=seed,
                                         duration_s=float(protocol["durations"][cell]), config=config,
                                         estimator=estimator, contact_frame=frame, mcap_path=path,
-                                        constant_k=FIXED_K if cfg_k is None else np.asarray(cfg_k, float),
+                                        constant_k=constant_k,
                                         policy_name=str(predictor.config.type))
             if out is not None:  # a complete recording only: moved into place once the rollout has ended
                 dest = Path(out) if len(cells) == 1 else Path(out) / path.name

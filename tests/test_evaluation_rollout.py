@@ -278,3 +278,15 @@ def test_rollout_cli_cells_are_the_evaluations_and_summarise_by_manner():
         _six("300,300", "--stiffness-floor")
     with pytest.raises(ValueError, match="repeats: expected >= 1"):
         evaluation_seeds(0)
+
+
+def test_rollout_constant_k_adjusts_a_pose_only_policys_stiffness_only():
+    from hardware.mujoco_fr3.evaluation.rollout import FIXED_K
+    from pipelines.try_rollout import rollout_constant_k
+
+    fitted = [125.0, 60.0, 600.0, 5.0, 6.0, 7.0]
+    np.testing.assert_allclose(rollout_constant_k(fitted, [3, 3, 1, 1, 1, 1]), [375, 180, 600, 5, 6, 7])
+    np.testing.assert_allclose(rollout_constant_k(fitted, None, [300, 300, 0, 0, 0, 0]), [300, 300, 600, 5, 6, 7])
+    np.testing.assert_allclose(rollout_constant_k(fitted), fitted)
+    # a policy that emits K: the initial hold's Fixed-K constant, whatever the adjustment
+    np.testing.assert_array_equal(rollout_constant_k(None, [3, 3, 1, 1, 1, 1]), FIXED_K)
