@@ -55,6 +55,19 @@ def _link_torque(model, payload, q, dq, qdd, wrench, friction=None):
     return tau
 
 
+def _friction(viscous=0.1, coulomb=0.1):
+    return JointFriction(viscous=np.full(7, viscous), coulomb=np.full(7, coulomb), v_smooth=0.02,
+                         rms_before=np.zeros(7), rms_after=np.zeros(7), n_samples=0)
+
+
+def _measured(model, payload, n, seed, noise_seed, wrench=None):
+    """q, dq and the link torque (N, 7) of a trajectory, with 0.05 N m of sensor noise."""
+    _, q, dq, qdd = _trajectory(n, seed=seed)
+    w = np.zeros((n, 6)) if wrench is None else wrench
+    tau = _link_torque(model, payload, q, dq, qdd, w) + np.random.default_rng(noise_seed).normal(0, 0.05, (n, 7))
+    return q, dq, tau
+
+
 @pytest.fixture(scope="module")
 def model():
     return Fr3Model(tcp_offset=0.065)
@@ -125,10 +138,8 @@ def test_dynamics_stage_recovers_the_external_wrench_during_fast_motion(model, m
 def test_online_estimator_equals_the_offline_one_sample_for_sample(model):
     pay = _payload()
     n = 1500
-    _, q, dq, qdd = _trajectory(n, seed=5)
-    tau = _link_torque(model, pay, q, dq, qdd, np.zeros((n, 6))) + np.random.default_rng(0).normal(0, 0.05, (n, 7))
-    fr = JointFriction(viscous=np.full(7, 0.1), coulomb=np.full(7, 0.1), v_smooth=0.02,
-                       rms_before=np.zeros(7), rms_after=np.zeros(7), n_samples=0)
+    q, dq, tau = _measured(model, pay, n, seed=5, noise_seed=0)
+    fr = _friction()
     from compliance.identification.wrench import fit_bias_model
 
     rff = fit_bias_model(q, dq, np.random.default_rng(1).normal(0, 0.2, (n, 6)), n_features=64)
@@ -148,10 +159,9 @@ def test_online_estimator_equals_the_offline_one_sample_for_sample(model):
 def test_online_estimator_equals_the_offline_one_for_each_stage_set(model, variant):
     pay = _payload()
     n = 600
-    _, q, dq, qdd = _trajectory(n, seed=7)
     w = np.zeros((n, 6))
     w[:, 2] = 4.0
-    tau = _link_torque(model, pay, q, dq, qdd, w) + np.random.default_rng(2).normal(0, 0.05, (n, 7))
+    q, dq, tau = _measured(model, pay, n, seed=7, noise_seed=2, wrench=w)
     kw = {"paper": {}, "dynamics only": {"dynamics": DynamicsConfig()},
           "dynamics on no axis": {"dynamics": DynamicsConfig(), "stage_axes": {"dynamics": [0] * 6}}}[variant]
     est = WrenchEstimator(model, pay, **kw)
@@ -192,10 +202,8 @@ def test_online_estimator_with_irregular_periods_equals_a_slow_reference(model):
     """A real arm's loop misses cycles: each sample's own period, and a long gap clipped to 0.5 / K."""
     pay = _payload()
     n = 400
-    _, q, dq, qdd = _trajectory(n, seed=9)
-    tau = _link_torque(model, pay, q, dq, qdd, np.zeros((n, 6))) + np.random.default_rng(3).normal(0, 0.05, (n, 7))
-    fr = JointFriction(viscous=np.full(7, 0.1), coulomb=np.full(7, 0.1), v_smooth=0.02,
-                       rms_before=np.zeros(7), rms_after=np.zeros(7), n_samples=0)
+    q, dq, tau = _measured(model, pay, n, seed=9, noise_seed=3)
+    fr = _friction()
     steps = np.random.default_rng(4).choice([1e-3, 2e-3, 3e-3], n)
     steps[200] = 0.05  # a gap longer than the observer's time constant
     cfg = DynamicsConfig()
@@ -220,10 +228,8 @@ def test_offline_estimator_on_irregular_sample_times_equals_the_online_one(model
 
     pay = _payload()
     n = 800
-    _, q, dq, qdd = _trajectory(n, seed=11)
-    tau = _link_torque(model, pay, q, dq, qdd, np.zeros((n, 6))) + np.random.default_rng(5).normal(0, 0.05, (n, 7))
-    fr = JointFriction(viscous=np.full(7, 0.1), coulomb=np.full(7, 0.1), v_smooth=0.02,
-                       rms_before=np.zeros(7), rms_after=np.zeros(7), n_samples=0)
+    q, dq, tau = _measured(model, pay, n, seed=11, noise_seed=5)
+    fr = _friction()
     steps = np.random.default_rng(6).choice([1e-3, 1e-3, 2e-3, 4e-3], n)
     steps[300] = 0.03  # longer than 0.5 / K: clipped, as online
     t = 2.0 + np.cumsum(steps)
