@@ -91,17 +91,13 @@ def rollout_constant_k(policy_k, stiffness_scale=None, stiffness_floor=None):
     K), or Fixed-K's for the initial hold of a policy that emits K (``policy_k`` None; unadjusted)."""
     import numpy as np
 
-    from hardware.mujoco_fr3.evaluation.rollout import FIXED_K, _stiffness_adjustment
+    from hardware.mujoco_fr3.evaluation.rollout import FIXED_K, stiffness_adjuster
 
     if policy_k is None:
         return np.asarray(FIXED_K, float).copy()
-    log_scale, log_floor = _stiffness_adjustment(stiffness_scale, stiffness_floor)
+    adjust = stiffness_adjuster(stiffness_scale, stiffness_floor)
     lk = np.log(np.asarray(policy_k, float))
-    if log_scale is not None:
-        lk = lk + log_scale
-    if log_floor is not None:
-        lk = np.maximum(lk, log_floor)
-    return np.exp(lk)
+    return np.exp(lk if adjust is None else adjust(lk))
 
 
 def evaluation_seeds(repeats: int, train_seed: int = 0) -> list[tuple[str, int]]:
@@ -130,7 +126,7 @@ def run_checkpoint_rollouts(checkpoint: str | Path, cells: list[tuple[str, int]]
     from assets.evaluation import _best_contact_frame, _rollout_estimator, _simulated_rig
     from compliance.evaluation.profiles import PROFILES
     from compliance.learning.inference import ChunkPredictor
-    from hardware.mujoco_fr3.evaluation.rollout import RolloutConfig, _stiffness_adjustment, predictor_policy
+    from hardware.mujoco_fr3.evaluation.rollout import RolloutConfig, predictor_policy, stiffness_adjuster
     from pipelines.definitions import defs
     from resources.rig import MujocoRigResource
 
@@ -147,7 +143,7 @@ def run_checkpoint_rollouts(checkpoint: str | Path, cells: list[tuple[str, int]]
     for cell, _ in cells:
         if cell not in protocol["durations"]:
             raise ValueError(f"cell: expected one of {sorted(protocol['durations'])}, found {cell!r}")
-    _stiffness_adjustment(stiffness_scale, stiffness_floor)  # bad settings fail before anything loads
+    stiffness_adjuster(stiffness_scale, stiffness_floor)  # bad settings fail before anything loads
     profile = PROFILES[protocol["profile"]]
     predictor = ChunkPredictor(checkpoint, device="cpu")
     cfg_k = predictor.config.execution_stiffness()

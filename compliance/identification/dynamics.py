@@ -100,7 +100,7 @@ class ObserverFilter:
     :meth:`step`."""
 
     def __init__(self, gain: float, dt: float) -> None:
-        self.dt = float(dt)
+        self.gain = float(gain)
         self.k_dt = float(gain) * float(dt)
         self.a = 1.0 - self.k_dt
 
@@ -113,7 +113,7 @@ class ObserverFilter:
         if steps is not None:
             flat = np.ascontiguousarray(x.reshape(x.shape[0], -1))
             out = np.empty_like(flat)
-            varstep_lowpass(flat, np.ascontiguousarray(steps, dtype=float), self.k_dt / self.dt, out)
+            varstep_lowpass(flat, np.ascontiguousarray(steps, dtype=float), self.gain, out)
             return out.reshape(x.shape)
         prev = np.empty_like(x)
         prev[0] = x[0]

@@ -180,7 +180,7 @@ def predictor_policy(predictor, *, seed: int = 0, fixed_noise: bool = False, sti
     cfg = predictor.config
     shape = (1, int(cfg.chunk_size), int(cfg.max_action_dim))
     first = torch.randn(shape, generator=gen) if fixed_noise else None
-    log_scale, log_floor = _stiffness_adjustment(stiffness_scale, stiffness_floor)
+    adjust = stiffness_adjuster(stiffness_scale, stiffness_floor)
 
     offsets = predictor.history_offsets
 
@@ -192,20 +192,17 @@ def predictor_policy(predictor, *, seed: int = 0, fixed_noise: bool = False, sti
             hist = np.stack([steps[max(len(steps) - o, 0)] for o in offsets])
         out = predictor.predict(obs["images"], obs["state"], obs["force_history"], obs["task"], noise=noise,
                                 x_eq_history=hist)
-        if (log_scale is not None or log_floor is not None) and out.get("log_k") is not None:
-            lk = np.array(out["log_k"], dtype=float)
-            if log_scale is not None:
-                lk += log_scale
-            if log_floor is not None:
-                np.maximum(lk, log_floor, out=lk)
-            out = {**out, "log_k": lk}
+        if adjust is not None and out.get("log_k") is not None:
+            out = {**out, "log_k": adjust(out["log_k"])}
         return out
 
     return policy_fn
 
 
-def _stiffness_adjustment(scale, floor) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """(log scale, log floor) (6,) each or None, validated: scales > 0, floors >= 0 (0: none)."""
+def stiffness_adjuster(scale, floor) -> Callable[[np.ndarray], np.ndarray] | None:
+    """The adjustment of :func:`predictor_policy` as a function of log K (..., 6) -> adjusted copy:
+    ``scale`` (6,) factors > 0, then ``floor`` (6,) N/m | N m/rad lower bounds >= 0 (0: none); both
+    validated here. None when both are None (nothing to adjust)."""
     log_scale = log_floor = None
     if scale is not None:
         s = np.asarray(scale, float)
@@ -219,7 +216,18 @@ def _stiffness_adjustment(scale, floor) -> tuple[np.ndarray | None, np.ndarray |
                              f"found {floor}")
         with np.errstate(divide="ignore"):
             log_floor = np.log(f)  # log 0 = -inf: no floor on that axis
-    return log_scale, log_floor
+    if log_scale is None and log_floor is None:
+        return None
+
+    def adjust(log_k: np.ndarray) -> np.ndarray:
+        lk = np.array(log_k, dtype=float)
+        if log_scale is not None:
+            lk += log_scale
+        if log_floor is not None:
+            np.maximum(lk, log_floor, out=lk)
+        return lk
+
+    return adjust
 
 
 def scripted_press_policy(rig, mark: str, *, depth: float = 0.01, k: np.ndarray | None = None, horizon: int = 32,
