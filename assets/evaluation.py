@@ -261,13 +261,15 @@ def reference_rollouts(context: dg.AssetExecutionContext, recorded_session: dict
     return rows_all
 
 
-def _pose_diagnostics(rows: list[dict], frame: ident.ContactFrame) -> dict[str, list]:
-    """Adds the closed-loop pose figures to each row (read from its rollout MCAP); returns the
-    TCP-to-board distance traces of the live rollouts by policy, for the figure."""
+def _pose_diagnostics(rows: list[dict], frame: ident.ContactFrame) -> tuple[dict[str, list], dict[str, dict]]:
+    """Adds the closed-loop pose figures to each row (read from its rollout MCAP); returns, for the
+    figures, the TCP-to-board distance traces of the live rollouts by policy and their in-plane
+    paths at the board by policy and cell."""
     from compliance.evaluation.diagnostics import recording_pose
     from hardware.recording.reader import read_session
 
     traces: dict[str, list] = {}
+    paths: dict[str, dict] = {}
     for r in rows:
         path = r.get("mcap")
         if not path or not Path(path).exists():
@@ -278,7 +280,29 @@ def _pose_diagnostics(rows: list[dict], frame: ident.ContactFrame) -> dict[str, 
         r.update({k: v for k, v in d.items() if not k.startswith("trace_")})
         if not r["frozen"]:
             traces.setdefault(r["policy"], []).append((d["trace_t"], d["trace_distance_cm"], r["manner"]))
-    return traces
+            paths.setdefault(r["policy"], {}).setdefault(f"{r['referent']}-{r['manner']}", []).append(
+                d["trace_plane_cm"])
+    return traces, paths
+
+
+#: Demonstrations per instruction cell drawn under the rollouts' board paths.
+DEMO_PATHS_PER_CELL = 6
+
+
+def _demonstration_paths(recorded_session: dict[str, SessionRef], session_ids, frame: ident.ContactFrame
+                         ) -> dict[str, list[np.ndarray]]:
+    """In-plane follower TCP positions at the board (cm, :func:`board_plane_path`) of up to
+    :data:`DEMO_PATHS_PER_CELL` demonstrations per instruction cell."""
+    from compliance.evaluation.diagnostics import board_plane_path
+
+    out: dict[str, list[np.ndarray]] = {}
+    for sid in sorted(session_ids):
+        spec = recorded_session[sid].spec
+        cell = out.setdefault(f"{spec.referent}-{spec.manner}", [])
+        if len(cell) < DEMO_PATHS_PER_CELL:
+            rec = load_recording(recorded_session[sid])
+            cell.append(board_plane_path(rec.t, rec["follower.pose"][:, :3], frame.contact_R_base, frame.origin))
+    return out
 
 
 @dg.asset(group_name="evaluation", ins={"policy_rollouts": ALL_ROLLOUTS, "compliance_labels": ALL_LABELS,
@@ -296,7 +320,8 @@ def evaluation_tables(context: dg.AssetExecutionContext, policy_rollouts: dict[s
     if not rows:
         raise dg.Failure("evaluation_tables: no policy_rollouts partition materialized")
     policies = [p for p in POLICY_ORDER if any(r["policy"] == p for r in rows)]
-    distance_traces = _pose_diagnostics(rows, _best_contact_frame(contact_frames))
+    frame = _best_contact_frame(contact_frames)
+    distance_traces, board_paths = _pose_diagnostics(rows, frame)
     flat = [{k: v for k, v in r.items() if not k.startswith("trace_")} for r in rows]
     episodes = [{"manner": recorded_session[sid].spec.manner, "log_k": lab.log_k, "mask": lab.mask}
                 for sid, lab in compliance_labels.items()]
@@ -342,6 +367,10 @@ def evaluation_tables(context: dg.AssetExecutionContext, policy_rollouts: dict[s
     pngs = report.figures_for(rows, policies)
     if distance_traces:
         pngs["board_distance.png"] = figures.board_distance_traces(distance_traces)
+    if board_paths:
+        pngs["board_paths.png"] = figures.board_paths(
+            {p: board_paths[p] for p in policies if p in board_paths},
+            _demonstration_paths(recorded_session, compliance_labels, frame))
     curves = {f"{t['policy']} s{t['seed']}": t.get("val_losses") or [] for t in trained}
     if any(curves.values()):
         pngs["validation_loss.png"] = figures.validation_loss_curves(curves)

@@ -281,6 +281,14 @@ def test_closed_loop_pose_on_synthetic_geometry():
     assert d["stroke_span_cm"] == pytest.approx(100 * span, rel=1e-9)
     assert d["end_from_start_cm"] == pytest.approx(0.0, abs=1e-9)
     assert d["trace_t"][0] == 0.0 and d["trace_distance_cm"][0] == pytest.approx(5.0)
+    # the at-board path, every 50 ms: the stroke along the plane's x axis, nothing off the board
+    from compliance.evaluation.diagnostics import board_plane_path
+
+    on = n_off[policy][::50] < 0.0099  # no sample within float noise of the 1 cm threshold
+    expected = 100 * np.c_[u[policy][::50], 0 * u[policy][::50]][on]
+    assert abs(len(d["trace_plane_cm"]) - on.sum()) <= 1 and 0 < on.sum() < policy.sum() / 50
+    np.testing.assert_allclose(board_plane_path(t[policy], tcp[policy], R, origin, near_m=0.0099), expected,
+                               atol=1e-9)
     assert d["inplane_lead_cm"] == pytest.approx(0.0, abs=1e-9)  # the equilibrium is straight beyond the TCP
     # in-plane speed: the stroke's displacement over the 50 ms window centred on each at-board sample,
     # from the closed form of u(t)
@@ -314,6 +322,22 @@ def test_closed_loop_pose_on_synthetic_geometry():
     tp = table_pose(rows).iloc[0]
     assert tp["n"] == 6 and tp["x_eq_depth_mm"] == pytest.approx(8.0)  # NaN rollouts left out of the mean
     assert tp["near_board_frac"] == pytest.approx(d["near_board_frac"] / 2)
+
+
+def test_board_paths_figure_and_demonstration_paths():
+    from compliance.evaluation.diagnostics import board_plane_path
+    from compliance.evaluation.figures import board_paths
+
+    R, origin = np.eye(3), np.zeros(3)
+    t = np.arange(0, 2, 0.001)
+    tcp = np.c_[np.sin(t), np.zeros_like(t), np.where(t < 1, 0.05, 0.0)]  # off the board for 1 s, then on it
+    p = board_plane_path(t, tcp, R, origin)
+    np.testing.assert_allclose(p, 100 * np.c_[np.sin(t[1000::50]), 0 * t[1000::50]])
+    with pytest.raises(ValueError, match="board_plane_path"):
+        board_plane_path(t, tcp[:, :2], R, origin)
+    png = board_paths({"ours": {"left-firmly": [p], "right-normally": [p[:3]]}, "replay": {"left-firmly": [p]}},
+                      {"left-firmly": [p, p + 1.0]})
+    assert png[:4] == b"\x89PNG"
 
 
 def test_board_distance_figure():

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["closed_loop_pose", "recording_pose", "NEAR_BOARD_M", "STALL_SPEED_M_S", "SPEED_WINDOW_S"]
+__all__ = ["board_plane_path", "closed_loop_pose", "recording_pose", "NEAR_BOARD_M", "STALL_SPEED_M_S",
+           "SPEED_WINDOW_S"]
 
 #: TCP within this distance of the board plane (m) counts as "at the board".
 NEAR_BOARD_M = 0.01
@@ -45,8 +46,10 @@ def closed_loop_pose(t: np.ndarray, policy: np.ndarray, tcp: np.ndarray, x_eq: n
     that speed below :data:`STALL_SPEED_M_S`), ``board_k_x`` (with ``k_applied``: geometric mean of the
     applied K_x while at the board, N/m; the paper's commanded K_x averages every executed step, the
     approach in free space included), and
-    ``trace_t`` / ``trace_distance_cm``: the TCP's distance to the plane at ``trace_hz``. The
-    normal is oriented so that the start of the phase is on the positive side (off the board).
+    ``trace_t`` / ``trace_distance_cm``: the TCP's distance to the plane at ``trace_hz``;
+    ``trace_plane_cm`` (M, 2): the TCP's in-plane position (contact x, y from ``origin``, cm) at the
+    board, at ``trace_hz`` (:func:`board_plane_path`). The normal is oriented so that the start of
+    the phase is on the positive side (off the board).
     """
     t = np.asarray(t, float)
     sel = np.asarray(policy, bool)
@@ -60,7 +63,7 @@ def closed_loop_pose(t: np.ndarray, policy: np.ndarray, tcp: np.ndarray, x_eq: n
         return {"near_board_frac": 0.0, "min_distance_cm": nan, "x_eq_depth_mm": nan, "stroke_span_cm": nan,
                 "end_from_start_cm": nan, "inplane_lead_cm": nan, "inplane_speed_cm_s": nan, "stalled_frac": nan,
                 **({"board_k_x": nan} if k_applied is not None else {}),
-                "trace_t": np.zeros(0), "trace_distance_cm": np.zeros(0)}
+                "trace_t": np.zeros(0), "trace_distance_cm": np.zeros(0), "trace_plane_cm": np.zeros((0, 2))}
     R = np.asarray(contact_R_base, float)
     rel, rel_eq = tcp[sel] - origin, x_eq[sel] - origin
     n = R[2] if rel[0] @ R[2] >= 0 else -R[2]
@@ -95,7 +98,26 @@ def closed_loop_pose(t: np.ndarray, policy: np.ndarray, tcp: np.ndarray, x_eq: n
     step = max(1, int(round(1.0 / (trace_hz * max(np.median(np.diff(ts)) if ts.size > 1 else 1.0, 1e-9)))))
     out["trace_t"] = ts[::step] - ts[0]
     out["trace_distance_cm"] = 100 * dist[::step]
+    out["trace_plane_cm"] = board_plane_path(ts, tcp[sel], R, origin, near_m=near_m, trace_hz=trace_hz)
     return out
+
+
+def board_plane_path(t: np.ndarray, tcp: np.ndarray, contact_R_base: np.ndarray, origin: np.ndarray, *,
+                     near_m: float = NEAR_BOARD_M, trace_hz: float = 20.0) -> np.ndarray:
+    """The in-plane TCP position (M, 2) cm (contact x, y from ``origin``) at the samples, ``trace_hz``
+    apart, where the TCP (N, 3) m is within ``near_m`` of the contact plane: where a demonstration or a
+    rollout wiped. ``t`` (N,) s; the off-board side is the one of the first sample, as in
+    :func:`closed_loop_pose`."""
+    t = np.asarray(t, float)
+    tcp = np.asarray(tcp, float)
+    if tcp.shape != (t.size, 3) or t.size == 0:
+        raise ValueError(f"board_plane_path: expected t (N > 0,) and tcp (N, 3), found {t.shape}, {tcp.shape}")
+    R = np.asarray(contact_R_base, float)
+    rel = tcp - np.asarray(origin, float)
+    n = R[2] if rel[0] @ R[2] >= 0 else -R[2]
+    step = max(1, int(round(1.0 / (trace_hz * max(np.median(np.diff(t)) if t.size > 1 else 1.0, 1e-9)))))
+    rel = rel[::step]
+    return 100 * (rel @ R[:2].T)[rel @ n < near_m]
 
 
 

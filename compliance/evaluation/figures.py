@@ -162,6 +162,38 @@ def board_distance_traces(traces: Mapping[str, Sequence[tuple[np.ndarray, np.nda
     return _png(fig)
 
 
+def board_paths(paths: Mapping[str, Mapping[str, Sequence[np.ndarray]]],
+                demonstrations: Mapping[str, Sequence[np.ndarray]]) -> bytes:
+    """Where the pad wiped: a row per policy, a column per instruction cell, the in-plane TCP
+    positions at the board (contact x, y, cm) of each rollout (``paths[policy][cell]`` a list of
+    (M, 2) arrays) over those of the cell's demonstrations (``demonstrations[cell]``, grey)."""
+    plt = _plt()
+    names = list(paths)
+    cells = sorted({c for p in paths.values() for c in p} | set(demonstrations))
+    fig, axes = plt.subplots(len(names), len(cells), figsize=(2.8 * len(cells) + 0.6, 0.8 + 1.05 * len(names)),
+                             sharex="col", sharey=True, squeeze=False)
+    for i, name in enumerate(names):
+        for j, cell in enumerate(cells):
+            ax = axes[i, j]
+            for d in demonstrations.get(cell, ()):
+                d = np.asarray(d, float).reshape(-1, 2)
+                ax.plot(d[:, 0], d[:, 1], ".", ms=1.0, color="0.75", zorder=1)
+            for k, p in enumerate(paths[name].get(cell, ())):
+                p = np.asarray(p, float).reshape(-1, 2)
+                ax.plot(p[:, 0], p[:, 1], lw=0.7, alpha=0.8, color=f"C{k % 10}", zorder=2)
+            ax.set_aspect("equal", adjustable="box")
+            if i == 0:
+                ax.set_title(cell, fontsize=9)
+            if j == 0:
+                ax.set_ylabel(f"{name}\ny (cm)", fontsize=8)
+            if i == len(names) - 1:
+                ax.set_xlabel("x (cm)", fontsize=8)
+            ax.tick_params(labelsize=7)
+    fig.suptitle("TCP at the board in the contact plane: rollouts (colour) over the cell's demonstrations (grey)",
+                 fontsize=10)
+    return _png(fig)
+
+
 def validation_loss_curves(curves: Mapping[str, Sequence[Sequence[float]]], *, title: str = "") -> bytes:
     """Validation loss against training step: ``curves[name]`` a list of (step, loss)."""
     plt = _plt()
