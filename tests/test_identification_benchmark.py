@@ -13,7 +13,7 @@ from compliance.identification.benchmark import (
     offline_benchmark,
     split_by_session,
 )
-from compliance.identification.stats import cohens_d, contrast, geometric_mean, mann_whitney
+from compliance.identification.stats import cohens_d, cohens_d_interval, contrast, geometric_mean, mann_whitney
 
 
 def test_features_layout():
@@ -122,6 +122,31 @@ def test_default_split_is_60_20_20_by_session():
     assert [sum(p == part for p in split.values()) for part in ("train", "val", "test")] == [6, 2, 2]
     assert default_split(ids) == split  # seeded
     assert sorted(default_split(ids[:3]).values()) == ["test", "train", "val"]
+
+
+def test_cohens_d_interval_against_a_resample_loop_and_the_true_effect():
+    rng = np.random.default_rng(5)
+    a, b = rng.normal(1.0, 1.0, 8), rng.normal(0.0, 1.0, 8)
+    lo, hi = cohens_d_interval(a, b, resamples=500, seed=3)
+    # slow reference: the same index draws, one resample at a time through cohens_d
+    draw = np.random.default_rng(3)
+    ia, ib = draw.integers(0, 8, (500, 8)), draw.integers(0, 8, (500, 8))
+    ref = []
+    for i, j in zip(ia, ib, strict=True):
+        try:
+            ref.append(cohens_d(a[i], b[j]))
+        except ValueError:  # a resample of one repeated value: no pooled SD
+            pass
+    assert (lo, hi) == pytest.approx(tuple(np.percentile(ref, [2.5, 97.5])), rel=1e-12)
+    assert lo < cohens_d(a, b) < hi and cohens_d_interval(a, b, resamples=500, seed=3) == (lo, hi)
+    # large samples of a known effect (d = 1): a narrow interval around it
+    big = cohens_d_interval(rng.normal(1.0, 1.0, 2000), rng.normal(0.0, 1.0, 2000), resamples=400)
+    assert big[0] < 1.0 < big[1] and big[1] - big[0] < 0.2
+    c = contrast([4, 5, 6, 7], [1, 2, 3, 5], log=False)
+    assert c["d_lo"] < c["d"] < c["d_hi"]
+    assert np.isnan(contrast([2.0], [1.0, 1.5], log=False)["d_lo"])
+    with pytest.raises(ValueError, match="level"):
+        cohens_d_interval(a, b, level=1.5)
 
 
 def test_statistics_exact_small_examples():

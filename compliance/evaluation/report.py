@@ -4,14 +4,15 @@
 into the fields the reproduction report commits::
 
   {"plan", "commit", "wall_s", "machine",
-   "demonstrated_kx": {"firmly", "normally", "d", "p"},
+   "demonstrated_kx": {"firmly", "normally", "d", "p", "d_ci95"},
    "policies": {"<name>": {"n", "success", "ink_removal", "grid_removal", "peak_force_n",
                            "rms_force_n", "stops", "contact_frac_est", "contact_frac_true",
-                           "commanded_kx": {"firmly", "normally", "d", "p"},
-                           "realized_force": {"firmly", "normally", "d", "p"},
+                           "commanded_kx": {"firmly", "normally", "d", "p", "d_ci95"},
+                           "realized_force": {"firmly", "normally", "d", "p", "d_ci95"},
                            "frozen_force": {"n", "success", "realized_force": {...}} | null}}}
 
-Forces are the estimated ones (the paper's columns); ``stops`` post hoc (peak > 40 N). Fields that
+``d_ci95`` is the 95 % bootstrap interval of Cohen's d ``[lo, hi]``. Forces are the estimated ones
+(the paper's columns); ``stops`` post hoc (peak > 40 N). Fields that
 do not apply (a pose-only policy's commanded K, a policy without frozen rollouts) are null.
 :func:`figures_for` draws force traces by manner, commanded K_x by manner, and success and ink
 removal per policy.
@@ -53,7 +54,7 @@ def dumps(obj: Mapping) -> str:
 
 
 def _pick(c: Mapping) -> dict:
-    return {k: c[k] for k in ("firmly", "normally", "d", "p")}
+    return {**{k: c[k] for k in ("firmly", "normally", "d", "p")}, "d_ci95": [c["d_lo"], c["d_hi"]]}
 
 
 def summary(rows: Sequence[Mapping], demonstrated: Mapping[str, Sequence[float]] | None, policies: Sequence[str],

@@ -1,10 +1,14 @@
-"""Small statistics for manner comparisons: geometric mean, Cohen's d, Mann-Whitney U, the manner contrast."""
+"""Small statistics for manner comparisons: geometric mean, Cohen's d and its bootstrap interval,
+Mann-Whitney U, the manner contrast."""
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["cohens_d", "contrast", "geometric_mean", "mann_whitney"]
+__all__ = ["D_INTERVAL_RESAMPLES", "cohens_d", "cohens_d_interval", "contrast", "geometric_mean", "mann_whitney"]
+
+#: Bootstrap resamples behind :func:`cohens_d_interval` (seeded: the same data give the same interval).
+D_INTERVAL_RESAMPLES = 2000
 
 
 def _sample(name: str, x, min_n: int = 1) -> np.ndarray:
@@ -34,6 +38,30 @@ def cohens_d(a, b) -> float:
     return float((x.mean() - y.mean()) / sp)
 
 
+def cohens_d_interval(a, b, *, level: float = 0.95, resamples: int = D_INTERVAL_RESAMPLES,
+                      seed: int = 0) -> tuple[float, float]:
+    """Percentile-bootstrap interval ``(lo, hi)`` of :func:`cohens_d` at ``level``: each group resampled
+    with replacement ``resamples`` times (seeded), resamples whose pooled SD is zero left out; NaNs when
+    a group has under 2 values or fewer than half the resamples have a defined d. With 8 rollouts per
+    manner the interval is wide: it says how far a d of one evaluation can be trusted."""
+    x, y = _sample("a", a, 2), _sample("b", b, 2)
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level: expected in (0, 1), found {level}")
+    if resamples < 1:
+        raise ValueError(f"resamples: expected >= 1, found {resamples}")
+    rng = np.random.default_rng(seed)
+    xs = x[rng.integers(0, x.size, (resamples, x.size))]
+    ys = y[rng.integers(0, y.size, (resamples, y.size))]
+    nx, ny = x.size, y.size
+    sp = np.sqrt(((nx - 1) * xs.var(axis=1, ddof=1) + (ny - 1) * ys.var(axis=1, ddof=1)) / (nx + ny - 2))
+    ok = sp > 0
+    if ok.sum() < 0.5 * resamples:
+        return float("nan"), float("nan")
+    d = (xs.mean(axis=1)[ok] - ys.mean(axis=1)[ok]) / sp[ok]
+    lo, hi = np.percentile(d, [50 * (1 - level), 50 * (1 + level)])
+    return float(lo), float(hi)
+
+
 def mann_whitney(a, b) -> tuple[float, float]:
     """Two-sided Mann-Whitney U test: ``(U of a, p)`` (scipy's default exact/asymptotic choice)."""
     from scipy.stats import mannwhitneyu
@@ -46,8 +74,9 @@ def mann_whitney(a, b) -> tuple[float, float]:
 def contrast(firm, normal, *, log: bool) -> dict[str, float]:
     """The manner contrast, firmly vs normally: ``firmly``, ``normally`` (geometric means if ``log``,
     else arithmetic), ``n_firmly``, ``n_normally``, Cohen's ``d`` (on log values if ``log``; NaN under
-    2 per group or at zero pooled SD) and the two-sided Mann-Whitney ``p`` (NaN with an empty group).
-    ``firm``, ``normal``: 1-D samples, positive if ``log``."""
+    2 per group or at zero pooled SD) with its 95 % bootstrap interval ``d_lo``, ``d_hi``
+    (:func:`cohens_d_interval`, NaN where d is) and the two-sided Mann-Whitney ``p`` (NaN with an empty
+    group). ``firm``, ``normal``: 1-D samples, positive if ``log``."""
     a = np.asarray(firm, float).reshape(-1)
     b = np.asarray(normal, float).reshape(-1)
     if log and (np.any(a <= 0) or np.any(b <= 0)):
@@ -56,12 +85,14 @@ def contrast(firm, normal, *, log: bool) -> dict[str, float]:
     back = np.exp if log else float
     res = {"firmly": float(back(la.mean())) if a.size else float("nan"),
            "normally": float(back(lb.mean())) if b.size else float("nan"),
-           "n_firmly": int(a.size), "n_normally": int(b.size), "d": float("nan"), "p": float("nan")}
+           "n_firmly": int(a.size), "n_normally": int(b.size), "d": float("nan"), "d_lo": float("nan"),
+           "d_hi": float("nan"), "p": float("nan")}
     # Round-off (a constant 300 N/m through exp/log and the rate limiter) must not read as an effect.
     la, lb = np.round(la, 9), np.round(lb, 9)
     if a.size >= 2 and b.size >= 2:
         try:
             res["d"] = cohens_d(la, lb)
+            res["d_lo"], res["d_hi"] = cohens_d_interval(la, lb)
         except ValueError:  # zero pooled SD
             pass
     if a.size >= 1 and b.size >= 1:
