@@ -22,9 +22,9 @@ def _plt():
     return plt
 
 
-def _png(fig) -> bytes:
+def _png(fig, dpi: int = 110) -> bytes:
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
     _plt().close(fig)
     return buf.getvalue()
 
@@ -191,7 +191,7 @@ def board_paths(paths: Mapping[str, Mapping[str, Sequence[np.ndarray]]],
             ax.tick_params(labelsize=7)
     fig.suptitle("TCP at the board in the contact plane: rollouts (colour) over the cell's demonstrations (grey)",
                  fontsize=10)
-    return _png(fig)
+    return _png(fig, dpi=85)  # a 7 x 4 grid of dense traces: a lower resolution keeps the PNG small
 
 
 def validation_loss_curves(curves: Mapping[str, Sequence[Sequence[float]]], *, title: str = "") -> bytes:
