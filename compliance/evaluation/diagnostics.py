@@ -95,7 +95,7 @@ def closed_loop_pose(t: np.ndarray, policy: np.ndarray, tcp: np.ndarray, x_eq: n
         out["inplane_lead_cm"] = out["inplane_speed_cm_s"] = out["stalled_frac"] = nan
         if k_applied is not None:
             out["board_k_x"] = nan
-    step = max(1, int(round(1.0 / (trace_hz * max(np.median(np.diff(ts)) if ts.size > 1 else 1.0, 1e-9)))))
+    step = _trace_step(ts, trace_hz)
     out["trace_t"] = ts[::step] - ts[0]
     out["trace_distance_cm"] = 100 * dist[::step]
     out["trace_plane_cm"] = board_plane_path(ts, tcp[sel], R, origin, near_m=near_m, trace_hz=trace_hz)
@@ -115,10 +115,13 @@ def board_plane_path(t: np.ndarray, tcp: np.ndarray, contact_R_base: np.ndarray,
     R = np.asarray(contact_R_base, float)
     rel = tcp - np.asarray(origin, float)
     n = R[2] if rel[0] @ R[2] >= 0 else -R[2]
-    step = max(1, int(round(1.0 / (trace_hz * max(np.median(np.diff(t)) if t.size > 1 else 1.0, 1e-9)))))
-    rel = rel[::step]
+    rel = rel[::_trace_step(t, trace_hz)]
     return 100 * (rel @ R[:2].T)[rel @ n < near_m]
 
+
+def _trace_step(t: np.ndarray, trace_hz: float) -> int:
+    """Every how many samples of ``t`` (N,) s a trace at ``trace_hz`` takes one."""
+    return max(1, int(round(1.0 / (trace_hz * max(np.median(np.diff(t)) if t.size > 1 else 1.0, 1e-9)))))
 
 
 def recording_pose(rec, frame) -> dict | None:
