@@ -285,10 +285,10 @@ def test_fci_not_enabled_when_desk_answers(server, monkeypatch):
 def test_server_killed_mid_session_leaves_readable_incomplete_file(tmp_path):
     proc, leader, follower = _start_server(1)
     try:
-        # This test is about the kill. On a starved CPU the simulator's residual-torque wrench once read
-        # 45.6 N in free space (peak 0.05 N otherwise) and the protective stop fired before the kill;
-        # the stop has its own tests.
-        rig = FrankaRig(_config(leader, follower, protective_stop_force_n=1000.0))
+        # This test is about the kill, so the protective stop is out of reach. On a starved CPU the
+        # simulator's residual-torque wrench read 45.6 N and once 1049.5 N in free space (peak 0.05 N
+        # otherwise) and the stop fired before the kill; the stop has its own tests.
+        rig = FrankaRig(_config(leader, follower, protective_stop_force_n=1e12))
         rig.connect()
         spec = SessionSpec("demo-op0-right-firmly-e01", "demonstration", seed=8, operator="op0", referent="right",
                            manner="firmly", duration_s=30.0)
