@@ -28,11 +28,19 @@ policy_seed_partitions = dg.MultiPartitionsDefinition({
 })
 
 
+def policy_folder(policy: str, seed: int, observation: str = "paper") -> str:
+    """A training run's folder under ``policies/``: one per observation set, so that a run with
+    another observation never resumes from this one's checkpoints."""
+    return f"{policy}-seed{seed}" + ("" if observation == "paper" else f"-{observation}")
+
+
 class TrainingConfig(dg.ConfigurableResource):
-    """Compute settings for training: profile ("demo" | "full") and device ("auto" | "cpu" | "cuda")."""
+    """Compute settings for training: profile ("demo" | "repro" | "full"), device ("auto" | "cpu" |
+    "cuda") and the policies' observation set (``compliance.learning.training.OBSERVATIONS``)."""
 
     profile: str = os.environ.get("FREE_COMPLIANCE_PROFILE", "demo")
     device: str = "auto"
+    observation: str = os.environ.get("FREE_COMPLIANCE_OBSERVATION", "paper")
 
     def torch_device(self) -> str | None:
         return None if self.device == "auto" else self.device
@@ -93,12 +101,21 @@ def lerobot_dataset(context: dg.AssetExecutionContext, config: DatasetExportConf
 def trained_policies(context: dg.AssetExecutionContext, lerobot_dataset: dict, fitted_stiffness: np.ndarray,
                      training: TrainingConfig, storage: ProjectStorage) -> dict:
     """One trained policy checkpoint per (policy, seed), resumable, with its loss curve."""
-    from compliance.learning.training import TrainConfig, train_policy
+    from compliance.learning.training import (
+        TrainConfig,
+        observation_overrides,
+        train_policy,
+    )
 
     keys = context.partition_key.keys_by_dimension
     policy, seed = keys["policy"], int(keys["seed"])
-    out_dir = storage.root / "policies" / f"{policy}-seed{seed}"
-    overrides = {"fitted_stiffness": [float(k) for k in fitted_stiffness]} if policy == "fitted_k" else None
+    out_dir = storage.root / "policies" / policy_folder(policy, seed, training.observation)
+    try:
+        overrides = observation_overrides(training.observation)
+    except ValueError as exc:
+        raise dg.Failure(f"training resource: {exc}") from None
+    if policy == "fitted_k":
+        overrides["fitted_stiffness"] = [float(k) for k in fitted_stiffness]
     config = TrainConfig(policy, lerobot_dataset["root"], lerobot_dataset["repo_id"], Path(out_dir.path),
                          profile=training.profile, seed=seed, episodes=lerobot_dataset["split"]["train"],
                          val_episodes=lerobot_dataset["split"].get("val") or None, config_overrides=overrides,
@@ -120,6 +137,7 @@ def trained_policies(context: dg.AssetExecutionContext, lerobot_dataset: dict, f
         "steps_per_s": round(result.steps_per_s, 2),
         "resumed_from": result.resumed_from if result.resumed_from is not None else -1,
         "profile": training.profile,
+        "observation": training.observation,
     })
     return {"policy": policy, "seed": seed, "checkpoint": str(result.checkpoint_dir), "steps": result.steps,
             "selected_step": result.selected_step, "stopped_early": result.stopped_early,

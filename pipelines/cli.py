@@ -18,6 +18,9 @@ from typing import NamedTuple
 
 from resources.storage import PROJECT_ROOT, default_data_dir
 
+#: compliance.learning.training.OBSERVATIONS's names (not imported: it loads torch; a test keeps them equal).
+OBSERVATION_CHOICES = ("paper", "x-eq-history")
+
 # Progress bars speak on the console; Dagster's event log (in the UI) keeps every event.
 QUIET = {"loggers": {"console": {"config": {"log_level": "ERROR"}}}}
 
@@ -343,10 +346,13 @@ def run_stages(stages: list[Stage], instance, seeds: list[str], term, log_path: 
 
 
 def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None = None, resume: bool = False,
-             holdbacks_per_s: float | None = None) -> int:
+             holdbacks_per_s: float | None = None, observation: str = "paper") -> int:
     """Record ``plan_name``'s campaign and materialize every asset; ``holdbacks_per_s`` replaces the
-    plan's follower hold-back rate (its sessions then get their own fingerprints and recordings)."""
+    plan's follower hold-back rate (its sessions then get their own fingerprints and recordings);
+    ``observation`` names the policies' observation set (``compliance.learning.training.OBSERVATIONS``;
+    its runs train into their own folders)."""
     home = ensure_dagster_home()
+    os.environ["FREE_COMPLIANCE_OBSERVATION"] = observation
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("FREE_COMPLIANCE_PROFILE", plan_name)
@@ -401,6 +407,8 @@ def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None 
         first = campaign_started(instance, ids)
         span = None if first is None else time.time() - first
         label = plan_name if holdbacks_per_s is None else f"{plan_name} --holdbacks-per-s {holdbacks_per_s:g}"
+        if observation != "paper":
+            label += f" --observation {observation}"
         print(f"  report:                              {write_report(storage, report, label, wall, span, commit)}")
     print(f"\ndone in {wall:.0f} s")
     print(f"  recordings (MCAP, open in Foxglove): {storage.root / 'sessions'}")
@@ -440,6 +448,9 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--holdbacks-per-s", type=float, default=None,
                       help="follower hold-backs per second of wiping in the demonstrations (DART-style disturbance "
                            "injection; default: the plan's, 0)")
+    demo.add_argument("--observation", default="paper", choices=OBSERVATION_CHOICES,
+                      help="what every policy observes: paper (images, instruction, state, force history) or "
+                           "x-eq-history (beyond the paper: the executed x_eq 3, 10, 30 steps back instead of dq)")
     demo.add_argument("--seeds", default=None, help="training/evaluation seeds, comma separated "
                       "(default: 0 for the demo and repro plans, 0,1,2 for the full plan)")
     ol = sub.add_parser("open-loop", help="a trained policy's strokes on held-out demonstrations, chunk by chunk "
@@ -534,7 +545,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "demo":
         seeds = (args.seeds or ("0,1,2" if args.plan == "full" else "0")).split(",")
         return run_demo(args.plan, args.force, [s.strip() for s in seeds], args.report, resume=args.resume,
-                        holdbacks_per_s=args.holdbacks_per_s)
+                        holdbacks_per_s=args.holdbacks_per_s, observation=args.observation)
     return 2
 
 

@@ -290,6 +290,26 @@ def test_x_eq_history_gathers_past_leader_positions_and_reaches_inference(datase
     assert np.isfinite(a).all() and not np.array_equal(a, b)  # the history is read
     with pytest.raises(ValueError, match=r"expected shape \(B, 2, 3\)"):
         pred.predict(*args, noise=noise, x_eq_history=np.zeros((3, 3)))
+    # The same folder with the paper's observation must not resume the history run's checkpoint.
+    with pytest.raises(ValueError, match=r"resuming a run trained with x_eq_history=\[1, 4\], asked for \[\]"):
+        train("ours", root, tmp_path / "hist", TrainProfile(steps=4, batch_size=4, save_every=2, log_every=2,
+              config_overrides={"num_steps": 2}), seed=0)
+
+
+def test_observation_sets_are_named_and_the_cli_offers_exactly_them():
+    from compliance.learning.training import OBSERVATIONS, observation_overrides
+    from pipelines.cli import OBSERVATION_CHOICES, main
+
+    assert observation_overrides("paper") == {}
+    hist = observation_overrides("x-eq-history")
+    assert hist == {"x_eq_history": [3, 10, 30], "state_velocity": False}
+    hist["x_eq_history"].append(99)  # a copy: the named set is unchanged
+    assert OBSERVATIONS["x-eq-history"]["x_eq_history"] == [3, 10, 30]
+    with pytest.raises(ValueError, match=r"observation: expected one of \['paper', 'x-eq-history'\], found 'dq'"):
+        observation_overrides("dq")
+    with pytest.raises(SystemExit):
+        main(["demo", "--observation", "dq"])
+    assert sorted(OBSERVATIONS) == sorted(OBSERVATION_CHOICES)
 
 
 def _nearest_fill_by_search(log_k, mask, episode):

@@ -27,6 +27,7 @@ replaced atomically, so an interrupted run resumes from the last complete checkp
 from __future__ import annotations
 
 import csv
+import json
 import math
 import os
 import random
@@ -111,6 +112,42 @@ PROFILES: dict[str, TrainProfile] = {
         cpu_threads=1,
     ),
 }
+
+
+#: Named observation sets: config overrides every policy of a run gets. "paper": the paper's
+#: observation (images, instruction, state [q, dq, x_f], force history). "x-eq-history" (beyond the
+#: paper): the executed x_eq 3, 10 and 30 action steps back in place of the joint velocities. On the
+#: hold-back reproduction dataset it was the one observation under which Ours wiped at all (4/16
+#: with it, 0/16 with the paper's): from the state alone the policy cannot tell where in a stroke it
+#: is once the pad stands still, and dq reads 0 there.
+OBSERVATIONS: dict[str, dict] = {
+    "paper": {},
+    "x-eq-history": {"x_eq_history": [3, 10, 30], "state_velocity": False},
+}
+
+
+def _check_resumed_config(checkpoint: Path, cfg) -> None:
+    """ValueError when the checkpoint to resume from was trained with other settings than the policy
+    config ``cfg`` (a run folder reused for another observation set, say): resuming would mix two trainings."""
+    saved = json.loads((checkpoint / "pretrained_model" / "config.json").read_text())
+    for key in ("x_eq_history", "state_velocity", "action_frame", "state_in_suffix", "fitted_stiffness"):
+        if key not in saved or not hasattr(cfg, key):
+            continue
+        want, found = getattr(cfg, key), saved[key]
+        if isinstance(want, (list, tuple)) or isinstance(found, (list, tuple)):
+            same = [float(v) for v in (want or [])] == [float(v) for v in (found or [])]
+        else:
+            same = want == found
+        if not same:
+            raise ValueError(f"{checkpoint}: resuming a run trained with {key}={found!r}, asked for "
+                             f"{want!r}; use another output folder or resume=False")
+
+
+def observation_overrides(name: str) -> dict:
+    """The config overrides of the named observation set (a copy), or ValueError naming the choices."""
+    if name not in OBSERVATIONS:
+        raise ValueError(f"observation: expected one of {sorted(OBSERVATIONS)}, found {name!r}")
+    return {k: (list(v) if isinstance(v, list) else v) for k, v in OBSERVATIONS[name].items()}
 
 
 @dataclass(frozen=True)
@@ -540,6 +577,7 @@ def _train(config: TrainConfig, prof: TrainProfile, log_fn: Callable[[str], None
     if last is not None:
         from safetensors.torch import load_model
 
+        _check_resumed_config(last, cfg)
         load_model(policy, str(last / "pretrained_model" / "model.safetensors"), strict=True, device=str(dev))
         state = torch.load(last / "training_state.pt", map_location="cpu", weights_only=False)
         optimizer.load_state_dict(state["optimizer"])
