@@ -1,5 +1,7 @@
 """train_policy: logging, checkpoints, loss curve, exact resume, and inference from the checkpoint."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -372,3 +374,32 @@ def test_nearest_fill_reaches_the_cache_batches_and_the_flow_targets(dataset):
         policy._flow_targets(batch)
     with pytest.raises(ValueError, match="needs unlabelled_log_k_weight > 0"):
         build_policy("compliance_smolvla", meta, training_stats(meta, root), "cpu", {"unlabelled_log_k_fill": "nearest"})
+
+
+def test_trained_policies_asset_trains_the_resource_observation_into_its_own_folder(dataset, tmp_path, monkeypatch):
+    import json
+
+    import dagster as dg
+
+    import compliance.learning.training as training
+    from assets.learning import TrainingConfig, trained_policies
+    from resources.storage import ProjectStorage
+
+    monkeypatch.setitem(training.PROFILES, "demo", TINY)
+    _, root = dataset
+    data = {"root": str(root), "repo_id": REPO, "split": {"train": [0, 1], "val": [2]}}
+    storage = ProjectStorage(base_dir=str(tmp_path))
+    seen = {}
+    key = dg.MultiPartitionKey({"policy": "ours", "seed": "0"})
+    for observation in ("paper", "x-eq-history"):
+        with dg.build_asset_context(partition_key=key) as ctx:
+            out = trained_policies(ctx, data, np.full(6, 100.0), TrainingConfig(profile="demo", device="cpu",
+                                                                                 observation=observation), storage)
+        saved = json.loads((Path(out["checkpoint"]) / "config.json").read_text())
+        seen[observation] = (Path(out["checkpoint"]).relative_to(tmp_path).parts[:2], saved["x_eq_history"],
+                             saved["state_velocity"])
+    assert seen == {"paper": (("policies", "ours-seed0"), [], True),
+                    "x-eq-history": (("policies", "ours-seed0-x-eq-history"), [3, 10, 30], False)}
+    with dg.build_asset_context(partition_key=key) as ctx, \
+            pytest.raises(dg.Failure, match=r"training resource: observation: expected one of"):
+        trained_policies(ctx, data, np.full(6, 100.0), TrainingConfig(profile="demo", observation="dq"), storage)
