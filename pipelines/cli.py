@@ -178,13 +178,14 @@ def source_commit() -> str | None:
 
 
 def write_report(storage, report_dir: Path, plan_name: str, wall_s: float, campaign_wall_s: float | None = None,
-                 commit: str | None = None) -> Path:
+                 commit: str | None = None, sessions_recorded: int | None = None) -> Path:
     """Copy the evaluation's tables, figures and summary.json into ``report_dir`` (e.g.
     ``docs/results/repro``), with the plan, commit, machine and wall time that made them:
     ``wall_s`` of this command and ``campaign_wall_s`` since the campaign's first recording (they
     differ when an earlier command recorded the sessions). ``commit``: the one the command started
     at (its child processes import the code once, at the start); a checkout that moved while the
-    command ran is named beside it."""
+    command ran is named beside it. ``sessions_recorded``: how many sessions this command recorded
+    (0: all came from an earlier command, which the README then says)."""
     import json
     import platform
     import shutil
@@ -220,7 +221,11 @@ def write_report(storage, report_dir: Path, plan_name: str, wall_s: float, campa
     (report_dir / "README.md").write_text(
         f"# Evaluation report: plan `{plan_name}`\n\nMade by `{cmd}` at commit `{commit}`{moved} on {machine}, "
         f"{campaign_wall_s / 60:.1f} min wall from the first recording to the report "
-        f"({wall_s / 60:.1f} min in the last command).\n\n- [tables](tables.md)\n- [summary.json](summary.json)\n"
+        f"({wall_s / 60:.1f} min in the last command)."
+        + (" The sessions were all recorded by an earlier command on the same instance, so that span also "
+           "counts the time between the two commands; the last one re-materialized everything after recording."
+           if sessions_recorded == 0 else "")
+        + "\n\n- [tables](tables.md)\n- [summary.json](summary.json)\n"
         + ("- [the labels against the simulated operator](labels.md)\n" if labels else "")
         + "".join(f"- ![{f.stem}]({f.name})\n" for f in sorted(report_dir.glob("*.png"))))
     return report_dir
@@ -409,7 +414,7 @@ def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None 
         label = plan_name if holdbacks_per_s is None else f"{plan_name} --holdbacks-per-s {holdbacks_per_s:g}"
         if observation != "paper":
             label += f" --observation {observation}"
-        print(f"  report:                              {write_report(storage, report, label, wall, span, commit)}")
+        print(f"  report:                              {write_report(storage, report, label, wall, span, commit, len(todo))}")
     print(f"\ndone in {wall:.0f} s")
     print(f"  recordings (MCAP, open in Foxglove): {storage.root / 'sessions'}")
     print(f"  figures and tables:                  {storage.root / 'artifacts'}")

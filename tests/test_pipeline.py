@@ -455,6 +455,9 @@ def test_report_names_the_commit_the_command_started_at(tmp_path):
     assert (f"the checkout was at `{now}`" in readme) == (now is not None)
     readme = (write_report(Storage(), tmp_path / "report", "repro", 60.0) / "README.md").read_text()
     assert f"at commit `{now}` on" in readme and "the checkout was at" not in readme
+    assert "recorded by an earlier command" not in readme
+    reused = (write_report(Storage(), tmp_path / "r1", "repro", 60.0, 900.0, sessions_recorded=0) / "README.md").read_text()
+    assert "15.0 min wall from the first recording" in reused and "recorded by an earlier command" in reused
     assert not (out / "labels.md").exists() and "labels against" not in readme  # no label validation here
     import pandas as pd
 
