@@ -286,8 +286,10 @@ def test_server_killed_mid_session_leaves_readable_incomplete_file(tmp_path):
     proc, leader, follower = _start_server(1)
     try:
         # This test is about the kill, so the protective stop is out of reach. On a starved CPU the
-        # simulator's residual-torque wrench read 45.6 N and once 1049.5 N in free space (peak 0.05 N
-        # otherwise) and the stop fired before the kill; the stop has its own tests.
+        # loop misses cycles while franky-sim keeps applying the last torque; the coupling can swing
+        # into the 87 N m limits, where the simulator clips command plus gravity and the residual
+        # reads the clipped part as contact (45.6 N once, 1049.5 N once; 0.05 N on a quiet machine),
+        # and the stop fired before the kill. The stop has its own tests.
         rig = FrankaRig(_config(leader, follower, protective_stop_force_n=1e12))
         rig.connect()
         spec = SessionSpec("demo-op0-right-firmly-e01", "demonstration", seed=8, operator="op0", referent="right",
