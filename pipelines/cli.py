@@ -351,13 +351,15 @@ def run_stages(stages: list[Stage], instance, seeds: list[str], term, log_path: 
 
 
 def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None = None, resume: bool = False,
-             holdbacks_per_s: float | None = None, observation: str = "paper") -> int:
+             holdbacks_per_s: float | None = None, observation: str | None = None) -> int:
     """Record ``plan_name``'s campaign and materialize every asset; ``holdbacks_per_s`` replaces the
     plan's follower hold-back rate (its sessions then get their own fingerprints and recordings);
     ``observation`` names the policies' observation set (``compliance.learning.training.OBSERVATIONS``;
-    its runs train into their own folders)."""
+    its runs train into their own folders; None: ``$FREE_COMPLIANCE_OBSERVATION``, default "paper")."""
     home = ensure_dagster_home()
-    os.environ["FREE_COMPLIANCE_OBSERVATION"] = observation
+    if observation is not None:
+        os.environ["FREE_COMPLIANCE_OBSERVATION"] = observation
+    observation = os.environ.setdefault("FREE_COMPLIANCE_OBSERVATION", "paper")
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("FREE_COMPLIANCE_PROFILE", plan_name)
@@ -453,9 +455,10 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--holdbacks-per-s", type=float, default=None,
                       help="follower hold-backs per second of wiping in the demonstrations (DART-style disturbance "
                            "injection; default: the plan's, 0)")
-    demo.add_argument("--observation", default="paper", choices=OBSERVATION_CHOICES,
+    demo.add_argument("--observation", default=None, choices=OBSERVATION_CHOICES,
                       help="what every policy observes: paper (images, instruction, state, force history) or "
-                           "x-eq-history (beyond the paper: the executed x_eq 3, 10, 30 steps back instead of dq)")
+                           "x-eq-history (beyond the paper: the executed x_eq 3, 10, 30 steps back instead of dq); "
+                           "default: $FREE_COMPLIANCE_OBSERVATION, else paper")
     demo.add_argument("--seeds", default=None, help="training/evaluation seeds, comma separated "
                       "(default: 0 for the demo and repro plans, 0,1,2 for the full plan)")
     ol = sub.add_parser("open-loop", help="a trained policy's strokes on held-out demonstrations, chunk by chunk "

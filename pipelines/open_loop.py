@@ -34,7 +34,6 @@ whether the network learned the manner's stiffness, apart from what closed-loop 
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -217,14 +216,13 @@ def run_open_loop(policy: str, seed: int = 0, max_episodes: int | None = None, d
                   probe_velocity: bool = False) -> pd.DataFrame:
     """:func:`open_loop_strokes` of a trained policy of the project's storage on the dataset's
     held-out episodes (the ``lerobot_dataset`` split): the checkpoint training handed on."""
-    from assets.learning import REPO_ID, policy_folder
+    from assets.learning import REPO_ID, TrainingConfig, policy_folder
     from compliance.learning.dataset import load_episode_meta, split_episodes
     from resources.storage import default_data_dir
 
     base = Path(data_dir or default_data_dir())
     root = base / "datasets" / REPO_ID.replace("/", "__")
-    observation = os.environ.get("FREE_COMPLIANCE_OBSERVATION", "paper")
-    ckpts = base / "policies" / policy_folder(policy, seed, observation) / "checkpoints"
+    ckpts = base / "policies" / policy_folder(policy, seed, TrainingConfig().observation) / "checkpoints"
     pointer = next((ckpts / n for n in ("best", "last") if (ckpts / n).is_file()), None)
     if pointer is None:
         raise FileNotFoundError(f"{ckpts}: no checkpoint of policy {policy!r} seed {seed}; train it first")

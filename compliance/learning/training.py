@@ -26,6 +26,7 @@ replaced atomically, so an interrupted run resumes from the last complete checkp
 
 from __future__ import annotations
 
+import copy
 import csv
 import json
 import math
@@ -147,7 +148,7 @@ def observation_overrides(name: str) -> dict:
     """The config overrides of the named observation set (a copy), or ValueError naming the choices."""
     if name not in OBSERVATIONS:
         raise ValueError(f"observation: expected one of {sorted(OBSERVATIONS)}, found {name!r}")
-    return {k: (list(v) if isinstance(v, list) else v) for k, v in OBSERVATIONS[name].items()}
+    return copy.deepcopy(OBSERVATIONS[name])
 
 
 @dataclass(frozen=True)
