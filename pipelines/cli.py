@@ -492,6 +492,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command == "rollout":
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
+        ensure_dagster_home()  # the instance the demo wrote, without an exported $DAGSTER_HOME
         from pipelines.try_rollout import evaluation_seeds, manner_summary, run_checkpoint_rollouts
 
         adjust = {"stiffness_scale": _six(args.stiffness_scale, "--stiffness-scale"),

@@ -1,5 +1,7 @@
 """Closed-loop rollouts on the simulated follower (real MuJoCo): wiping, frozen force, protective stop."""
 
+import os
+
 import numpy as np
 import pytest
 
@@ -154,6 +156,17 @@ def test_try_rollout_names_what_is_not_materialized(tmp_path, monkeypatch):
     monkeypatch.setenv("FREE_COMPLIANCE_DATA", str(tmp_path / "data"))
     with pytest.raises(RuntimeError, match="evaluation_protocol: not materialized in this Dagster instance"):
         run_checkpoint_rollout(tmp_path / "no-checkpoint")
+
+
+def test_rollout_command_finds_the_default_instance_without_dagster_home(tmp_path, monkeypatch):
+    from pipelines.cli import main
+
+    monkeypatch.setenv("DAGSTER_HOME", "restored-after-the-test")  # so the variable the CLI sets is undone
+    monkeypatch.delenv("DAGSTER_HOME")
+    monkeypatch.setenv("FREE_COMPLIANCE_DATA", str(tmp_path / "data"))
+    with pytest.raises(RuntimeError, match="evaluation_protocol: not materialized in this Dagster instance"):
+        main(["rollout", "--checkpoint", str(tmp_path / "no-checkpoint")])
+    assert os.environ["DAGSTER_HOME"] == str(tmp_path / "data" / "dagster_home")
 
 
 def test_predictor_policy_passes_the_executed_x_eq_history():
