@@ -17,6 +17,7 @@ from assets.learning import policy_seed_partitions
 from assets.recording import load_recording
 from compliance import identification as ident
 from compliance.evaluation import figures
+from compliance.evaluation.profiles import MAX_REPLAN_EVERY, REPLAN_EVERY_PAPER
 from compliance.session import SessionRef
 from resources.compute import GPU_STEP_TAGS, limit_render_threads, limit_torch_threads
 from resources.rig import RigResource
@@ -27,10 +28,23 @@ ALL_TRAINED = dg.AssetIn("trained_policies", metadata={"allow_missing_partitions
 POLICY_ORDER = ("replay", "replay_fixed_k", "fixed_k", "fitted_k", "force_in", "hybrid", "ours")
 
 
+def _env_replan_every() -> int:
+    text = os.environ.get("FREE_COMPLIANCE_REPLAN_EVERY", str(REPLAN_EVERY_PAPER))
+    try:
+        return int(text)
+    except ValueError:
+        raise ValueError(f"FREE_COMPLIANCE_REPLAN_EVERY: expected an integer (action steps between chunk queries), "
+                         f"found {text!r}") from None
+
+
 class EvaluationConfig(dg.ConfigurableResource):
-    """Evaluation profile: "demo" (n = 1 per cell, short) | "full" (the paper's protocol)."""
+    """Evaluation profile: "demo" (n = 1 per cell, short) | "full" (the paper's protocol), and how often
+    every rollout (learned and reference alike) queries a new chunk: every ``replan_every`` executed
+    action steps at 30 Hz (the paper's 3, about 10 Hz; the chunk size, 32, executes each chunk whole
+    as LeRobot runs SmolVLA by default)."""
 
     profile: str = os.environ.get("FREE_COMPLIANCE_PROFILE", "demo")
+    replan_every: int = _env_replan_every()
 
 
 def _simulated_rig(rig_resource, camera_px: int | None):
@@ -82,7 +96,19 @@ def _profile(evaluation: "EvaluationConfig"):
 
     if evaluation.profile not in PROFILES:
         raise dg.Failure(f"evaluation profile: expected one of {sorted(PROFILES)}, found {evaluation.profile!r}")
+    if not 1 <= evaluation.replan_every <= MAX_REPLAN_EVERY:
+        raise dg.Failure(f"evaluation replan_every (FREE_COMPLIANCE_REPLAN_EVERY): expected an integer in "
+                         f"[1, {MAX_REPLAN_EVERY}] (action steps between chunk queries), found {evaluation.replan_every}")
     return PROFILES[evaluation.profile]
+
+
+
+def _rollout_config(profile, evaluation: "EvaluationConfig"):
+    """The rollouts' settings: the profile's bias hold and camera size, the evaluation's replanning."""
+    from hardware.mujoco_fr3.evaluation.rollout import RolloutConfig
+
+    return RolloutConfig(bias_hold_s=profile.bias_hold_s, image_size=(profile.camera_size, profile.camera_size),
+                         replan_every=int(evaluation.replan_every))
 
 
 @dg.asset(group_name="evaluation", ins={"recorded_session": ALL_SESSIONS})
@@ -136,15 +162,15 @@ def _rollout_estimator(sim, payload, wrench_dynamics, rff, noise_floor):
     return wrench_dynamics.estimator(Fr3Model(tcp_offset=sim.tcp_offset), payload, rff, noise_floor.used_corrected)
 
 
-def _run_cells(context, sim, cells, make_policy, *, name: str, seed: int, profile, protocol: dict, estimator,
+def _run_cells(context, sim, cells, make_policy, *, name: str, seed: int, base_cfg, protocol: dict, estimator,
                constant_k, contact_R_base, storage: ProjectStorage, folder: str) -> tuple[list[dict], dict]:
-    """Run every cell's rollout through the same protocol; MCAP per rollout; rows and metadata."""
-    from hardware.mujoco_fr3.evaluation.rollout import RolloutConfig, run_rollout
+    """Run every cell's rollout through the same protocol (``base_cfg``, :func:`_rollout_config`); MCAP per
+    rollout; rows and metadata."""
+    from hardware.mujoco_fr3.evaluation.rollout import run_rollout
     from hardware.mujoco_fr3.evaluation.scoring import SceneScorer
     from hardware.recording import mcap_sink_factory
 
     rows, strips = [], []
-    base_cfg = RolloutConfig(bias_hold_s=profile.bias_hold_s, image_size=(profile.camera_size, profile.camera_size))
     with tempfile.TemporaryDirectory() as tmp:
         scorer = SceneScorer(sim, width=base_cfg.score_size[1], height=base_cfg.score_size[0])
         for i, cell in enumerate(cells):
@@ -159,6 +185,7 @@ def _run_cells(context, sim, cells, make_policy, *, name: str, seed: int, profil
             publish_file(tmp_path, dest)
             t = result.traces
             rows.append({**result.row(), "train_seed": seed, "rollout_seed": cell["seed"], "mcap": str(dest),
+                         "replan_every": base_cfg.replan_every,
                          "wall_s": result.wall_s, "trace_t": t["t"], "trace_f": t["f_est_normal"],
                          "trace_f_true": t["f_true_normal"], "trace_k_t": t["cmd_t"], "trace_k_x": t["cmd_log_k"][:, 0]})
             if "strip" in result.frames and not cell["frozen"]:
@@ -170,7 +197,7 @@ def _run_cells(context, sim, cells, make_policy, *, name: str, seed: int, profil
                              f"{m['contact_frac_true']:.2f} true, {result.wall_s:.1f} s wall")
         scorer.close()
     live = [r for r in rows if not r["frozen"]]
-    meta = {"rollouts": len(rows), "profile": profile.name,
+    meta = {"rollouts": len(rows), "replan_every": base_cfg.replan_every,
             "success_rate": round(float(np.mean([r["success"] for r in live])), 3) if live else -1.0,
             "mean_removal": round(float(np.mean([r["removal"] for r in live])), 3) if live else -1.0,
             "contact_frac_est_vs_true": json_metadata([[round(r["contact_frac_est"], 3), round(r["contact_frac_true"], 3)]
@@ -204,12 +231,14 @@ def policy_rollouts(context: dg.AssetExecutionContext, trained_policies: dict, f
     sim = _simulated_rig(rig, profile.camera_size)
     with sim:
         rows, meta = _run_cells(context, sim, cells, lambda c: predictor_policy(predictor, seed=c["seed"]),
-                                name=policy, seed=seed, profile=profile, protocol=evaluation_protocol,
+                                name=policy, seed=seed, base_cfg=_rollout_config(profile, evaluation),
+                                protocol=evaluation_protocol,
                                 estimator=_rollout_estimator(sim, payload_calibration, wrench_dynamics,
                                                              rff_bias_model, free_space_noise_floor),
                                 constant_k=constant_k, contact_R_base=_contact_frame(contact_frames),
                                 storage=storage, folder=f"{policy}-seed{seed}")
-    context.add_output_metadata({**meta, "torch_threads": threads, "render_threads": limit_render_threads()})
+    context.add_output_metadata({**meta, "profile": profile.name, "torch_threads": threads,
+                                 "render_threads": limit_render_threads()})
     return rows
 
 
@@ -247,7 +276,8 @@ def reference_rollouts(context: dg.AssetExecutionContext, recorded_session: dict
                 rec, lab = recs[f"{c['referent']}-{c['manner']}"]
                 return replay_policy(rec, lab if with_labels else None, fallback_log_k=log_fitted)
 
-            rows, meta = _run_cells(context, sim, cells, make, name=name, seed=0, profile=profile,
+            rows, meta = _run_cells(context, sim, cells, make, name=name, seed=0,
+                                    base_cfg=_rollout_config(profile, evaluation),
                                     protocol=evaluation_protocol, estimator=estimator, constant_k=FIXED_K,
                                     contact_R_base=_contact_frame(contact_frames), storage=storage, folder=name)
             for r in rows:
@@ -257,6 +287,7 @@ def reference_rollouts(context: dg.AssetExecutionContext, recorded_session: dict
             meta_all[f"{name}_success_rate"] = meta["success_rate"]
             meta_all[f"{name}_mean_removal"] = meta["mean_removal"]
     context.add_output_metadata({**meta_all, "rollouts": len(rows_all), "profile": profile.name,
+                                 "replan_every": int(evaluation.replan_every),
                                  "replayed": json_metadata(evaluation_protocol["replay"])})
     return rows_all
 

@@ -351,15 +351,23 @@ def run_stages(stages: list[Stage], instance, seeds: list[str], term, log_path: 
 
 
 def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None = None, resume: bool = False,
-             holdbacks_per_s: float | None = None, observation: str | None = None) -> int:
+             holdbacks_per_s: float | None = None, observation: str | None = None,
+             replan_every: int | None = None) -> int:
     """Record ``plan_name``'s campaign and materialize every asset; ``holdbacks_per_s`` replaces the
     plan's follower hold-back rate (its sessions then get their own fingerprints and recordings);
     ``observation`` names the policies' observation set (``compliance.learning.training.OBSERVATIONS``;
-    its runs train into their own folders; None: ``$FREE_COMPLIANCE_OBSERVATION``, default "paper")."""
+    its runs train into their own folders; None: ``$FREE_COMPLIANCE_OBSERVATION``, default "paper");
+    ``replan_every``: action steps between the rollouts' chunk queries (None: ``$FREE_COMPLIANCE_REPLAN_EVERY``,
+    default the paper's 3)."""
+    from compliance.evaluation.profiles import REPLAN_EVERY_PAPER
+
     home = ensure_dagster_home()
     if observation is not None:
         os.environ["FREE_COMPLIANCE_OBSERVATION"] = observation
     observation = os.environ.setdefault("FREE_COMPLIANCE_OBSERVATION", "paper")
+    if replan_every is not None:
+        os.environ["FREE_COMPLIANCE_REPLAN_EVERY"] = str(replan_every)
+    replan_every = int(os.environ.setdefault("FREE_COMPLIANCE_REPLAN_EVERY", str(REPLAN_EVERY_PAPER)))
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("FREE_COMPLIANCE_PROFILE", plan_name)
@@ -416,6 +424,8 @@ def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None 
         label = plan_name if holdbacks_per_s is None else f"{plan_name} --holdbacks-per-s {holdbacks_per_s:g}"
         if observation != "paper":
             label += f" --observation {observation}"
+        if replan_every != REPLAN_EVERY_PAPER:
+            label += f" --replan-every {replan_every}"
         print(f"  report:                              {write_report(storage, report, label, wall, span, commit, len(todo))}")
     print(f"\ndone in {wall:.0f} s")
     print(f"  recordings (MCAP, open in Foxglove): {storage.root / 'sessions'}")
@@ -423,6 +433,21 @@ def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None 
     print(f"  Dagster instance:                    {home}")
     print(f"  browse runs and assets:              .venv/bin/dagster dev -w {PROJECT_ROOT / 'workspace.yaml'}")
     return 0
+
+
+def _replan_every_arg(text: str) -> int:
+    """``demo --replan-every``: an integer in [1, H] (H = 32, the policies' chunk length)."""
+    from compliance.evaluation.profiles import MAX_REPLAN_EVERY
+
+
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if not 1 <= value <= MAX_REPLAN_EVERY:
+        raise argparse.ArgumentTypeError(f"expected an integer in [1, {MAX_REPLAN_EVERY}] (action steps between "
+                                         f"chunk queries), found {text!r}")
+    return value
 
 
 def _six(text: str | None, option: str) -> list[float] | None:
@@ -459,6 +484,10 @@ def main(argv: list[str] | None = None) -> int:
                       help="what every policy observes: paper (images, instruction, state, force history) or "
                            "x-eq-history (beyond the paper: the executed x_eq 3, 10, 30 steps back instead of dq); "
                            "default: $FREE_COMPLIANCE_OBSERVATION, else paper")
+    demo.add_argument("--replan-every", type=_replan_every_arg, default=None,
+                      help="action steps (30 Hz) between the rollouts' chunk queries, for every policy: 3 (the "
+                           "paper's, about 10 Hz) up to 32 (each chunk executed whole, LeRobot's default for "
+                           "SmolVLA); default: $FREE_COMPLIANCE_REPLAN_EVERY, else 3")
     demo.add_argument("--seeds", default=None, help="training/evaluation seeds, comma separated "
                       "(default: 0 for the demo and repro plans, 0,1,2 for the full plan)")
     ol = sub.add_parser("open-loop", help="a trained policy's strokes on held-out demonstrations, chunk by chunk "
@@ -509,7 +538,7 @@ def main(argv: list[str] | None = None) -> int:
         def report(i, cell, seed, fig):
             rows.append({"cell": cell, "seed": seed, **fig})
             print(f"[{i + 1}/{len(cells)}] {cell} seed {seed}: success {fig['success']:.0f}, removal "
-                  f"{fig['removal']:.2f}, grid {fig['grid_mean_removal']:.2f}, stalled {fig.get('stalled_frac', nan):.2f}, "
+                  f"{fig['removal']:.2f} (grid: cells clean {fig['grid_removal']:.2f}, mean {fig['grid_mean_removal']:.2f}), stalled {fig.get('stalled_frac', nan):.2f}, "
                   f"K_x at the board {fig.get('board_k_x', nan):.0f} N/m, RMS force {fig['rms_est']:.2f} N", flush=True)
             if args.csv is not None:
                 import pandas as pd
@@ -524,7 +553,8 @@ def main(argv: list[str] | None = None) -> int:
                                 replan_every=args.replan_every, fixed_noise=args.fixed_noise, on_result=report,
                                 **adjust)
         s = manner_summary(rows)
-        print(f"\nsuccess {s['success']}/{s['n']}, removal {s['removal']:.3f}, grid removal {s['grid_mean_removal']:.3f}, "
+        print(f"\nsuccess {s['success']}/{s['n']}, removal {s['removal']:.3f} (grid: cells clean "
+              f"{s['grid_removal']:.3f}, mean {s['grid_mean_removal']:.3f}), "
               f"stalled {s['stalled_frac']:.3f}, K_x at the board {s['board_k_x']:.1f} N/m")
         for name in ("realized_force", "commanded_kx"):
             c = s[name]
@@ -554,7 +584,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "demo":
         seeds = (args.seeds or ("0,1,2" if args.plan == "full" else "0")).split(",")
         return run_demo(args.plan, args.force, [s.strip() for s in seeds], args.report, resume=args.resume,
-                        holdbacks_per_s=args.holdbacks_per_s, observation=args.observation)
+                        holdbacks_per_s=args.holdbacks_per_s, observation=args.observation,
+                        replan_every=args.replan_every)
     return 2
 
 

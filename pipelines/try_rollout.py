@@ -26,7 +26,7 @@ from pathlib import Path
 __all__ = ["evaluation_seeds", "rollout_with_pose", "run_checkpoint_rollout", "run_checkpoint_rollouts"]
 
 #: Rollout metrics printed beside the pose figures.
-METRICS = ("success", "removal", "grid_mean_removal", "rms_est", "rms_true", "contact_frac_est", "contact_frac_true",
+METRICS = ("success", "removal", "grid_removal", "grid_mean_removal", "rms_est", "rms_true", "contact_frac_est", "contact_frac_true",
            "false_contact_free", "cmd_k_x")
 
 
@@ -77,7 +77,7 @@ def manner_summary(rows: list[dict]) -> dict:
         return np.array([r[k] for r in rs if k in r and np.isfinite(r[k])], float)
 
     out = {"n": len(rows), "success": int(sum(r.get("success", 0.0) >= 1.0 for r in rows))}
-    for k in ("removal", "grid_mean_removal", "stalled_frac", "board_k_x"):
+    for k in ("removal", "grid_removal", "grid_mean_removal", "stalled_frac", "board_k_x"):
         v = col(rows, k)
         out[k] = float(v.mean()) if v.size else float("nan")
     out["realized_force"] = contrast(col(firm, "rms_est"), col(normal, "rms_est"), log=False)

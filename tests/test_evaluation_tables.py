@@ -1,5 +1,7 @@
 """Evaluation tables on synthetic results against hand-computed statistics."""
 
+import argparse
+
 import numpy as np
 import pytest
 from scipy.stats import mannwhitneyu
@@ -181,6 +183,35 @@ def test_truth_table_and_summary_by_hand():
     assert o["frozen_force"]["n"] == 1
     assert s["demonstrated_kx"]["d"] == pytest.approx(_d(np.log([150, 160]), np.log([100, 110])))
     assert '"commit": null' in dumps(s)  # NaN and None read as null
+    assert s["replan_every"] is None  # rows that do not say
+    assert summary([{**r, "replan_every": 32} for r in rows], None, ["ours"], plan="t")["replan_every"] == 32
+    assert summary([{**r, "replan_every": 3 + 29 * (i % 2)} for i, r in enumerate(rows)], None, ["ours"],
+                   plan="t")["replan_every"] == [3, 32]
+
+
+def test_evaluation_replanning_option_reaches_the_rollouts_and_is_checked(monkeypatch):
+    import dagster as dg
+
+    from assets.evaluation import EvaluationConfig, _env_replan_every, _profile, _rollout_config
+    from pipelines.cli import _replan_every_arg
+
+    prof = _profile(EvaluationConfig(profile="repro"))
+    assert _rollout_config(prof, EvaluationConfig(profile="repro")).replan_every == 3  # the paper's
+    cfg = _rollout_config(prof, EvaluationConfig(profile="repro", replan_every=32))
+    assert cfg.replan_every == 32 and cfg.bias_hold_s == prof.bias_hold_s
+    assert cfg.image_size == (prof.camera_size, prof.camera_size)
+    for bad in (0, 33):
+        with pytest.raises(dg.Failure, match=f"replan_every.*expected an integer in \\[1, 32\\].*found {bad}"):
+            _profile(EvaluationConfig(profile="repro", replan_every=bad))
+    monkeypatch.setenv("FREE_COMPLIANCE_REPLAN_EVERY", "16")
+    assert _env_replan_every() == 16
+    monkeypatch.setenv("FREE_COMPLIANCE_REPLAN_EVERY", "often")
+    with pytest.raises(ValueError, match="FREE_COMPLIANCE_REPLAN_EVERY: expected an integer.*'often'"):
+        _env_replan_every()
+    assert _replan_every_arg("32") == 32
+    for bad in ("0", "33", "x"):
+        with pytest.raises(argparse.ArgumentTypeError, match=f"expected an integer in \\[1, 32\\].*'{bad}'"):
+            _replan_every_arg(bad)
 
 
 def test_rollout_length_covers_the_demonstrations():

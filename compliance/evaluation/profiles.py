@@ -27,6 +27,11 @@ CELLS = tuple((r, m) for r in REFERENTS for m in MANNERS)
 #: Policies that consume the force history (the frozen-force ablation applies to them).
 FORCE_POLICIES = ("force_in", "hybrid", "ours")
 
+#: Replanning interval bounds (action steps between chunk queries): the paper's 3 (about 10 Hz at
+#: 30 Hz) by default, at most the policies' chunk length H = 32 (each chunk executed whole).
+REPLAN_EVERY_PAPER = 3
+MAX_REPLAN_EVERY = 32
+
 
 @dataclass(frozen=True)
 class EvalProfile:

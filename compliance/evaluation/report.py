@@ -3,7 +3,7 @@
 :func:`summary` condenses rollout rows (flat mappings, see :mod:`compliance.evaluation.tables`)
 into the fields the reproduction report commits::
 
-  {"plan", "commit", "wall_s", "machine",
+  {"plan", "commit", "wall_s", "machine", "replan_every",
    "demonstrated_kx": {"firmly", "normally", "d", "p", "d_ci95"},
    "policies": {"<name>": {"n", "success", "ink_removal", "grid_removal", "peak_force_n",
                            "rms_force_n", "stops", "contact_frac_est", "contact_frac_true",
@@ -11,6 +11,7 @@ into the fields the reproduction report commits::
                            "realized_force": {"firmly", "normally", "d", "p", "d_ci95"},
                            "frozen_force": {"n", "success", "realized_force": {...}} | null}}}
 
+``replan_every``: the action steps between chunk queries of the rollouts (a list if they differ).
 ``d_ci95`` is the 95 % bootstrap interval of Cohen's d ``[lo, hi]``. Forces are the estimated ones
 (the paper's columns); ``stops`` post hoc (peak > 40 N). Fields that
 do not apply (a pose-only policy's commanded K, a policy without frozen rollouts) are null.
@@ -57,13 +58,18 @@ def _pick(c: Mapping) -> dict:
     return {**{k: c[k] for k in ("firmly", "normally", "d", "p")}, "d_ci95": [c["d_lo"], c["d_hi"]]}
 
 
+def _replan_every(rows: Sequence[Mapping]) -> int | list[int] | None:
+    vals = sorted({int(r["replan_every"]) for r in rows if r.get("replan_every") is not None})
+    return vals[0] if len(vals) == 1 else (vals or None)
+
+
 def summary(rows: Sequence[Mapping], demonstrated: Mapping[str, Sequence[float]] | None, policies: Sequence[str],
             *, plan: str, commit: str | None = None, wall_s: float | None = None,
             machine: str | None = None) -> dict:
     """The report's summary (module docstring) from rollout rows and the demonstrated K_x by manner."""
     out: dict[str, Any] = {"plan": plan, "commit": commit, "wall_s": wall_s, "machine": machine,
                            "stop_rule": f"post hoc: peak estimated force > {STOP_FORCE_N:.0f} N",
-                           "demonstrated_kx": None, "policies": {}}
+                           "replan_every": _replan_every(rows), "demonstrated_kx": None, "policies": {}}
     if demonstrated is not None:
         out["demonstrated_kx"] = _pick(contrast(demonstrated.get("firmly", []), demonstrated.get("normally", []),
                                                 log=True))
