@@ -26,7 +26,7 @@ from pathlib import Path
 __all__ = ["evaluation_seeds", "rollout_with_pose", "run_checkpoint_rollout", "run_checkpoint_rollouts"]
 
 #: Rollout metrics printed beside the pose figures.
-METRICS = ("success", "removal", "grid_removal", "grid_mean_removal", "rms_est", "rms_true", "contact_frac_est", "contact_frac_true",
+METRICS = ("success", "removal", "grid_removal", "grid_mean_removal", "peak_est", "peak_true", "rms_est", "rms_true", "contact_frac_est", "contact_frac_true",
            "false_contact_free", "cmd_k_x")
 
 

@@ -169,6 +169,7 @@ def test_truth_table_and_summary_by_hand():
     t = table_truth(rows).iloc[0]
     live = [r for r in rows if not r["frozen"]]
     assert t["n"] == 6 and t["grid_removal_pct"] == pytest.approx(50.0)
+    assert t["grid_mean_removal_pct"] == pytest.approx(60.0)
     assert t["wrong_mark_pct"] == pytest.approx(100 * np.mean([r["grid_removal_other"] for r in live]))
     assert t["rms_true_N"] == pytest.approx(np.mean([r["rms_true"] for r in live]))
     assert t["contact_gap_max"] == pytest.approx(0.25)
@@ -177,6 +178,7 @@ def test_truth_table_and_summary_by_hand():
     s = summary(rows, {"firmly": [150.0, 160.0], "normally": [100.0, 110.0]}, ["ours"], plan="test")
     o = s["policies"]["ours"]
     assert o["n"] == 6 and o["stops"] == 1 and o["success"] == pytest.approx(4 / 6)
+    assert o["grid_removal"] == pytest.approx(0.6) and o["grid_cells_clean"] == pytest.approx(0.5)
     assert o["realized_force"]["firmly"] == pytest.approx(np.mean(force["firmly"]))
     assert o["realized_force"]["d"] == pytest.approx(_d(force["firmly"], force["normally"]))
     assert o["commanded_kx"]["firmly"] == pytest.approx(np.exp(np.mean(np.log(kx["firmly"]))))

@@ -5,12 +5,14 @@ into the fields the reproduction report commits::
 
   {"plan", "commit", "wall_s", "machine", "replan_every",
    "demonstrated_kx": {"firmly", "normally", "d", "p", "d_ci95"},
-   "policies": {"<name>": {"n", "success", "ink_removal", "grid_removal", "peak_force_n",
+   "policies": {"<name>": {"n", "success", "ink_removal", "grid_removal", "grid_cells_clean", "peak_force_n",
                            "rms_force_n", "stops", "contact_frac_est", "contact_frac_true",
                            "commanded_kx": {"firmly", "normally", "d", "p", "d_ci95"},
                            "realized_force": {"firmly", "normally", "d", "p", "d_ci95"},
                            "frozen_force": {"n", "success", "realized_force": {...}} | null}}}
 
+``grid_removal`` is the ink grid's mean ink removed from the instructed mark, ``grid_cells_clean``
+the share of its cells wiped below half their ink (what the camera's ``ink_removal`` measures).
 ``replan_every``: the action steps between chunk queries of the rollouts (a list if they differ).
 ``d_ci95`` is the 95 % bootstrap interval of Cohen's d ``[lo, hi]``. Forces are the estimated ones
 (the paper's columns); ``stops`` post hoc (peak > 40 N). Fields that
@@ -97,6 +99,7 @@ def summary(rows: Sequence[Mapping], demonstrated: Mapping[str, Sequence[float]]
             "n": len(live), "success": float(np.mean([bool(r["success"]) for r in live])),
             "ink_removal": float(np.nanmean(col(live, "removal"))),
             "grid_removal": float(np.nanmean(col(live, "grid_mean_removal"))),
+            "grid_cells_clean": float(np.nanmean(col(live, "grid_removal"))),
             "peak_force_n": float(np.nanmean(col(live, "peak_est"))),
             "rms_force_n": float(np.nanmean(col(live, "rms_est"))),
             "stops": int(np.sum(col(live, "peak_est") > STOP_FORCE_N)),
@@ -140,7 +143,9 @@ def figures_for(rows: Sequence[Mapping], policies: Sequence[str]) -> dict[str, b
         out["success_and_removal.png"] = figures.grouped_bars(
             {"success (%)": [100 * float(np.mean([bool(r["success"]) for r in rs])) for rs in live.values()],
              "ink removal, camera (%)": [100 * float(np.mean([float(r["removal"]) for r in rs])) for rs in live.values()],
-             "ink removal, grid truth (%)": [100 * float(np.mean([float(r["grid_mean_removal"]) for r in rs]))
-                                             for rs in live.values()]},
+             "cells below half ink, grid truth (%)": [100 * float(np.mean([float(r["grid_removal"]) for r in rs]))
+                                                      for rs in live.values()],
+             "mean ink removed, grid truth (%)": [100 * float(np.mean([float(r["grid_mean_removal"]) for r in rs]))
+                                                  for rs in live.values()]},
             labels, ylabel="%", title="success and ink removal of the instructed mark")
     return out

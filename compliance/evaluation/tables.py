@@ -251,8 +251,9 @@ def table_frozen(results, policies: Sequence[str] | None = None) -> pd.DataFrame
 def table_truth(results, policies: Sequence[str] | None = None) -> pd.DataFrame:
     """Per policy (live rollouts), the simulator's truth beside the estimate (module docstring).
 
-    Columns: ink-grid removal of the instructed mark (mean %), ink removed from the other mark
-    (mean %), true RMS contact force (N), fraction of time in true contact, in estimated contact,
+    Columns: ink-grid removal of the instructed mark (mean %: the share of its cells wiped below half
+    their ink, what the camera's pixel score measures), the mark's mean ink removed (mean %), ink
+    removed from the other mark (mean %), true RMS contact force (N), fraction of time in true contact, in estimated contact,
     the largest |estimated - true| contact fraction of a rollout, the share of free-motion time read as
     contact by the estimate (``false_contact_free``), fraction of time another follower
     geom touches anything, fraction of time a joint is at its limit.
@@ -266,6 +267,7 @@ def table_truth(results, policies: Sequence[str] | None = None) -> pd.DataFrame:
         ct, ce = col(g, "contact_frac_true"), col(g, "contact_frac_est")
         rows.append({
             "policy": p, "grid_removal_pct": 100 * float(col(g, "grid_removal").mean()),
+            "grid_mean_removal_pct": 100 * float(col(g, "grid_mean_removal").mean()),
             "wrong_mark_pct": 100 * float(col(g, "grid_removal_other").mean()),
             "rms_true_N": float(col(g, "rms_true").mean()),
             "contact_true": float(ct.mean()), "contact_est": float(ce.mean()),
