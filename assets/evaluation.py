@@ -102,7 +102,6 @@ def _profile(evaluation: "EvaluationConfig"):
     return PROFILES[evaluation.profile]
 
 
-
 def _rollout_config(profile, evaluation: "EvaluationConfig"):
     """The rollouts' settings: the profile's bias hold and camera size, the evaluation's replanning."""
     from hardware.mujoco_fr3.evaluation.rollout import RolloutConfig
@@ -374,8 +373,11 @@ def evaluation_tables(context: dg.AssetExecutionContext, policy_rollouts: dict[s
         "rollouts": tables.results_frame(flat),
     }
     notes = {"e1_task_performance": f"Protective stops (`stops`) counted post hoc: peak estimated force > "
-                                    f"{tables.STOP_FORCE_N:.0f} N; `live_stops`: rollouts a live stop ended.",
-             "simulator_truth": "From the simulator: ink-grid removal, true contact force and in-contact fraction "
+                                    f"{tables.STOP_FORCE_N:.0f} N; `live_stops`: rollouts a live stop ended. "
+                                    f"Chunks queried every {report.replan_every_of(rows)} action steps (30 Hz; the "
+                                    f"paper's 3).",
+             "simulator_truth": "From the simulator: ink-grid removal (`grid_removal_pct`: cells wiped below half their "
+                                "ink, what the camera scores; `grid_mean_removal_pct`: mean ink removed), true contact force and in-contact fraction "
                                 "(|f| > 2 N, 10 ms means) against the estimate's; `false_contact_free`: share of the "
                                 "free-motion time (no eraser contact) the estimate reads as contact.",
              "per_instruction": "Live rollouts per instruction cell; `demo_k_x`: the cell's demonstrations (geometric "

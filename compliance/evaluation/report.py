@@ -34,7 +34,7 @@ from compliance.evaluation import figures
 from compliance.evaluation.tables import STOP_FORCE_N
 from compliance.identification.stats import contrast
 
-__all__ = ["summary", "figures_for", "dumps"]
+__all__ = ["summary", "figures_for", "dumps", "replan_every_of"]
 
 
 def _clean(x: Any) -> Any:
@@ -60,7 +60,8 @@ def _pick(c: Mapping) -> dict:
     return {**{k: c[k] for k in ("firmly", "normally", "d", "p")}, "d_ci95": [c["d_lo"], c["d_hi"]]}
 
 
-def _replan_every(rows: Sequence[Mapping]) -> int | list[int] | None:
+def replan_every_of(rows: Sequence[Mapping]) -> int | list[int] | None:
+    """The rollouts' replanning interval: one value, the sorted values if they differ, None if no row says."""
     vals = sorted({int(r["replan_every"]) for r in rows if r.get("replan_every") is not None})
     return vals[0] if len(vals) == 1 else (vals or None)
 
@@ -71,7 +72,7 @@ def summary(rows: Sequence[Mapping], demonstrated: Mapping[str, Sequence[float]]
     """The report's summary (module docstring) from rollout rows and the demonstrated K_x by manner."""
     out: dict[str, Any] = {"plan": plan, "commit": commit, "wall_s": wall_s, "machine": machine,
                            "stop_rule": f"post hoc: peak estimated force > {STOP_FORCE_N:.0f} N",
-                           "replan_every": _replan_every(rows), "demonstrated_kx": None, "policies": {}}
+                           "replan_every": replan_every_of(rows), "demonstrated_kx": None, "policies": {}}
     if demonstrated is not None:
         out["demonstrated_kx"] = _pick(contrast(demonstrated.get("firmly", []), demonstrated.get("normally", []),
                                                 log=True))
