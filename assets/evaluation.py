@@ -17,7 +17,7 @@ from assets.learning import policy_seed_partitions
 from assets.recording import load_recording
 from compliance import identification as ident
 from compliance.evaluation import figures
-from compliance.evaluation.profiles import MAX_REPLAN_EVERY, REPLAN_EVERY_PAPER
+from compliance.evaluation.profiles import REPLAN_EVERY_PAPER, check_replan_every
 from compliance.session import SessionRef
 from resources.compute import GPU_STEP_TAGS, limit_render_threads, limit_torch_threads
 from resources.rig import RigResource
@@ -96,9 +96,10 @@ def _profile(evaluation: "EvaluationConfig"):
 
     if evaluation.profile not in PROFILES:
         raise dg.Failure(f"evaluation profile: expected one of {sorted(PROFILES)}, found {evaluation.profile!r}")
-    if not 1 <= evaluation.replan_every <= MAX_REPLAN_EVERY:
-        raise dg.Failure(f"evaluation replan_every (FREE_COMPLIANCE_REPLAN_EVERY): expected an integer in "
-                         f"[1, {MAX_REPLAN_EVERY}] (action steps between chunk queries), found {evaluation.replan_every}")
+    try:
+        check_replan_every(evaluation.replan_every)
+    except ValueError as err:
+        raise dg.Failure(f"evaluation replan_every (FREE_COMPLIANCE_REPLAN_EVERY): {err}") from None
     return PROFILES[evaluation.profile]
 
 
@@ -107,7 +108,7 @@ def _rollout_config(profile, evaluation: "EvaluationConfig"):
     from hardware.mujoco_fr3.evaluation.rollout import RolloutConfig
 
     return RolloutConfig(bias_hold_s=profile.bias_hold_s, image_size=(profile.camera_size, profile.camera_size),
-                         replan_every=int(evaluation.replan_every))
+                         replan_every=evaluation.replan_every)
 
 
 @dg.asset(group_name="evaluation", ins={"recorded_session": ALL_SESSIONS})
@@ -376,8 +377,9 @@ def evaluation_tables(context: dg.AssetExecutionContext, policy_rollouts: dict[s
                                     f"{tables.STOP_FORCE_N:.0f} N; `live_stops`: rollouts a live stop ended. "
                                     f"Chunks queried every {report.replan_every_of(rows)} action steps (30 Hz; the "
                                     f"paper's 3).",
-             "simulator_truth": "From the simulator: ink-grid removal (`grid_removal_pct`: cells wiped below half their "
-                                "ink, what the camera scores; `grid_mean_removal_pct`: mean ink removed), true contact force and in-contact fraction "
+             "simulator_truth": "From the simulator: ink-grid removal (`grid_removal_pct`: cells wiped below half "
+                                "their ink, what the camera scores; `grid_mean_removal_pct`: mean ink removed), "
+                                "true contact force and in-contact fraction "
                                 "(|f| > 2 N, 10 ms means) against the estimate's; `false_contact_free`: share of the "
                                 "free-motion time (no eraser contact) the estimate reads as contact.",
              "per_instruction": "Live rollouts per instruction cell; `demo_k_x`: the cell's demonstrations (geometric "

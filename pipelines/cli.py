@@ -437,17 +437,12 @@ def run_demo(plan_name: str, force: bool, seeds: list[str], report: Path | None 
 
 def _replan_every_arg(text: str) -> int:
     """``demo --replan-every``: an integer in [1, H] (H = 32, the policies' chunk length)."""
-    from compliance.evaluation.profiles import MAX_REPLAN_EVERY
-
+    from compliance.evaluation.profiles import check_replan_every
 
     try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if not 1 <= value <= MAX_REPLAN_EVERY:
-        raise argparse.ArgumentTypeError(f"expected an integer in [1, {MAX_REPLAN_EVERY}] (action steps between "
-                                         f"chunk queries), found {text!r}")
-    return value
+        return check_replan_every(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 def _six(text: str | None, option: str) -> list[float] | None:

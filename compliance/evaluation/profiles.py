@@ -33,6 +33,19 @@ REPLAN_EVERY_PAPER = 3
 MAX_REPLAN_EVERY = 32
 
 
+def check_replan_every(value) -> int:
+    """``value`` as a replanning interval (an integer in [1, :data:`MAX_REPLAN_EVERY`]); ValueError naming
+    what was found otherwise."""
+    try:
+        steps = int(str(value).strip())  # through str: 3.5 is refused, not truncated
+    except ValueError:
+        steps = None
+    if steps is None or not 1 <= steps <= MAX_REPLAN_EVERY:
+        raise ValueError(f"expected an integer in [1, {MAX_REPLAN_EVERY}] (action steps between chunk queries), "
+                         f"found {value!r}")
+    return steps
+
+
 @dataclass(frozen=True)
 class EvalProfile:
     name: str

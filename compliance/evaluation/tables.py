@@ -254,9 +254,9 @@ def table_truth(results, policies: Sequence[str] | None = None) -> pd.DataFrame:
     Columns: ink-grid removal of the instructed mark (mean %: the share of its cells wiped below half
     their ink, what the camera's pixel score measures), the mark's mean ink removed (mean %), ink
     removed from the other mark (mean %), true RMS contact force (N), fraction of time in true
-    contact, in estimated contact, the largest |estimated - true| contact fraction of a rollout, the share of free-motion time read as
-    contact by the estimate (``false_contact_free``), fraction of time another follower
-    geom touches anything, fraction of time a joint is at its limit.
+    contact, in estimated contact, the largest |estimated - true| contact fraction of a rollout, the
+    share of free-motion time read as contact by the estimate (``false_contact_free``), fraction of
+    time another follower geom touches anything, fraction of time a joint is at its limit.
     """
     df = results_frame(results)
     df = df[~df["frozen"]]
