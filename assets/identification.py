@@ -174,14 +174,15 @@ def rff_bias_model(context: dg.AssetExecutionContext, recorded_session: dict[str
         rec, stages = _sweep_stages(ref, payload_calibration, None, wrench_dynamics)
         q.append(rec["follower.q"])
         dq.append(rec["follower.dq"])
-        w.append(stages.friction)
+        w.append(stages.before_rff)
     model = ident.fit_bias_model(q, dq, w)
     W = np.concatenate(w)
     resid = W - model.predict(np.hstack([np.concatenate(q), np.concatenate(dq)]))
     context.add_output_metadata({
         "sessions": [r.session_id for r in train],
         "samples": int(W.shape[0]),
-        "fitted_on_stage": "friction" if wrench_dynamics.config is not None else "session_bias",
+        "fitted_on_stage": ("session_bias" if wrench_dynamics.config is None else "transient"
+                            if getattr(wrench_dynamics, "transient_scale", None) is not None else "friction"),
         "train_rms_before": json_metadata(np.sqrt(np.mean(W**2, 0)).round(4)),
         "train_rms_after": json_metadata(np.sqrt(np.mean(resid**2, 0)).round(4)),
         "params": json_metadata(model.get_params()),
@@ -201,7 +202,7 @@ def free_space_noise_floor(context: dg.AssetExecutionContext, recorded_session: 
     for ref in held:
         _, stages = _sweep_stages(ref, payload_calibration, rff_bias_model, wrench_dynamics,
                                   rff_axes=np.ones(6, bool))
-        raw.append(stages.friction)
+        raw.append(stages.before_rff)
         corr.append(stages.rff)
         paper.append(stages.session_bias)
     nf = ident.noise_floor(raw, corr)

@@ -58,11 +58,11 @@ def chain(model, payload, dynamics, train, held):
         st = est0.estimate(q_r, dq_r, tau_r, hold=hold_r)
         q.append(r["follower.q"])
         dq.append(r["follower.dq"])
-        w.append(st.friction)
+        w.append(st.before_rff)
     rff = ident.fit_bias_model(q, dq, w)
     full = dyn.estimator(model, payload, rff, np.ones(6, bool))
     hs = [full.estimate(*inputs(r)[:3], hold=inputs(r)[3]) for r in held]
-    nf = ident.noise_floor([h.friction for h in hs], [h.rff for h in hs])
+    nf = ident.noise_floor([h.before_rff for h in hs], [h.rff for h in hs])
     return dyn.estimator(model, payload, rff, nf.used_corrected), nf, dyn
 
 

@@ -135,6 +135,37 @@ def test_dynamics_stage_recovers_the_external_wrench_during_fast_motion(model, m
         assert err < 0.15 * err_static  # the acceleration filter's lag remains
 
 
+def test_transient_stage_follows_a_contact_step_and_keeps_the_slow_estimate_at_rest(model):
+    """Exact model, sensor noise: a 10 N touch-down and lift-off. The slow observer lags them by its
+    10 ms time constant; the transient stage follows within a few samples, and between the steps
+    (no transient) it stays within the noise of the slow estimate."""
+    pay = _payload()
+    n = 1200
+    t, q, dq, qdd = _trajectory(n, seed=13, amp=0.1)
+    w = np.zeros((n, 6))
+    w[400:800, 2] = 10.0
+    rng = np.random.default_rng(8)
+    tau = _link_torque(model, pay, q, dq, qdd, w) + rng.normal(0, 0.05, (n, 7))
+    est0 = WrenchEstimator(model, pay, dynamics=DynamicsConfig())
+    gap = est0.estimate(q, dq, tau).transient_gap
+    scale = 3.0 * np.sqrt(np.mean(gap[100:390] ** 2, 0))  # a stretch without contact, as on held-out sweeps
+    st = WrenchEstimator(model, pay, dynamics=DynamicsConfig(), transient_scale=scale).estimate(q, dq, tau)
+    for edge in (400, 800):
+        after = slice(edge + 2, edge + 15)
+        lag = np.abs(st.friction[after, 2] - w[after, 2]).mean()
+        fast = np.abs(st.transient[after, 2] - w[after, 2]).mean()
+        assert lag > 4.0 and fast < 0.15 * lag
+    steady = np.r_[100:390, 500:790, 900:n]
+    assert np.sqrt(np.mean((st.transient - st.friction)[steady, :3] ** 2)) < 0.2 * np.sqrt(
+        np.mean(gap[steady, :3] ** 2))
+    with pytest.raises(ValueError, match="needs observer dynamics with a fast_gain"):
+        WrenchEstimator(model, pay, dynamics=DynamicsConfig(fast_gain=None), transient_scale=scale)
+    with pytest.raises(ValueError, match="transient_scale: expected 6 finite values >= 0"):
+        WrenchEstimator(model, pay, dynamics=DynamicsConfig(), transient_scale=-scale)
+    with pytest.raises(ValueError, match="fast_gain: expected None or above observer_gain"):
+        DynamicsConfig(fast_gain=50.0)
+
+
 def test_online_estimator_equals_the_offline_one_sample_for_sample(model):
     pay = _payload()
     n = 1500
@@ -144,18 +175,21 @@ def test_online_estimator_equals_the_offline_one_sample_for_sample(model):
 
     rff = fit_bias_model(q, dq, np.random.default_rng(1).normal(0, 0.2, (n, 6)), n_features=64)
     axes = {"dynamics": [1, 1, 1, 0, 1, 1], "friction": [1, 0, 1, 1, 1, 1], "rff": [0, 1, 0, 1, 0, 0]}
-    est = WrenchEstimator(model, pay, rff, dynamics=DynamicsConfig(), friction=fr, stage_axes=axes)
+    scale = np.array([0.2, 0.0, 0.1, 0.02, 0.02, 0.0])  # the transient stage on four axes
+    est = WrenchEstimator(model, pay, rff, dynamics=DynamicsConfig(), friction=fr, stage_axes=axes,
+                          transient_scale=scale)
     bias = np.array([0.3, -0.2, 0.1, 0.01, 0.0, -0.02])
     off = est.estimate(q, dq, tau, bias=bias)
     on = est.online(bias=bias)
     out = np.array([on.update(q[i], dq[i], tau[i]) for i in range(n)])
     np.testing.assert_allclose(out, off.final, atol=1e-9)
     np.testing.assert_allclose(on.payload_stage, off.payload[-1], atol=1e-9)
+    assert np.abs(off.transient - off.friction).max() > 1e-3  # the stage does something here
     with pytest.raises(ValueError, match="does not run online"):
         WrenchEstimator(model, pay, dynamics=DynamicsConfig(method="rnea")).online()
 
 
-@pytest.mark.parametrize("variant", ["paper", "dynamics only", "dynamics on no axis"])
+@pytest.mark.parametrize("variant", ["paper", "dynamics only", "dynamics on no axis", "transient without friction"])
 def test_online_estimator_equals_the_offline_one_for_each_stage_set(model, variant):
     pay = _payload()
     n = 600
@@ -163,7 +197,8 @@ def test_online_estimator_equals_the_offline_one_for_each_stage_set(model, varia
     w[:, 2] = 4.0
     q, dq, tau = _measured(model, pay, n, seed=7, noise_seed=2, wrench=w)
     kw = {"paper": {}, "dynamics only": {"dynamics": DynamicsConfig()},
-          "dynamics on no axis": {"dynamics": DynamicsConfig(), "stage_axes": {"dynamics": [0] * 6}}}[variant]
+          "dynamics on no axis": {"dynamics": DynamicsConfig(), "stage_axes": {"dynamics": [0] * 6}},
+          "transient without friction": {"dynamics": DynamicsConfig(), "transient_scale": np.full(6, 0.05)}}[variant]
     est = WrenchEstimator(model, pay, **kw)
     bias = np.array([0.1, 0.2, -0.3, 0.0, 0.01, 0.0])
     off = est.estimate(q, dq, tau, bias=bias)
@@ -173,9 +208,10 @@ def test_online_estimator_equals_the_offline_one_for_each_stage_set(model, varia
     np.testing.assert_allclose(on.payload_stage, off.payload[-1], atol=1e-9)
 
 
-def _reference_online(model, payload, friction, gain, q, dq, tau, steps, mu=1e-3):
+def _reference_online(model, payload, friction, gain, q, dq, tau, steps, mu=1e-3, fast_gain=None, scale=None):
     """Slow reference of the online observer with friction, a period per sample: the formulas
-    written out with pinocchio's mass matrix and a dense solve."""
+    written out with pinocchio's mass matrix and a dense solve; with ``fast_gain`` and ``scale``
+    the transient stage too."""
     pm, pd = payload_model(model, payload)
     out, r, tf_f, u_prev, p_prev, tf_prev = [], None, None, None, None, None
     for i in range(q.shape[0]):
@@ -189,12 +225,22 @@ def _reference_online(model, payload, friction, gain, q, dq, tau, steps, mu=1e-3
         tf = friction.torque(dq[i])
         if r is None:
             r, tf_f = u.copy(), tf.copy()
+            r_fast, tf_fast = u.copy(), tf.copy()
         else:
             h = min(steps[i], 0.5 / gain)
             r = (1 - gain * h) * r + gain * (h * u_prev - (p - p_prev))
             tf_f = (1 - gain * h) * tf_f + gain * h * tf_prev
+            if fast_gain is not None:
+                b = 1.0 - np.exp(-fast_gain * steps[i])
+                r_fast = r_fast + b * (u_prev - (p - p_prev) / steps[i] - r_fast)
+                tf_fast = tf_fast + b * (tf_prev - tf_fast)
         u_prev, p_prev, tf_prev = u, p, tf
-        out.append(np.linalg.solve(J @ J.T + mu**2 * np.eye(6), J @ (r - tf_f)))
+        A = J @ J.T + mu**2 * np.eye(6)
+        w = np.linalg.solve(A, J @ (r - tf_f))
+        if fast_gain is not None:
+            d = np.linalg.solve(A, J @ (r_fast - tf_fast)) - w
+            w = w + np.where(scale > 0, (1.0 - np.exp(-0.5 * (d / np.where(scale > 0, scale, 1.0)) ** 2)) * d, 0.0)
+        out.append(w)
     return np.array(out)
 
 
@@ -211,6 +257,14 @@ def test_online_estimator_with_irregular_periods_equals_a_slow_reference(model):
     out = np.array([on.update(q[i], dq[i], tau[i], dt=steps[i]) for i in range(n)])
     ref = _reference_online(model, pay, fr, cfg.observer_gain, q, dq, tau, steps)
     np.testing.assert_allclose(out, ref, atol=1e-8)
+    # the transient stage's fast observer steps by the whole period (its factor is stable at any)
+    scale = np.array([0.1, 0.1, 0.1, 0.0, 0.01, 0.01])
+    on_t = WrenchEstimator(model, pay, dynamics=cfg, friction=fr, transient_scale=scale).online()
+    out_t = np.array([on_t.update(q[i], dq[i], tau[i], dt=steps[i]) for i in range(n)])
+    ref_t = _reference_online(model, pay, fr, cfg.observer_gain, q, dq, tau, steps, fast_gain=cfg.fast_gain,
+                              scale=scale)
+    np.testing.assert_allclose(out_t, ref_t, atol=1e-8)
+    assert np.abs(out_t - out).max() > 1e-3
     # back on the nominal period, the same as a fresh estimator told the period each sample
     on2 = WrenchEstimator(model, pay, dynamics=cfg, friction=fr).online()
     on.reset()
@@ -233,7 +287,8 @@ def test_offline_estimator_on_irregular_sample_times_equals_the_online_one(model
     steps = np.random.default_rng(6).choice([1e-3, 1e-3, 2e-3, 4e-3], n)
     steps[300] = 0.03  # longer than 0.5 / K: clipped, as online
     t = 2.0 + np.cumsum(steps)
-    est = WrenchEstimator(model, pay, dynamics=DynamicsConfig(), friction=fr)
+    est = WrenchEstimator(model, pay, dynamics=DynamicsConfig(), friction=fr,
+                          transient_scale=np.array([0.1, 0.1, 0.1, 0.01, 0.0, 0.01]))
     bias = np.array([0.2, 0.0, -0.1, 0.0, 0.0, 0.01])
     off = est.estimate(q, dq, tau, bias=bias, t=t)
     on = est.online(bias=bias)

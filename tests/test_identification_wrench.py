@@ -141,7 +141,7 @@ def test_stages_recover_wrench_payload_and_bias(model):
     np.testing.assert_allclose(st.raw[:50] - st.payload[:50], dpay, atol=1e-10)
     assert np.abs(st.raw - w).max() > 1.0
     assert st.applied == {"variant": "paper", "payload": True, "session_bias": True, "dynamics": False,
-                          "friction": False, "rff": False}
+                          "friction": False, "transient": False, "rff": False}
     np.testing.assert_array_equal(st.rff, st.session_bias)
     r = stage_rmse(st, w)
     assert r["raw"].mean() > r["payload"].mean() > r["session_bias"].mean()

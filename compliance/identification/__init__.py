@@ -56,6 +56,7 @@ from compliance.identification.stiffness import (
 )
 from compliance.identification.dynamics import (
     DynamicsConfig,
+    FastObserverFilter,
     JointFriction,
     ObserverFilter,
     fit_joint_friction,
@@ -63,6 +64,7 @@ from compliance.identification.dynamics import (
 from compliance.identification.wrench import (
     PAPER_STAGES,
     STAGES,
+    TRANSIENT_MAX_RISE,
     NoiseFloor,
     OnlineWrenchEstimator,
     WrenchDynamicsModel,
@@ -77,6 +79,7 @@ from compliance.identification.wrench import (
     select_stage_axes,
     session_bias,
     stage_rmse,
+    transient_correction,
 )
 
 from compliance.identification.validation import (
@@ -110,11 +113,12 @@ __all__ = [
     "payload_torque", "static_pose_means", "static_pose_means_from_recording",
     "cohens_d", "contrast", "geometric_mean", "mann_whitney",
     "StiffnessFit", "fit_stiffness", "fit_stiffness_reference", "window_condition_number",
-    "DynamicsConfig", "JointFriction", "ObserverFilter", "fit_joint_friction",
+    "DynamicsConfig", "FastObserverFilter", "JointFriction", "ObserverFilter", "fit_joint_friction",
     "PAPER_STAGES", "OnlineWrenchEstimator", "select_stage_axes", "WrenchDynamicsModel",
     "identify_wrench_dynamics",
     "STAGES", "NoiseFloor", "RffRidge", "WrenchEstimator", "WrenchStages", "estimate_wrench_from_recording",
-    "fit_bias_model", "initial_hold_mask", "noise_floor", "session_bias", "stage_rmse",
+    "fit_bias_model", "initial_hold_mask", "noise_floor", "session_bias", "stage_rmse", "TRANSIENT_MAX_RISE",
+    "transient_correction",
     "CONTACT_PHASES", "SOURCES", "EpisodeSources", "compare_sources", "contact_coverage", "contact_noise_floor",
     "coupling_stiffness", "episode_sources", "episode_stiffness", "hand_stiffness_matrix", "in_phases",
     "label_force_median", "manner_signal",

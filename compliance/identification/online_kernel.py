@@ -13,31 +13,38 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-#: Rows of the state array ``st`` (6, 7): the three torque columns the solve maps to wrenches
-#: (payload stage, observer residual r, filtered friction torque), then the previous sample's
-#: observer input u, momentum p and friction torque.
-ST_B0, ST_B1, ST_B2, ST_U_PREV, ST_P_PREV, ST_TF_PREV = range(6)
-#: Entries of the scalar array ``par``: observer factor a = 1 - K dt, K, K dt, dt, first sample
-#: (1.0 or 0.0), mu^2 of the damped pseudo-inverse, 1 / v_smooth of the friction's tanh, stage
-#: switches (dynamics, friction; 1.0 or 0.0).
-P_A, P_K, P_KDT, P_STEP, P_FIRST, P_MU2, P_INV_VS, P_DYN, P_FRIC = range(9)
+#: Rows of the state array ``st`` (N_ST, 7): the five torque columns the solve maps to wrenches
+#: (payload stage, observer residual r, filtered friction torque, and the fast observer's residual
+#: and filtered friction torque), then the previous sample's observer input u, momentum p and
+#: friction torque.
+ST_B0, ST_B1, ST_B2, ST_B3, ST_B4, ST_U_PREV, ST_P_PREV, ST_TF_PREV = range(8)
+N_ST = 8
+#: Entries of the scalar array ``par``: observer factor a = 1 - K dt, K, K dt, dt (clipped), first
+#: sample (1.0 or 0.0), mu^2 of the damped pseudo-inverse, 1 / v_smooth of the friction's tanh,
+#: stage switches (dynamics, friction, transient; 1.0 or 0.0), the fast observer's factor
+#: b = 1 - exp(-K_f h) and the period h (s, unclipped).
+P_A, P_K, P_KDT, P_STEP, P_FIRST, P_MU2, P_INV_VS, P_DYN, P_FRIC, P_TRN, P_BF, P_H = range(12)
+N_PAR = 12
 
 
 @njit(cache=True, nogil=True, fastmath=False)
-def online_step(Jt, C, p, tau_J, g, dq, st, par, fric, mix, bias, out):  # pragma: no cover - compiled
+def online_step(Jt, C, p, tau_J, g, dq, st, par, fric, mix, tscale, bias, out):  # pragma: no cover - compiled
     """One sample: update the observer and friction filters in ``st`` and write the final wrench
-    into ``out[0]`` and the payload stage into ``out[1]`` ((2, 6) N, N m).
+    (before RFF) into ``out[0]`` and the payload stage into ``out[1]`` ((2, 6) N, N m).
 
     ``Jt`` (6, 7) TCP Jacobian (local world aligned), ``C`` (7, 7) Coriolis matrix, ``p`` (7,) the
     momentum M dq, ``tau_J`` (7,) measured torque, ``g`` (7,) gravity and payload torque, ``dq``
     (7,) rad/s; ``fric`` (2, 7) viscous and Coulomb coefficients; ``mix`` (6, 3) the weight of each
-    torque column in each wrench axis; ``bias`` (6,) the session bias.
+    torque column in each wrench axis; ``tscale`` (6,) the transient stage's switch-over scale per
+    wrench axis (0: off there); ``bias`` (6,) the session bias.
     """
     n = 7
     dyn = par[P_DYN] != 0.0
     frc = par[P_FRIC] != 0.0
+    trn = dyn and par[P_TRN] != 0.0
     first = par[P_FIRST] != 0.0
     a, k, k_dt, step = par[P_A], par[P_K], par[P_KDT], par[P_STEP]
+    bf, h = par[P_BF], par[P_H]
     for j in range(n):
         st[ST_B0, j] = tau_J[j] - g[j]
     ncol = 1
@@ -50,8 +57,12 @@ def online_step(Jt, C, p, tau_J, g, dq, st, par, fric, mix, bias, out):  # pragm
             u = s + st[ST_B0, j]
             if first:
                 st[ST_B1, j] = u  # at rest: r_0 = u_0
+                st[ST_B3, j] = u
             else:  # r = a r + K (dt u_prev - (p - p_prev))
                 st[ST_B1, j] = a * st[ST_B1, j] + k * ((st[ST_P_PREV, j] - p[j]) + step * st[ST_U_PREV, j])
+                if trn:  # r_f += b (u_prev - (p - p_prev) / h - r_f)
+                    rho = st[ST_U_PREV, j] - (p[j] - st[ST_P_PREV, j]) / h
+                    st[ST_B3, j] += bf * (rho - st[ST_B3, j])
             st[ST_U_PREV, j] = u
             st[ST_P_PREV, j] = p[j]
         if frc:
@@ -61,8 +72,10 @@ def online_step(Jt, C, p, tau_J, g, dq, st, par, fric, mix, bias, out):  # pragm
                 tf = fric[0, j] * dq[j] + fric[1, j] * np.tanh(dq[j] * inv_vs)
                 if first:
                     st[ST_B2, j] = tf
+                    st[ST_B4, j] = tf
                 else:
                     st[ST_B2, j] = a * st[ST_B2, j] + k_dt * st[ST_TF_PREV, j]
+                    st[ST_B4, j] += bf * (st[ST_TF_PREV, j] - st[ST_B4, j])
                 st[ST_TF_PREV, j] = tf
     # W = (J J^T + mu^2 I)^-1 J B: Cholesky of the SPD 6x6, then two triangular solves per column
     L = np.empty((6, 6))
@@ -85,7 +98,9 @@ def online_step(Jt, C, p, tau_J, g, dq, st, par, fric, mix, bias, out):  # pragm
             for m in range(c):
                 s -= L[r, m] * L[c, m]
             L[r, c] = s / d
-    W = np.empty((6, 3))
+    if trn:
+        ncol = 5  # without friction its two columns stay zero
+    W = np.empty((6, 5))
     for col in range(ncol):
         y = np.empty(6)
         for r in range(6):
@@ -104,8 +119,12 @@ def online_step(Jt, C, p, tau_J, g, dq, st, par, fric, mix, bias, out):  # pragm
         out[1, r] = W[r, 0]
         if dyn:
             s = 0.0
-            for col in range(ncol):
+            for col in range(min(ncol, 3)):
                 s += W[r, col] * mix[r, col]
+            if trn and tscale[r] > 0.0:  # the fast observer where it parts from the slow one
+                d = mix[r, 1] * (W[r, 3] - W[r, 1]) + mix[r, 2] * (W[r, 4] - W[r, 2])
+                z = d / tscale[r]
+                s += -np.expm1(-0.5 * z * z) * d
             out[0, r] = s - bias[r]
         else:
             out[0, r] = W[r, 0] - bias[r]
@@ -141,3 +160,37 @@ def varstep_observer(u, p, h, k, out):  # pragma: no cover - compiled
         a = 1.0 - k * h[i]
         for j in range(d):
             out[i, j] = a * out[i - 1, j] + k * (h[i] * u[i - 1, j] - (p[i, j] - p[i - 1, j]))
+
+
+@njit(cache=True, nogil=True)
+def varstep_exact_lowpass(x, h, k, out):  # pragma: no cover - compiled
+    """The fast observer's low-pass over samples with their own periods: ``y_0 = x_0``,
+    ``y_i = y_{i-1} + b_i (x_{i-1} - y_{i-1})``, ``b_i = 1 - exp(-k h_i)``; ``x`` (N, d), ``h`` (N,) s
+    (``h_0`` unused), ``k`` 1/s; writes ``out`` (N, d)."""
+    n, d = x.shape
+    if n == 0:
+        return
+    for j in range(d):
+        out[0, j] = x[0, j]
+    for i in range(1, n):
+        b = -np.expm1(-k * h[i])
+        for j in range(d):
+            out[i, j] = out[i - 1, j] + b * (x[i - 1, j] - out[i - 1, j])
+
+
+@njit(cache=True, nogil=True)
+def varstep_exact_observer(u, p, h, k, out):  # pragma: no cover - compiled
+    """The fast momentum observer over samples with their own periods, as the online update:
+    ``r_0 = u_0``, ``r_i = r_{i-1} + b_i (u_{i-1} - (p_i - p_{i-1}) / h_i - r_{i-1})``, ``b_i = 1 -
+    exp(-k h_i)``; ``u`` (N, 7) the observer input, ``p`` (N, 7) the momentum, ``h`` (N,) s; writes
+    ``out`` (N, 7)."""
+    n, d = u.shape
+    if n == 0:
+        return
+    for j in range(d):
+        out[0, j] = u[0, j]
+    for i in range(1, n):
+        b = -np.expm1(-k * h[i])
+        for j in range(d):
+            rho = u[i - 1, j] - (p[i, j] - p[i - 1, j]) / h[i]
+            out[i, j] = out[i - 1, j] + b * (rho - out[i - 1, j])

@@ -12,12 +12,17 @@ the wrench BY the tool ON the environment):
 * ``dynamics``: the nominal rigid-body dynamics ``M qdd + C dq`` (with the payload) removed by a
   generalized-momentum observer (or filtered RNEA), :mod:`compliance.identification.dynamics`;
 * ``friction``: minus the identified joint friction (viscous + smooth Coulomb);
+* ``transient``: where a fast observer parts from the slow one by more than its noise, the fast
+  one's estimate (a contact's touch-down, lift-off and friction flips, which the slow observer
+  lags; :mod:`compliance.identification.dynamics`);
 * ``rff``: minus the random-Fourier-feature ridge model of the remaining bias on ``(q, dq)``.
 
 The paper's estimator is ``raw -> payload -> session_bias -> rff`` (``dynamics=None``): the
-dynamics and friction stages then repeat the session-bias stage. Beyond the paper, each stage is
-applied on an axis only where it lowers the held-out free-space RMS (:func:`select_stage_axes`),
-the rule the paper uses for the RFF model.
+dynamics, friction and transient stages then repeat the session-bias stage. Beyond the paper, each
+stage is applied on an axis only where it lowers the held-out free-space RMS (:func:`select_stage_axes`),
+the rule the paper uses for the RFF model; the transient stage is the deliberate exception: its
+gain is in contact, where free-space sweeps cannot show it, so it is applied where it raises the
+held-out RMS by at most ``TRANSIENT_MAX_RISE``.
 """
 
 from __future__ import annotations
@@ -32,14 +37,16 @@ from scipy.signal import lfilter
 from compliance.identification.dynamics import (
     DynamicsConfig,
     JointFriction,
+    FastObserverFilter,
     ObserverFilter,
     fit_joint_friction,
     observer_steps,
+    sample_periods,
     payload_model,
     rnea_acceleration,
 )
 from compliance.identification import online_kernel as _kernel
-from compliance.identification.online_kernel import varstep_observer
+from compliance.identification.online_kernel import varstep_exact_observer, varstep_observer
 from compliance.identification.payload import PayloadEstimate
 from compliance.robot_model import N_JOINTS, Fr3Model
 
@@ -50,6 +57,7 @@ __all__ = [
     "WrenchEstimator",
     "OnlineWrenchEstimator",
     "PAPER_STAGES",
+    "TRANSIENT_MAX_RISE",
     "WrenchDynamicsModel",
     "identify_wrench_dynamics",
     "select_stage_axes",
@@ -62,7 +70,9 @@ __all__ = [
     "fit_bias_model",
 ]
 
-STAGES = ("raw", "payload", "session_bias", "dynamics", "friction", "rff")
+STAGES = ("raw", "payload", "session_bias", "dynamics", "friction", "transient", "rff")
+#: The transient stage is applied on an axis where it raises the held-out free-space RMS by at most this share.
+TRANSIENT_MAX_RISE = 0.10
 #: The stages of the paper's static estimator.
 PAPER_STAGES = ("raw", "payload", "session_bias", "rff")
 
@@ -233,6 +243,8 @@ class WrenchStages:
     applied: dict
     dynamics: np.ndarray | None = None
     friction: np.ndarray | None = None
+    transient: np.ndarray | None = None
+    transient_gap: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         # estimates without the dynamics stages (the paper's) repeat the session-bias stage
@@ -240,11 +252,18 @@ class WrenchStages:
             self.dynamics = self.session_bias
         if self.friction is None:
             self.friction = self.dynamics
+        if self.transient is None:
+            self.transient = self.friction
 
     @property
     def final(self) -> np.ndarray:
         """The fully corrected estimate (N, 6)."""
         return self.rff
+
+    @property
+    def before_rff(self) -> np.ndarray:
+        """The stage the RFF model corrects (N, 6): what it is fitted on and the noise floor's "raw"."""
+        return self.transient
 
     def stage(self, name: str) -> np.ndarray:
         if name not in STAGES:
@@ -287,6 +306,16 @@ class _Terms:
     tau_inertial: np.ndarray | None = None
 
 
+def transient_correction(gap: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """The transient stage's correction (N, 6): ``(1 - exp(-z^2 / 2)) gap``, ``z = gap / scale``, from
+    the fast-minus-slow difference ``gap`` (N, 6) and the per-axis ``scale`` (6,) (0: no correction)."""
+    gap = np.asarray(gap, float)
+    scale = np.asarray(scale, float)
+    on = scale > 0
+    z = np.divide(gap, np.where(on, scale, 1.0))
+    return np.where(on, -np.expm1(-0.5 * z * z) * gap, 0.0)
+
+
 class WrenchEstimator:
     """Estimate the tool-on-environment wrench at the TCP from measured joint torques.
 
@@ -298,11 +327,15 @@ class WrenchEstimator:
     and ``friction`` a fitted :class:`~compliance.identification.dynamics.JointFriction` (None: not
     removed; needs ``dynamics``). ``stage_axes`` {"dynamics", "friction", "rff"} -> (6,) bool, the
     axes on which each stage is applied (selected on held-out sweeps); missing: every axis.
+    ``transient_scale`` (6,) N, N m the transient stage's switch-over scale per axis (``c`` times the
+    held-out RMS of the fast-slow difference; 0: off on that axis), None: no transient stage; it
+    needs ``dynamics`` with a ``fast_gain``.
     """
 
     def __init__(self, model: Fr3Model, payload: PayloadEstimate | None = None, rff: RffRidge | None = None,
                  damping: float = 1e-3, *, dynamics: DynamicsConfig | None = None,
-                 friction: JointFriction | None = None, stage_axes: dict | None = None):
+                 friction: JointFriction | None = None, stage_axes: dict | None = None,
+                 transient_scale: np.ndarray | None = None):
         if rff is not None and (getattr(rff, "n_features_in_", None) != 2 * N_JOINTS
                                 or getattr(rff, "n_outputs_", None) != 6):
             raise ValueError("rff: expected a fitted RffRidge mapping (q, dq) (14,) to a wrench (6,)")
@@ -310,9 +343,15 @@ class WrenchEstimator:
             raise ValueError(f"damping: expected >= 0, found {damping!r}")
         if friction is not None and dynamics is None:
             raise ValueError("friction: the friction stage needs a dynamics stage (dynamics=DynamicsConfig())")
-        unknown = set(stage_axes or {}) - {"dynamics", "friction", "rff"}
+        if transient_scale is not None:
+            if dynamics is None or not dynamics.transient:
+                raise ValueError("transient_scale: the transient stage needs observer dynamics with a fast_gain")
+            transient_scale = np.asarray(transient_scale, float).reshape(-1)
+            if transient_scale.shape != (6,) or not np.all(np.isfinite(transient_scale)) or np.any(transient_scale < 0):
+                raise ValueError(f"transient_scale: expected 6 finite values >= 0, found {transient_scale!r}")
+        unknown = set(stage_axes or {}) - {"dynamics", "friction", "transient", "rff"}
         if unknown:
-            raise ValueError(f"stage_axes: expected keys among dynamics, friction, rff, found {sorted(unknown)}")
+            raise ValueError(f"stage_axes: expected keys among dynamics, friction, transient, rff, found {sorted(unknown)}")
         self.model = model
         self.payload = payload
         self.rff = rff
@@ -320,6 +359,7 @@ class WrenchEstimator:
         self.dynamics = dynamics
         self.friction = friction
         self.stage_axes = {k: _axes(k, v) for k, v in (stage_axes or {}).items()}
+        self.transient_scale = transient_scale
         self._pm = self._pd = None
         if dynamics is not None:
             self._pm, self._pd = payload_model(model, payload)
@@ -418,6 +458,25 @@ class WrenchEstimator:
         r, _ = lfilter([K], [1.0, -a], x, axis=0, zi=(a * u[0])[None, :])
         return r
 
+    def fast_observer_torque(self, tau_payload: np.ndarray, terms: _Terms, periods: np.ndarray | None = None
+                             ) -> np.ndarray:
+        """The transient stage's fast observer (N, 7): ``r_i = r_{i-1} + b (u_{i-1} - (p_i - p_{i-1}) / h_i
+        - r_{i-1})``, ``b = 1 - exp(-K_f h_i)``, started at rest; ``periods`` (N,) s where they vary
+        (:func:`sample_periods`)."""
+        cfg = self.dynamics
+        u = tau_payload + terms.ctdq
+        if periods is not None:
+            r = np.empty_like(u)
+            varstep_exact_observer(np.ascontiguousarray(u), np.ascontiguousarray(terms.p, dtype=float),
+                                   np.ascontiguousarray(periods, dtype=float), float(cfg.fast_gain), r)
+            return r
+        x = np.empty_like(u)
+        x[0] = u[0]
+        x[1:] = u[:-1] - np.diff(terms.p, axis=0) / cfg.dt
+        b = FastObserverFilter(cfg.fast_gain, cfg.dt).b
+        r, _ = lfilter([b], [1.0, -(1.0 - b)], x, axis=0, zi=((1.0 - b) * u[0])[None, :])
+        return r
+
     def estimate(self, q: np.ndarray, dq: np.ndarray, tau_J: np.ndarray, *, hold: np.ndarray | None = None,
                  bias: np.ndarray | None = None, rff_axes: np.ndarray | None = None,
                  t: np.ndarray | None = None) -> WrenchStages:
@@ -437,9 +496,10 @@ class WrenchEstimator:
         tau_J = _check_joint("tau_J", tau_J, n)
         if t is not None and np.asarray(t).shape != (n,):
             raise ValueError(f"t: expected shape ({n},) like q, found {np.asarray(t).shape}")
-        steps = None
+        steps = periods = None
         if self.dynamics is not None and self.dynamics.method == "observer":
             steps = observer_steps(t, self.dynamics)
+            periods = sample_periods(t, self.dynamics)
         terms = self._terms(q, dq)
         P = terms.pinv
         raw = np.einsum("nij,nj->ni", P, tau_J - terms.g0)
@@ -451,7 +511,7 @@ class WrenchEstimator:
             pay = raw
         applied = {"variant": self.variant, "payload": self.payload is not None, "session_bias": True,
                    "dynamics": self.dynamics is not None, "friction": self.friction is not None,
-                   "rff": self.rff is not None}
+                   "transient": self.transient_scale is not None, "rff": self.rff is not None}
         if bias is not None:
             b = np.asarray(bias, dtype=float)
             if b.shape != (6,):
@@ -460,25 +520,38 @@ class WrenchEstimator:
             b = np.zeros(6)
             applied["session_bias"] = hold is not None
         sb = pay - b
-        dyn = fric = None
+        dyn = fric = trn = gap = None
         prev = sb
         if self.dynamics is not None:
             if self.dynamics.method == "observer":
                 tau_dyn = self.observer_torque(tau_pay, terms, steps)
             else:
                 tau_dyn = tau_pay - terms.tau_inertial
-            ax = self.axes_of("dynamics")
-            dyn = np.where(ax, np.einsum("nij,nj->ni", P, tau_dyn) - b, sb)
-            applied["dynamics_axes"] = ax.tolist()
+            ax_dyn = self.axes_of("dynamics")
+            dyn = np.where(ax_dyn, np.einsum("nij,nj->ni", P, tau_dyn) - b, sb)
+            applied["dynamics_axes"] = ax_dyn.tolist()
             prev = dyn
+            tf_raw = tf = None
             if self.friction is not None:
-                tf = self.friction.torque(dq)
+                tf_raw = self.friction.torque(dq)
+                tf = tf_raw
                 if self.dynamics.method == "observer":
-                    tf = ObserverFilter(self.dynamics.observer_gain, self.dynamics.dt).filter(tf, steps)
-                ax = self.axes_of("friction")
-                fric = dyn - np.einsum("nij,nj->ni", P, tf) * ax
-                applied["friction_axes"] = ax.tolist()
+                    tf = ObserverFilter(self.dynamics.observer_gain, self.dynamics.dt).filter(tf_raw, steps)
+                ax_fr = self.axes_of("friction")
+                fric = dyn - np.einsum("nij,nj->ni", P, tf) * ax_fr
+                applied["friction_axes"] = ax_fr.tolist()
                 prev = fric
+            if self.dynamics.transient:
+                # the fast observer's estimate less the slow one's, on the axes of the stages before
+                diff = self.fast_observer_torque(tau_pay, terms, periods) - tau_dyn
+                gap = np.einsum("nij,nj->ni", P, diff) * ax_dyn
+                if tf_raw is not None:
+                    tf_fast = FastObserverFilter(self.dynamics.fast_gain, self.dynamics.dt).filter(tf_raw, periods)
+                    gap -= np.einsum("nij,nj->ni", P, tf_fast - tf) * ax_fr
+                if self.transient_scale is not None:
+                    trn = prev + transient_correction(gap, self.transient_scale)
+                    applied["transient_axes"] = (self.transient_scale > 0).tolist()
+                    prev = trn
         if self.rff is not None:
             axes = self.axes_of("rff") if rff_axes is None else np.asarray(rff_axes, bool).reshape(6)
             # on no axis the stage is the previous one: skip the features (a third of the cost)
@@ -493,9 +566,10 @@ class WrenchEstimator:
             sb = sb - b
             dyn = None if dyn is None else dyn - b
             fric = None if fric is None else fric - b
+            trn = None if trn is None else trn - b
             rff = rff - b
         return WrenchStages(raw=raw, payload=pay, session_bias=sb, rff=rff, bias=b, applied=applied,
-                            dynamics=dyn, friction=fric)
+                            dynamics=dyn, friction=fric, transient=trn, transient_gap=gap)
 
     def online(self, bias: np.ndarray | None = None) -> OnlineWrenchEstimator:
         """The same estimator, causal, one 1 kHz sample at a time (see :class:`OnlineWrenchEstimator`)."""
@@ -546,11 +620,14 @@ class OnlineWrenchEstimator:
             self._x = np.empty(2 * N_JOINTS)
         # the per-sample arithmetic runs compiled (online_kernel): its state and settings live in
         # preallocated arrays, so a sample costs the pinocchio calls and one kernel call
-        self._st = np.zeros((6, N_JOINTS))
-        self._par = np.zeros(9)
+        self._st = np.zeros((_kernel.N_ST, N_JOINTS))
+        self._par = np.zeros(_kernel.N_PAR)
         self._par[_kernel.P_MU2] = self._mu2
         self._par[_kernel.P_DYN] = float(self._dyn_on)
         self._par[_kernel.P_FRIC] = float(self._fric_on)
+        self._trn_on = self._dyn_on and estimator.transient_scale is not None and bool(np.any(estimator.transient_scale > 0))
+        self._par[_kernel.P_TRN] = float(self._trn_on)
+        self._tscale = np.zeros(6) if not self._trn_on else np.asarray(estimator.transient_scale, float).copy()
         self._fric = np.zeros((2, N_JOINTS))
         self._mix = np.zeros((6, 3))
         self._out = np.zeros((2, 6))
@@ -558,9 +635,11 @@ class OnlineWrenchEstimator:
         self._custom_step = False  # par holds another period than the configured one
         if dyn is not None:
             self._k, self._dt = dyn.observer_gain, dyn.dt
-            self._nominal = (1.0 - self._k * self._dt, self._k * self._dt, self._dt)
+            self._kf = dyn.fast_gain if dyn.fast_gain is not None else 0.0
+            self._nominal = (1.0 - self._k * self._dt, self._k * self._dt, self._dt,
+                             -float(np.expm1(-self._kf * self._dt)), self._dt)
             self._par[_kernel.P_K] = self._k
-            self._par[_kernel.P_A], self._par[_kernel.P_KDT], self._par[_kernel.P_STEP] = self._nominal
+            self._set_steps(self._nominal)
         if self._dyn_on:
             ad = self._ax["dynamics"]
             self._mix[:, 0], self._mix[:, 1] = 1.0 - ad, ad  # per wrench axis: payload or dynamics stage
@@ -571,6 +650,10 @@ class OnlineWrenchEstimator:
             self._fric[0], self._fric[1] = fr.viscous, fr.coulomb
             self._par[_kernel.P_INV_VS] = 1.0 / float(fr.v_smooth)
         self.reset()
+
+    def _set_steps(self, v: tuple) -> None:
+        par = self._par
+        par[_kernel.P_A], par[_kernel.P_KDT], par[_kernel.P_STEP], par[_kernel.P_BF], par[_kernel.P_H] = v
 
     def reset(self) -> None:
         """Start again at rest (the next sample initialises the observer)."""
@@ -603,16 +686,18 @@ class OnlineWrenchEstimator:
             C = pin.computeCoriolisMatrix(pm, pd, q, dq)
             p = pin.rnea(self._pm_nog, self._pd_nog, q, self._zero, dq)  # M dq (gravity-free copy of the model)
             if dt is not None:
-                step = min(float(dt), 0.5 / self._k)  # a long gap: the filter settles, never overshoots
-                par[_kernel.P_A], par[_kernel.P_KDT], par[_kernel.P_STEP] = 1.0 - self._k * step, self._k * step, step
+                h = float(dt)
+                step = min(h, 0.5 / self._k)  # a long gap: the filter settles, never overshoots
+                self._set_steps((1.0 - self._k * step, self._k * step, step, -float(np.expm1(-self._kf * h)), h))
                 self._custom_step = True
             elif self._custom_step:
-                par[_kernel.P_A], par[_kernel.P_KDT], par[_kernel.P_STEP] = self._nominal
+                self._set_steps(self._nominal)
                 self._custom_step = False
         else:
             C, p = self._nodyn
         out = self._out
-        _kernel.online_step(Jt, C, p, tau_J, g, dq, self._st, par, self._fric, self._mix, self.bias, out)
+        _kernel.online_step(Jt, C, p, tau_J, g, dq, self._st, par, self._fric, self._mix, self._tscale, self.bias,
+                            out)
         par[_kernel.P_FIRST] = 0.0
         self.payload_stage = out[1].copy()
         w = out[0].copy()
@@ -748,6 +833,9 @@ class WrenchDynamicsModel:
     {"dynamics", "friction"} -> (6,) bool selected on held-out sweeps; ``heldout_rms`` per stage
     (6,) RMS of the selected chain on the held-out sweeps; ``alternatives`` per rejected variant
     its held-out RMS of the friction stage on every axis (``"observer"``, ``"rnea"``).
+    ``transient_scale`` (6,) the transient stage's switch-over scale per axis (0 where it is not
+    applied), None: no transient stage; ``transient_gap_rms`` (6,) the held-out RMS of the
+    fast-minus-slow difference it is set from.
     """
 
     config: DynamicsConfig | None
@@ -755,6 +843,8 @@ class WrenchDynamicsModel:
     stage_axes: dict = field(default_factory=dict)
     heldout_rms: dict = field(default_factory=dict)
     alternatives: dict = field(default_factory=dict)
+    transient_scale: np.ndarray | None = None
+    transient_gap_rms: np.ndarray | None = None
 
     @property
     def variant(self) -> str:
@@ -766,14 +856,19 @@ class WrenchDynamicsModel:
         axes = dict(self.stage_axes)
         if rff_axes is not None:
             axes["rff"] = np.asarray(rff_axes, bool)
-        return WrenchEstimator(model, payload, rff, dynamics=self.config, friction=self.friction, stage_axes=axes)
+        # models pickled before the transient stage existed carry no such attribute
+        return WrenchEstimator(model, payload, rff, dynamics=self.config, friction=self.friction, stage_axes=axes,
+                               transient_scale=getattr(self, "transient_scale", None))
 
     def to_dict(self) -> dict:
         return {"variant": self.variant, "config": None if self.config is None else self.config.to_dict(),
                 "friction": None if self.friction is None else self.friction.to_dict(),
                 "stage_axes": {k: np.asarray(v).tolist() for k, v in self.stage_axes.items()},
                 "heldout_rms": {k: np.asarray(v).tolist() for k, v in self.heldout_rms.items()},
-                "alternatives": {k: np.asarray(v).tolist() for k, v in self.alternatives.items()}}
+                "alternatives": {k: np.asarray(v).tolist() for k, v in self.alternatives.items()},
+                "transient_scale": None if self.transient_scale is None else np.asarray(self.transient_scale).tolist(),
+                "transient_gap_rms": None if self.transient_gap_rms is None else
+                np.asarray(self.transient_gap_rms).tolist()}
 
 
 def _session(s) -> tuple:
@@ -830,8 +925,30 @@ def identify_wrench_dynamics(model: Fr3Model, payload: PayloadEstimate | None, t
             chosen = friction, held
     friction, held = chosen
     axes, rms = select_stage_axes(held, stages=("dynamics", "friction"))
-    return WrenchDynamicsModel(config=config, friction=friction, stage_axes=axes, heldout_rms=rms,
-                               alternatives=alternatives)
+    dyn = WrenchDynamicsModel(config=config, friction=friction, stage_axes=axes, heldout_rms=rms,
+                              alternatives=alternatives)
+    if config.transient:
+        _select_transient(dyn, model, payload, held_out)
+    return dyn
+
+
+def _select_transient(dyn: WrenchDynamicsModel, model, payload, held_out: list) -> None:
+    """Set the transient stage of ``dyn`` from the held-out sweeps: its scale ``c`` times the RMS of
+    the fast-minus-slow difference per axis, kept on an axis where the held-out RMS rises by at most
+    ``TRANSIENT_MAX_RISE`` (free space shows only its cost: the fast observer's noise)."""
+    base = dyn.estimator(model, payload)
+    held = [base.estimate(q, dq, tau, hold=hold, t=t) for q, dq, tau, hold, t in map(_session, held_out)]
+    gap = np.concatenate([h.transient_gap for h in held])
+    gap_rms = np.sqrt(np.mean(gap**2, 0))
+    scale = dyn.config.transient_sigmas * gap_rms
+    before = np.concatenate([h.friction for h in held])
+    after = before + transient_correction(gap, scale)
+    r_before, r_after = np.sqrt(np.mean(before**2, 0)), np.sqrt(np.mean(after**2, 0))
+    on = (gap_rms > 0) & (r_after <= (1.0 + TRANSIENT_MAX_RISE) * r_before)
+    dyn.transient_scale = np.where(on, scale, 0.0)
+    dyn.transient_gap_rms = gap_rms
+    dyn.stage_axes["transient"] = on
+    dyn.heldout_rms["transient"] = np.where(on, r_after, r_before)
 
 
 def stage_rmse(stages: WrenchStages, truth: np.ndarray, mask: np.ndarray | None = None) -> dict[str, np.ndarray]:
