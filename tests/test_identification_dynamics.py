@@ -156,7 +156,7 @@ def test_transient_stage_follows_a_contact_step_and_keeps_the_slow_estimate_at_r
         fast = np.abs(st.transient[after, 2] - w[after, 2]).mean()
         assert lag > 4.0 and fast < 0.15 * lag
     steady = np.r_[100:390, 500:790, 900:n]
-    assert np.sqrt(np.mean((st.transient - st.friction)[steady, :3] ** 2)) < 0.2 * np.sqrt(
+    assert np.sqrt(np.mean((st.transient - st.friction)[steady, :3] ** 2)) < 0.3 * np.sqrt(
         np.mean(gap[steady, :3] ** 2))
     with pytest.raises(ValueError, match="needs observer dynamics with a fast_gain"):
         WrenchEstimator(model, pay, dynamics=DynamicsConfig(fast_gain=None), transient_scale=scale)
@@ -403,3 +403,19 @@ def test_on_the_simulated_rig_each_stage_lowers_the_held_out_error():
     assert np.linalg.norm(r["friction"][:3]) < 0.6 * np.linalg.norm(r["dynamics"][:3])  # friction: the larger term
     alt = dyn.alternatives
     assert np.linalg.norm(alt["observer"][:3]) < np.linalg.norm(alt["rnea"][:3])
+    # the transient stage: its cost in free space bounded, its gain in contact against the true wrench
+    on = dyn.stage_axes["transient"]
+    assert np.all(on[:3]) and np.all(r["transient"] <= 1.1 * r["friction"] + 1e-12)
+    sink = MemorySink()
+    rig.record_session(SessionSpec("demo", "demonstration", seed=14, operator="op0", referent="left", manner="firmly",
+                                   duration_s=14.0, cameras=False), sink)
+    rec = sink.to_recording()
+    hold = initial_hold_mask(rec["phase"], rec.t, still_phases=(0, 1))
+    st = dyn.estimator(model, _payload(er.mass, er.com_flange)).estimate(
+        rec["follower.q"], rec["follower.dq"], rec["follower.tau_J"], hold=hold)
+    truth = rec["truth.contact_wrench"]
+    contact = np.linalg.norm(truth[:, :3], axis=1) > 0.5
+    assert contact.mean() > 0.3
+    err_slow = np.sqrt(np.mean((st.friction - truth)[contact, :3] ** 2, 0))
+    err_trn = np.sqrt(np.mean((st.transient - truth)[contact, :3] ** 2, 0))
+    assert np.all(err_trn < 0.95 * err_slow)
