@@ -144,7 +144,8 @@ def wrench_dynamics(context: dg.AssetExecutionContext, recorded_session: dict[st
     model = Fr3Model(tcp_offset=_tcp_offset(rec0))
     dyn = ident.identify_wrench_dynamics(model, payload_calibration, [_sweep_inputs(r)[1] for r in train],
                                          [_sweep_inputs(r)[1] for r in held])
-    rows = [[s, *[f"{v:.3f}" for v in dyn.heldout_rms[s]]] for s in ("session_bias", "dynamics", "friction")]
+    rows = [[s, *[f"{v:.3f}" for v in dyn.heldout_rms[s]]] for s in ("session_bias", "dynamics", "friction", "transient")
+            if s in dyn.heldout_rms]
     rows += [[f"{k} + friction, every axis", *[f"{v:.3f}" for v in r]] for k, r in dyn.alternatives.items()]
     context.add_output_metadata({
         "variant": dyn.variant,
@@ -154,6 +155,8 @@ def wrench_dynamics(context: dg.AssetExecutionContext, recorded_session: dict[st
         "friction_fit_rms_before_after_Nm": json_metadata([dyn.friction.rms_before.round(4), dyn.friction.rms_after.round(4)]),
         "dynamics_axes": _axes_row(dyn.stage_axes["dynamics"]),
         "friction_axes": _axes_row(dyn.stage_axes["friction"]),
+        "transient_axes": _axes_row(dyn.stage_axes.get("transient", np.zeros(6, bool))),
+        "transient_scale": "off" if dyn.transient_scale is None else json_metadata(dyn.transient_scale.round(4)),
         "heldout_rms": dg.MetadataValue.md(md_table(["stage (held-out sweeps)", *figures.FORCE_AXES], rows)),
         "train_sessions": [r.session_id for r in train], "heldout_sessions": [r.session_id for r in held],
     })

@@ -117,7 +117,7 @@ def stiction_split(est, demos, v_stick: float | None = None) -> None:
         return
     v_stick = fr.v_smooth if v_stick is None else v_stick
     big = np.abs(fr.coulomb) > 0.05  # N m
-    parts = {"sliding": [], "sticking": [], "all, vs truth low-passed by the observer": []}
+    parts = {"sliding": [], "sticking": [], "slow stage (friction) vs truth low-passed by the observer": []}
     lowpass = ident.ObserverFilter(est.dynamics.observer_gain, est.dynamics.dt)
     for rec in demos:
         q, dq, tau, hold = inputs(rec)
@@ -129,7 +129,8 @@ def stiction_split(est, demos, v_stick: float | None = None) -> None:
         parts["sticking"].append(err[contact & stick])
         parts["sliding"].append(err[contact & ~stick])
         # the observer is a first-order filter of bandwidth K: what it can follow at best
-        parts["all, vs truth low-passed by the observer"].append((final - lowpass.filter(truth))[contact])
+        slow = est.estimate(q, dq, tau, hold=hold).friction
+        parts["slow stage (friction) vs truth low-passed by the observer"].append((slow - lowpass.filter(truth))[contact])
     n = {k: sum(len(e) for e in v) for k, v in parts.items()}
     total = n["sliding"] + n["sticking"]
     print(f"\n== chosen estimator, in contact, by joint stiction (|dq| < {v_stick:g} rad/s on a joint with "
@@ -150,6 +151,8 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--observer-gain", type=float, default=None,
                     help="momentum-observer gain K (1/s) of the chosen estimator (default: DynamicsConfig's)")
+    ap.add_argument("--fast-gain", type=float, default=None,
+                    help="the transient stage's fast-observer gain (1/s; 0: no transient stage; default: DynamicsConfig's)")
     args = ap.parse_args()
     t0 = time.perf_counter()
     rig = MujocoRig(MujocoRigConfig(cameras=[]))
@@ -169,8 +172,13 @@ def main() -> int:
     poses = ident.static_pose_means_from_recording(calib)
     payload = ident.identify_payload(model, poses.q, poses.tau)
     results = {}
-    chosen = ident.DynamicsConfig() if args.observer_gain is None else ident.DynamicsConfig(observer_gain=args.observer_gain)
-    print(f"chosen estimator: momentum observer, gain {chosen.observer_gain:g} /s")
+    kw = {} if args.observer_gain is None else {"observer_gain": args.observer_gain}
+    if args.fast_gain is not None:
+        kw["fast_gain"] = args.fast_gain or None
+    chosen = ident.DynamicsConfig(**kw)
+    print(f"chosen estimator: momentum observer, gain {chosen.observer_gain:g} /s, transient stage "
+          + (f"fast gain {chosen.fast_gain:g} /s, switch-over {chosen.transient_sigmas:g} sigma" if chosen.transient
+             else "off"))
     for name, dyn_cfg in (("dynamic (chosen)", chosen), ("paper (static)", None)):
         est, nf, dyn = chain(model, payload, dyn_cfg, train, held)
         err = {st: [] for st in ident.STAGES}
@@ -196,6 +204,10 @@ def main() -> int:
         if dyn.config is not None:
             print("dynamics axes " + " ".join(a for a, on in zip(AXES, dyn.stage_axes["dynamics"]) if on))
             print("friction axes " + " ".join(a for a, on in zip(AXES, dyn.stage_axes["friction"]) if on))
+            if dyn.transient_scale is not None:
+                print("transient axes " + " ".join(a for a, on in zip(AXES, dyn.stage_axes["transient"]) if on)
+                      + f" (fast observer {dyn_cfg.fast_gain:g} /s, switch-over scale "
+                      + " ".join(f"{v:.3f}" for v in dyn.transient_scale[:3]) + " N)")
             print("variants (held-out RMS with friction): " + "; ".join(
                 f"{k} " + " ".join(f"{v:.3f}" for v in r[:3]) for k, r in dyn.alternatives.items()))
         print("RFF axes      " + " ".join(a for a, on in zip(AXES, nf.used_corrected) if on))
