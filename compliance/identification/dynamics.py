@@ -73,10 +73,12 @@ class DynamicsConfig:
 
     ``fast_gain`` (1/s) the transient stage's fast observer (None: no transient stage; observer
     only), ``transient_sigmas`` its switch-over ``c`` in held-out RMS of the fast-slow difference.
-    Measured on the benchmark's campaign (slow 100 /s, in-contact RMSE fx fy fz at 1 kHz, held-out
-    RMS): no transient stage 0.55 0.36 0.46 N, 0.30 0.12 0.20 N; with a fast observer of Euler
-    gain 900 /s and c = 3: 0.42 0.28 0.32 N, 0.30 0.13 0.21 N (c = 1: 0.46 0.30 0.33, 0.34 0.17
-    0.29: more of the fast observer's noise).
+    Measured on ``benchmarks/bench_wrench.py``'s campaign (slow gain 100 /s; in-contact RMSE fx fy fz
+    at 1 kHz against the true eraser wrench, then the held-out noise floor): no transient stage
+    0.55 0.36 0.46 N, 0.27 0.12 0.21 N; fast 2000 /s, c = 3: 0.42 0.28 0.32 N, 0.28 0.12 0.22 N;
+    fast 500 /s: 0.45 0.29 0.36 N; fast 4000 /s as 2000; c = 4: 0.42 0.29 0.33 N, 0.28 0.12 0.21 N;
+    c = 2: more of the fast observer's noise, which lifts the floor past ``TRANSIENT_MAX_RISE`` on fy
+    and fz, so the stage is kept on fx only.
     """
 
     method: str = "observer"
