@@ -77,6 +77,8 @@ def test_labels_are_in_bounds_and_the_estimate_beats_the_raw_wrench(materialized
     # beyond the paper: dynamics and friction bring the in-contact error well below the static estimate's
     assert rmse.loc["friction", "fx"] < 0.7 * rmse.loc["session_bias", "fx"]
     assert rmse.loc["friction", "fy"] < 0.7 * rmse.loc["session_bias", "fy"]
+    # the transient stage follows the contact's transients the slow observer lags
+    assert all(rmse.loc["transient", a] < rmse.loc["friction", a] for a in ("fx", "fy", "fz"))
 
 
 def test_dynamics_and_friction_lower_the_noise_floor(materialized):
