@@ -208,10 +208,11 @@ def test_online_estimator_equals_the_offline_one_for_each_stage_set(model, varia
     np.testing.assert_allclose(on.payload_stage, off.payload[-1], atol=1e-9)
 
 
-def _reference_online(model, payload, friction, gain, q, dq, tau, steps, mu=1e-3, fast_gain=None, scale=None):
+def _reference_online(model, payload, friction, gain, q, dq, tau, steps, mu=1e-3, fast_gain=None, scale=None,
+                      sigmas=3.0, window=None):
     """Slow reference of the online observer with friction, a period per sample: the formulas
     written out with pinocchio's mass matrix and a dense solve; with ``fast_gain`` and ``scale``
-    the transient stage too."""
+    the transient stage too (its switch-over's running mean over ``window`` s)."""
     pm, pd = payload_model(model, payload)
     out, r, tf_f, u_prev, p_prev, tf_prev = [], None, None, None, None, None
     for i in range(q.shape[0]):
@@ -226,6 +227,7 @@ def _reference_online(model, payload, friction, gain, q, dq, tau, steps, mu=1e-3
         if r is None:
             r, tf_f = u.copy(), tf.copy()
             r_fast, tf_fast = u.copy(), tf.copy()
+            v = d_prev2 = None
         else:
             h = min(steps[i], 0.5 / gain)
             r = (1 - gain * h) * r + gain * (h * u_prev - (p - p_prev))
@@ -239,7 +241,13 @@ def _reference_online(model, payload, friction, gain, q, dq, tau, steps, mu=1e-3
         w = np.linalg.solve(A, J @ (r - tf_f))
         if fast_gain is not None:
             d = np.linalg.solve(A, J @ (r_fast - tf_fast)) - w
-            w = w + np.where(scale > 0, (1.0 - np.exp(-0.5 * (d / np.where(scale > 0, scale, 1.0)) ** 2)) * d, 0.0)
+            s2 = np.where(scale > 0, scale, 1.0) ** 2
+            if window is not None:
+                d2 = np.minimum(d**2, 4.0 * s2)  # TRANSIENT_CLIP
+                v = d2 if v is None else v + (1.0 - np.exp(-steps[i] / window)) * (d_prev2 - v)
+                d_prev2 = d2
+                s2 = s2 + sigmas**2 * v
+            w = w + np.where(scale > 0, (1.0 - np.exp(-0.5 * d**2 / s2)) * d, 0.0)
         out.append(w)
     return np.array(out)
 
@@ -262,7 +270,7 @@ def test_online_estimator_with_irregular_periods_equals_a_slow_reference(model):
     on_t = WrenchEstimator(model, pay, dynamics=cfg, friction=fr, transient_scale=scale).online()
     out_t = np.array([on_t.update(q[i], dq[i], tau[i], dt=steps[i]) for i in range(n)])
     ref_t = _reference_online(model, pay, fr, cfg.observer_gain, q, dq, tau, steps, fast_gain=cfg.fast_gain,
-                              scale=scale)
+                              scale=scale, sigmas=cfg.transient_sigmas, window=cfg.transient_window_s)
     np.testing.assert_allclose(out_t, ref_t, atol=1e-8)
     assert np.abs(out_t - out).max() > 1e-3
     # back on the nominal period, the same as a fresh estimator told the period each sample

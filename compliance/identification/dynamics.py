@@ -26,16 +26,20 @@ Under the observer the friction regressors pass through the same low-pass as the
 Beyond the issue's stages, the transient stage (``DynamicsConfig.fast_gain``): a second, fast
 observer (gain ``fast_gain``, per-step factor ``1 - exp(-K h)``, stable at any period) runs beside
 the slow one on the same inputs. Their difference ``d`` (friction stage, per wrench axis) is the
-slow observer's lag plus the fast one's extra noise; the transient stage adds
-``(1 - exp(-d^2 / (2 (c s)^2))) d`` to the final estimate, ``s`` the RMS of ``d`` on held-out
-free-space sweeps and ``c`` ``transient_sigmas``. Where the two agree to the noise (free space,
-steady contact) the slow, quiet estimate stands; at a contact transient (touch-down, lift-off, a
-stroke reversal's friction flip) the estimate follows the fast one.
+slow observer's lag plus the fast one's extra noise and model error; the transient stage adds
+``(1 - exp(-d^2 / (2 S^2))) d`` to the final estimate, with the switch-over ``S^2 = c^2 (s^2 +
+v)``: ``s`` the RMS of ``d`` on held-out free-space sweeps, ``c`` ``transient_sigmas`` and ``v``
+the running mean of the previous ``d^2`` over ``transient_window_s``. Where the two agree to the
+noise (free space, steady contact) the slow, quiet estimate stands; at a contact transient after a
+quiet spell (touch-down, lift-off, a stroke reversal's friction flip) the estimate follows the
+fast one. The running term keeps it off in jerky free motion, where the fast observer reads the
+model's inertia error at accelerations the sweeps never reach (a rollout's chunk switches: 12-22
+rad/s^2 against the sweeps' 1-3).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 import pinocchio as pin
@@ -72,7 +76,9 @@ class DynamicsConfig:
     acceleration filter; ``dt`` the sample period (s).
 
     ``fast_gain`` (1/s) the transient stage's fast observer (None: no transient stage; observer
-    only), ``transient_sigmas`` its switch-over ``c`` in held-out RMS of the fast-slow difference.
+    only), ``transient_sigmas`` its switch-over ``c`` in held-out RMS of the fast-slow difference,
+    ``transient_window_s`` (s) the time constant of the running mean that raises the switch-over
+    while the difference stays large (None: the held-out scale alone).
     Measured on ``benchmarks/bench_wrench.py``'s campaign (slow gain 100 /s; in-contact RMSE fx fy fz
     at 1 kHz against the true eraser wrench, then the held-out noise floor): no transient stage
     0.55 0.36 0.46 N, 0.27 0.12 0.21 N; fast 2000 /s, c = 3: 0.42 0.28 0.32 N, 0.28 0.12 0.22 N;
@@ -87,6 +93,7 @@ class DynamicsConfig:
     dt: float = 1e-3
     fast_gain: float | None = 2000.0
     transient_sigmas: float = 3.0
+    transient_window_s: float | None = 0.3
 
     def __post_init__(self) -> None:
         if self.method not in DYNAMICS_METHODS:
@@ -101,6 +108,15 @@ class DynamicsConfig:
                              f"({self.observer_gain} 1/s), found {self.fast_gain}")
         if not self.transient_sigmas > 0:
             raise ValueError(f"DynamicsConfig.transient_sigmas: expected > 0, found {self.transient_sigmas}")
+        if self.transient_window_s is not None and not self.transient_window_s > 0:
+            raise ValueError(f"DynamicsConfig.transient_window_s: expected None or > 0 s, found {self.transient_window_s}")
+
+    def __setstate__(self, state: dict) -> None:
+        # a config pickled before a field existed takes that field's default
+        for f in fields(self):
+            object.__setattr__(self, f.name, f.default)
+        for k, v in state.items():
+            object.__setattr__(self, k, v)
 
     @property
     def transient(self) -> bool:
@@ -109,7 +125,8 @@ class DynamicsConfig:
 
     def to_dict(self) -> dict:
         return {"method": self.method, "observer_gain": self.observer_gain, "cutoff_hz": self.cutoff_hz, "dt": self.dt,
-                "fast_gain": self.fast_gain, "transient_sigmas": self.transient_sigmas}
+                "fast_gain": self.fast_gain, "transient_sigmas": self.transient_sigmas,
+                "transient_window_s": self.transient_window_s}
 
 
 def payload_model(model: Fr3Model, payload: PayloadEstimate | None) -> tuple[pin.Model, pin.Data]:

@@ -22,13 +22,18 @@ N_ST = 8
 #: Entries of the scalar array ``par``: observer factor a = 1 - K dt, K, K dt, dt (clipped), first
 #: sample (1.0 or 0.0), mu^2 of the damped pseudo-inverse, 1 / v_smooth of the friction's tanh,
 #: stage switches (dynamics, friction, transient; 1.0 or 0.0), the fast observer's factor
-#: b = 1 - exp(-K_f h) and the period h (s, unclipped).
-P_A, P_K, P_KDT, P_STEP, P_FIRST, P_MU2, P_INV_VS, P_DYN, P_FRIC, P_TRN, P_BF, P_H = range(12)
-N_PAR = 12
+#: b = 1 - exp(-K_f h), the period h (s, unclipped), the transient switch-over's running-mean
+#: factor 1 - exp(-h / window), c^2, whether the running mean is on (1.0 or 0.0) and the clip of
+#: its input in squared scales.
+P_A, P_K, P_KDT, P_STEP, P_FIRST, P_MU2, P_INV_VS, P_DYN, P_FRIC, P_TRN, P_BF, P_H, P_BV, P_C2, P_WIN, P_CLIP = range(16)
+N_PAR = 16
+#: Rows of the transient stage's state ``tst`` (2, 6): the running mean of the fast-slow
+#: difference squared, and the previous sample's squared difference.
+TS_V, TS_PREV = range(2)
 
 
 @njit(cache=True, nogil=True, fastmath=False)
-def online_step(Jt, C, p, tau_J, g, dq, st, par, fric, mix, tscale, bias, out):  # pragma: no cover - compiled
+def online_step(Jt, C, p, tau_J, g, dq, st, par, fric, mix, tscale, tst, bias, out):  # pragma: no cover - compiled
     """One sample: update the observer and friction filters in ``st`` and write the final wrench
     (before RFF) into ``out[0]`` and the payload stage into ``out[1]`` ((2, 6) N, N m).
 
@@ -36,7 +41,7 @@ def online_step(Jt, C, p, tau_J, g, dq, st, par, fric, mix, tscale, bias, out): 
     momentum M dq, ``tau_J`` (7,) measured torque, ``g`` (7,) gravity and payload torque, ``dq``
     (7,) rad/s; ``fric`` (2, 7) viscous and Coulomb coefficients; ``mix`` (6, 3) the weight of each
     torque column in each wrench axis; ``tscale`` (6,) the transient stage's switch-over scale per
-    wrench axis (0: off there); ``bias`` (6,) the session bias.
+    wrench axis (0: off there), ``tst`` (2, 6) its running state; ``bias`` (6,) the session bias.
     """
     n = 7
     dyn = par[P_DYN] != 0.0
@@ -123,8 +128,16 @@ def online_step(Jt, C, p, tau_J, g, dq, st, par, fric, mix, tscale, bias, out): 
                 s += W[r, col] * mix[r, col]
             if trn and tscale[r] > 0.0:  # the fast observer where it parts from the slow one
                 d = mix[r, 1] * (W[r, 3] - W[r, 1]) + mix[r, 2] * (W[r, 4] - W[r, 2])
-                z = d / tscale[r]
-                s += -np.expm1(-0.5 * z * z) * d
+                s2 = tscale[r] * tscale[r]
+                if par[P_WIN] != 0.0:  # the switch-over rises while the difference stays large
+                    d2 = min(d * d, par[P_CLIP] * s2)
+                    if first:
+                        tst[TS_V, r] = d2
+                    else:
+                        tst[TS_V, r] += par[P_BV] * (tst[TS_PREV, r] - tst[TS_V, r])
+                    tst[TS_PREV, r] = d2
+                    s2 += par[P_C2] * tst[TS_V, r]
+                s += -np.expm1(-0.5 * d * d / s2) * d
             out[0, r] = s - bias[r]
         else:
             out[0, r] = W[r, 0] - bias[r]

@@ -58,6 +58,7 @@ __all__ = [
     "OnlineWrenchEstimator",
     "PAPER_STAGES",
     "TRANSIENT_MAX_RISE",
+    "TRANSIENT_CLIP",
     "WrenchDynamicsModel",
     "identify_wrench_dynamics",
     "select_stage_axes",
@@ -73,6 +74,8 @@ __all__ = [
 STAGES = ("raw", "payload", "session_bias", "dynamics", "friction", "transient", "rff")
 #: The transient stage is applied on an axis where it raises the held-out free-space RMS by at most this share.
 TRANSIENT_MAX_RISE = 0.10
+#: The running mean of the transient stage's switch-over takes each squared difference up to this many squared scales.
+TRANSIENT_CLIP = 4.0
 #: The stages of the paper's static estimator.
 PAPER_STAGES = ("raw", "payload", "session_bias", "rff")
 
@@ -306,14 +309,24 @@ class _Terms:
     tau_inertial: np.ndarray | None = None
 
 
-def transient_correction(gap: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """The transient stage's correction (N, 6): ``(1 - exp(-z^2 / 2)) gap``, ``z = gap / scale``, from
-    the fast-minus-slow difference ``gap`` (N, 6) and the per-axis ``scale`` (6,) (0: no correction)."""
+def transient_correction(gap: np.ndarray, scale: np.ndarray, config: DynamicsConfig | None = None,
+                         periods: np.ndarray | None = None) -> np.ndarray:
+    """The transient stage's correction (N, 6): ``(1 - exp(-gap^2 / (2 S^2))) gap`` from the
+    fast-minus-slow difference ``gap`` (N, 6) and the per-axis ``scale`` (6,) ``c s`` (0: no
+    correction there). ``S^2 = scale^2 + c^2 v`` with ``v`` the running mean of the previous
+    ``min(gap^2, TRANSIENT_CLIP scale^2)`` over ``config.transient_window_s``
+    (:mod:`~compliance.identification.dynamics`; ``periods`` (N,) s where the samples' periods vary);
+    ``S = scale`` without a window. The clip keeps one large transient from raising its own
+    switch-over within its first few milliseconds; a sustained difference still does."""
     gap = np.asarray(gap, float)
     scale = np.asarray(scale, float)
     on = scale > 0
-    z = np.divide(gap, np.where(on, scale, 1.0))
-    return np.where(on, -np.expm1(-0.5 * z * z) * gap, 0.0)
+    s2 = np.where(on, scale, 1.0) ** 2
+    if config is not None and config.transient_window_s is not None:
+        v = FastObserverFilter(1.0 / config.transient_window_s, config.dt).filter(
+            np.minimum(gap * gap, TRANSIENT_CLIP * s2), periods)
+        s2 = s2 + config.transient_sigmas**2 * v
+    return np.where(on, -np.expm1(-0.5 * gap * gap / s2) * gap, 0.0)
 
 
 class WrenchEstimator:
@@ -549,7 +562,7 @@ class WrenchEstimator:
                     tf_fast = FastObserverFilter(self.dynamics.fast_gain, self.dynamics.dt).filter(tf_raw, periods)
                     gap -= np.einsum("nij,nj->ni", P, tf_fast - tf) * ax_fr
                 if self.transient_scale is not None:
-                    trn = prev + transient_correction(gap, self.transient_scale)
+                    trn = prev + transient_correction(gap, self.transient_scale, self.dynamics, periods)
                     applied["transient_axes"] = (self.transient_scale > 0).tolist()
                     prev = trn
         if self.rff is not None:
@@ -628,6 +641,12 @@ class OnlineWrenchEstimator:
         self._trn_on = self._dyn_on and estimator.transient_scale is not None and bool(np.any(estimator.transient_scale > 0))
         self._par[_kernel.P_TRN] = float(self._trn_on)
         self._tscale = np.zeros(6) if not self._trn_on else np.asarray(estimator.transient_scale, float).copy()
+        self._tst = np.zeros((2, 6))
+        win = None if dyn is None else dyn.transient_window_s
+        self._inv_win = 0.0 if win is None else 1.0 / float(win)
+        self._par[_kernel.P_WIN] = float(win is not None)
+        self._par[_kernel.P_C2] = 0.0 if dyn is None else float(dyn.transient_sigmas) ** 2
+        self._par[_kernel.P_CLIP] = TRANSIENT_CLIP
         self._fric = np.zeros((2, N_JOINTS))
         self._mix = np.zeros((6, 3))
         self._out = np.zeros((2, 6))
@@ -637,7 +656,8 @@ class OnlineWrenchEstimator:
             self._k, self._dt = dyn.observer_gain, dyn.dt
             self._kf = dyn.fast_gain if dyn.fast_gain is not None else 0.0
             self._nominal = (1.0 - self._k * self._dt, self._k * self._dt, self._dt,
-                             -float(np.expm1(-self._kf * self._dt)), self._dt)
+                             -float(np.expm1(-self._kf * self._dt)), self._dt,
+                             -float(np.expm1(-self._inv_win * self._dt)))
             self._par[_kernel.P_K] = self._k
             self._set_steps(self._nominal)
         if self._dyn_on:
@@ -653,11 +673,12 @@ class OnlineWrenchEstimator:
 
     def _set_steps(self, v: tuple) -> None:
         par = self._par
-        par[_kernel.P_A], par[_kernel.P_KDT], par[_kernel.P_STEP], par[_kernel.P_BF], par[_kernel.P_H] = v
+        par[_kernel.P_A], par[_kernel.P_KDT], par[_kernel.P_STEP], par[_kernel.P_BF], par[_kernel.P_H], par[_kernel.P_BV] = v
 
     def reset(self) -> None:
         """Start again at rest (the next sample initialises the observer)."""
         self._st[:] = 0.0
+        self._tst[:] = 0.0
         self._par[_kernel.P_FIRST] = 1.0
         self.payload_stage = np.zeros(6)
         self.n = 0
@@ -688,7 +709,8 @@ class OnlineWrenchEstimator:
             if dt is not None:
                 h = float(dt)
                 step = min(h, 0.5 / self._k)  # a long gap: the filter settles, never overshoots
-                self._set_steps((1.0 - self._k * step, self._k * step, step, -float(np.expm1(-self._kf * h)), h))
+                self._set_steps((1.0 - self._k * step, self._k * step, step, -float(np.expm1(-self._kf * h)), h,
+                                 -float(np.expm1(-self._inv_win * h))))
                 self._custom_step = True
             elif self._custom_step:
                 self._set_steps(self._nominal)
@@ -696,8 +718,8 @@ class OnlineWrenchEstimator:
         else:
             C, p = self._nodyn
         out = self._out
-        _kernel.online_step(Jt, C, p, tau_J, g, dq, self._st, par, self._fric, self._mix, self._tscale, self.bias,
-                            out)
+        _kernel.online_step(Jt, C, p, tau_J, g, dq, self._st, par, self._fric, self._mix, self._tscale, self._tst,
+                            self.bias, out)
         par[_kernel.P_FIRST] = 0.0
         self.payload_stage = out[1].copy()
         w = out[0].copy()
@@ -937,12 +959,15 @@ def _select_transient(dyn: WrenchDynamicsModel, model, payload, held_out: list) 
     the fast-minus-slow difference per axis, kept on an axis where the held-out RMS rises by at most
     ``TRANSIENT_MAX_RISE`` (free space shows only its cost: the fast observer's noise)."""
     base = dyn.estimator(model, payload)
-    held = [base.estimate(q, dq, tau, hold=hold, t=t) for q, dq, tau, hold, t in map(_session, held_out)]
+    sessions = list(map(_session, held_out))
+    held = [base.estimate(q, dq, tau, hold=hold, t=t) for q, dq, tau, hold, t in sessions]
     gap = np.concatenate([h.transient_gap for h in held])
     gap_rms = np.sqrt(np.mean(gap**2, 0))
     scale = dyn.config.transient_sigmas * gap_rms
     before = np.concatenate([h.friction for h in held])
-    after = before + transient_correction(gap, scale)
+    after = before + np.concatenate([transient_correction(h.transient_gap, scale, dyn.config,
+                                                          sample_periods(s[4], dyn.config))
+                                     for h, s in zip(held, sessions)])
     r_before, r_after = np.sqrt(np.mean(before**2, 0)), np.sqrt(np.mean(after**2, 0))
     on = (gap_rms > 0) & (r_after <= (1.0 + TRANSIENT_MAX_RISE) * r_before)
     dyn.transient_scale = np.where(on, scale, 0.0)
