@@ -81,10 +81,11 @@ class DynamicsConfig:
     while the difference stays large (None: the held-out scale alone).
     Measured on ``benchmarks/bench_wrench.py``'s campaign (slow gain 100 /s; in-contact RMSE fx fy fz
     at 1 kHz against the true eraser wrench, then the held-out noise floor): no transient stage
-    0.55 0.36 0.46 N, 0.27 0.12 0.21 N; fast 2000 /s, c = 3: 0.42 0.28 0.32 N, 0.28 0.12 0.22 N;
-    fast 500 /s: 0.45 0.29 0.36 N; fast 4000 /s as 2000; c = 4: 0.42 0.29 0.33 N, 0.28 0.12 0.21 N;
-    c = 2: more of the fast observer's noise, which lifts the floor past ``TRANSIENT_MAX_RISE`` on fy
-    and fz, so the stage is kept on fx only.
+    0.55 0.36 0.46 N, 0.27 0.12 0.21 N; fast 2000 /s, c = 3, window 0.3 s: 0.42 0.29 0.33 N, 0.28
+    0.12 0.21 N; no window: 0.42 0.28 0.32 N, 0.28 0.12 0.22 N, but in the demo's jerky rollouts it
+    reads free motion as contact twice as often as the slow observer (the window: less often than
+    it); fast 500 /s: 0.45 0.30 0.36 N; 4000 /s as 2000; c = 2: 0.42 0.28 0.32 N, 0.28 0.12 0.22 N;
+    c = 4: 0.43 0.30 0.34 N (``docs/results/wrench/README.md``).
     """
 
     method: str = "observer"
