@@ -83,8 +83,8 @@ class DynamicsConfig:
     at 1 kHz against the true eraser wrench, then the held-out noise floor): no transient stage
     0.55 0.36 0.46 N, 0.27 0.12 0.21 N; fast 2000 /s, c = 3, window 0.3 s: 0.42 0.29 0.33 N, 0.28
     0.12 0.21 N; no window: 0.42 0.28 0.32 N, 0.28 0.12 0.22 N, but in the demo's jerky rollouts it
-    reads free motion as contact twice as often as the slow observer (the window: less often than
-    it); fast 500 /s: 0.45 0.30 0.36 N; 4000 /s as 2000; c = 2: 0.42 0.28 0.32 N, 0.28 0.12 0.22 N;
+    reads free motion as contact 1.1-4.8 times as often as the slow observer (the window: less often
+    than it); fast 500 /s: 0.45 0.30 0.36 N; 4000 /s as 2000; c = 2: 0.42 0.28 0.32 N, 0.28 0.12 0.22 N;
     c = 4: 0.43 0.30 0.34 N (``docs/results/wrench/README.md``).
     """
 
