@@ -45,7 +45,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.signal import butter, lfilter
 
-from compliance.identification.online_kernel import varstep_exact_lowpass, varstep_lowpass
+from compliance.identification.online_kernel import varstep_lowpass
 from compliance.identification.payload import PayloadEstimate
 from compliance.robot_model import N_JOINTS, Fr3Model
 
@@ -158,19 +158,7 @@ class ObserverFilter:
     def filter(self, x: np.ndarray, steps: np.ndarray | None = None) -> np.ndarray:
         """``x`` (N, d) filtered; ``steps`` (N,) s the period before each sample where they vary
         (:func:`observer_steps`; ``steps[0]`` unused), None: the configured one."""
-        x = np.asarray(x, float)
-        if x.shape[0] == 0:
-            return x.copy()
-        if steps is not None:
-            flat = np.ascontiguousarray(x.reshape(x.shape[0], -1))
-            out = np.empty_like(flat)
-            varstep_lowpass(flat, np.ascontiguousarray(steps, dtype=float), self.gain, out)
-            return out.reshape(x.shape)
-        prev = np.empty_like(x)
-        prev[0] = x[0]
-        prev[1:] = x[:-1]
-        y, _ = lfilter([self.k_dt], [1.0, -self.a], prev, axis=0, zi=(self.a * x[0])[None, ...])
-        return y
+        return _first_order(x, self.k_dt, self.gain, steps, exact=False)
 
     def step(self, y_prev: np.ndarray, x_prev: np.ndarray) -> np.ndarray:
         return self.a * y_prev + self.k_dt * x_prev
@@ -187,20 +175,26 @@ class FastObserverFilter:
         self.b = -float(np.expm1(-float(gain) * float(dt)))
 
     def filter(self, x: np.ndarray, periods: np.ndarray | None = None) -> np.ndarray:
-        x = np.asarray(x, float)
-        if x.shape[0] == 0:
-            return x.copy()
-        if periods is not None:
-            flat = np.ascontiguousarray(x.reshape(x.shape[0], -1))
-            out = np.empty_like(flat)
-            varstep_exact_lowpass(flat, np.ascontiguousarray(periods, dtype=float), self.gain, out)
-            return out.reshape(x.shape)
-        prev = np.empty_like(x)
-        prev[0] = x[0]
-        prev[1:] = x[:-1]
-        a = 1.0 - self.b
-        y, _ = lfilter([self.b], [1.0, -a], prev, axis=0, zi=(a * x[0])[None, ...])
-        return y
+        return _first_order(x, self.b, self.gain, periods, exact=True)
+
+
+def _first_order(x: np.ndarray, b: float, gain: float, periods: np.ndarray | None, *, exact: bool) -> np.ndarray:
+    """``y_k = (1 - b) y_{k-1} + b x_{k-1}`` over (N, d) ``x`` from ``y_0 = x_0``; where ``periods``
+    (N,) s vary, ``b`` per sample from ``gain`` (Euler ``K h`` or, ``exact``, ``1 - exp(-K h)``)."""
+    x = np.asarray(x, float)
+    if x.shape[0] == 0:
+        return x.copy()
+    if periods is not None:
+        flat = np.ascontiguousarray(x.reshape(x.shape[0], -1))
+        out = np.empty_like(flat)
+        varstep_lowpass(flat, np.ascontiguousarray(periods, dtype=float), float(gain), exact, out)
+        return out.reshape(x.shape)
+    prev = np.empty_like(x)
+    prev[0] = x[0]
+    prev[1:] = x[:-1]
+    a = 1.0 - b
+    y, _ = lfilter([b], [1.0, -a], prev, axis=0, zi=(a * x[0])[None, ...])
+    return y
 
 
 def sample_periods(t: np.ndarray | None, config: DynamicsConfig) -> np.ndarray | None:

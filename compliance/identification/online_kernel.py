@@ -144,9 +144,10 @@ def online_step(Jt, C, p, tau_J, g, dq, st, par, fric, mix, tscale, tst, bias, o
 
 
 @njit(cache=True, nogil=True)
-def varstep_lowpass(x, h, k, out):  # pragma: no cover - compiled
-    """The observer's low-pass over samples with their own periods: ``y_0 = x_0``,
-    ``y_i = (1 - k h_i) y_{i-1} + k h_i x_{i-1}``; ``x`` (N, d), ``h`` (N,) s (``h_0`` unused),
+def varstep_lowpass(x, h, k, exact, out):  # pragma: no cover - compiled
+    """The observers' low-pass over samples with their own periods: ``y_0 = x_0``,
+    ``y_i = y_{i-1} + b_i (x_{i-1} - y_{i-1})``, ``b_i = k h_i`` (the slow observer's Euler step) or
+    ``1 - exp(-k h_i)`` with ``exact`` (the fast one's); ``x`` (N, d), ``h`` (N,) s (``h_0`` unused),
     ``k`` 1/s; writes ``out`` (N, d)."""
     n, d = x.shape
     if n == 0:
@@ -154,56 +155,30 @@ def varstep_lowpass(x, h, k, out):  # pragma: no cover - compiled
     for j in range(d):
         out[0, j] = x[0, j]
     for i in range(1, n):
-        kh = k * h[i]
+        b = -np.expm1(-k * h[i]) if exact else k * h[i]
         for j in range(d):
-            out[i, j] = (1.0 - kh) * out[i - 1, j] + kh * x[i - 1, j]
+            out[i, j] = (1.0 - b) * out[i - 1, j] + b * x[i - 1, j]
 
 
 @njit(cache=True, nogil=True)
-def varstep_observer(u, p, h, k, out):  # pragma: no cover - compiled
+def varstep_observer(u, p, h, k, exact, out):  # pragma: no cover - compiled
     """Momentum-observer residual over samples with their own periods, as the online update:
-    ``r_0 = u_0``, ``r_i = (1 - k h_i) r_{i-1} + k (h_i u_{i-1} - (p_i - p_{i-1}))``; ``u`` (N, 7)
-    the observer input, ``p`` (N, 7) the momentum, ``h`` (N,) s; writes ``out`` (N, 7)."""
+    ``r_0 = u_0``; the slow observer's ``r_i = (1 - k h_i) r_{i-1} + k (h_i u_{i-1} - (p_i - p_{i-1}))``,
+    or with ``exact`` the fast one's ``r_i = r_{i-1} + b_i (u_{i-1} - (p_i - p_{i-1}) / h_i - r_{i-1})``,
+    ``b_i = 1 - exp(-k h_i)``; ``u`` (N, 7) the observer input, ``p`` (N, 7) the momentum, ``h`` (N,) s;
+    writes ``out`` (N, 7)."""
     n, d = u.shape
     if n == 0:
         return
     for j in range(d):
         out[0, j] = u[0, j]
     for i in range(1, n):
-        a = 1.0 - k * h[i]
-        for j in range(d):
-            out[i, j] = a * out[i - 1, j] + k * (h[i] * u[i - 1, j] - (p[i, j] - p[i - 1, j]))
-
-
-@njit(cache=True, nogil=True)
-def varstep_exact_lowpass(x, h, k, out):  # pragma: no cover - compiled
-    """The fast observer's low-pass over samples with their own periods: ``y_0 = x_0``,
-    ``y_i = y_{i-1} + b_i (x_{i-1} - y_{i-1})``, ``b_i = 1 - exp(-k h_i)``; ``x`` (N, d), ``h`` (N,) s
-    (``h_0`` unused), ``k`` 1/s; writes ``out`` (N, d)."""
-    n, d = x.shape
-    if n == 0:
-        return
-    for j in range(d):
-        out[0, j] = x[0, j]
-    for i in range(1, n):
-        b = -np.expm1(-k * h[i])
-        for j in range(d):
-            out[i, j] = out[i - 1, j] + b * (x[i - 1, j] - out[i - 1, j])
-
-
-@njit(cache=True, nogil=True)
-def varstep_exact_observer(u, p, h, k, out):  # pragma: no cover - compiled
-    """The fast momentum observer over samples with their own periods, as the online update:
-    ``r_0 = u_0``, ``r_i = r_{i-1} + b_i (u_{i-1} - (p_i - p_{i-1}) / h_i - r_{i-1})``, ``b_i = 1 -
-    exp(-k h_i)``; ``u`` (N, 7) the observer input, ``p`` (N, 7) the momentum, ``h`` (N,) s; writes
-    ``out`` (N, 7)."""
-    n, d = u.shape
-    if n == 0:
-        return
-    for j in range(d):
-        out[0, j] = u[0, j]
-    for i in range(1, n):
-        b = -np.expm1(-k * h[i])
-        for j in range(d):
-            rho = u[i - 1, j] - (p[i, j] - p[i - 1, j]) / h[i]
-            out[i, j] = out[i - 1, j] + b * (rho - out[i - 1, j])
+        if exact:
+            b = -np.expm1(-k * h[i])
+            for j in range(d):
+                rho = u[i - 1, j] - (p[i, j] - p[i - 1, j]) / h[i]
+                out[i, j] = out[i - 1, j] + b * (rho - out[i - 1, j])
+        else:
+            a = 1.0 - k * h[i]
+            for j in range(d):
+                out[i, j] = a * out[i - 1, j] + k * (h[i] * u[i - 1, j] - (p[i, j] - p[i - 1, j]))

@@ -46,7 +46,7 @@ from compliance.identification.dynamics import (
     rnea_acceleration,
 )
 from compliance.identification import online_kernel as _kernel
-from compliance.identification.online_kernel import varstep_exact_observer, varstep_observer
+from compliance.identification.online_kernel import varstep_observer
 from compliance.identification.payload import PayloadEstimate
 from compliance.robot_model import N_JOINTS, Fr3Model
 
@@ -462,7 +462,7 @@ class WrenchEstimator:
         if steps is not None:
             r = np.empty_like(u)
             varstep_observer(np.ascontiguousarray(u), np.ascontiguousarray(terms.p, dtype=float),
-                             np.ascontiguousarray(steps, dtype=float), float(K), r)
+                             np.ascontiguousarray(steps, dtype=float), float(K), False, r)
             return r
         x = np.empty_like(u)
         x[0] = dt * u[0]
@@ -480,8 +480,8 @@ class WrenchEstimator:
         u = tau_payload + terms.ctdq
         if periods is not None:
             r = np.empty_like(u)
-            varstep_exact_observer(np.ascontiguousarray(u), np.ascontiguousarray(terms.p, dtype=float),
-                                   np.ascontiguousarray(periods, dtype=float), float(cfg.fast_gain), r)
+            varstep_observer(np.ascontiguousarray(u), np.ascontiguousarray(terms.p, dtype=float),
+                             np.ascontiguousarray(periods, dtype=float), float(cfg.fast_gain), True, r)
             return r
         x = np.empty_like(u)
         x[0] = u[0]
