@@ -3,7 +3,8 @@
 Records a small seeded campaign on the MuJoCo rig (one static calibration, two training and two
 held-out free-space sweeps, two demonstrations), identifies the payload, the dynamics and friction
 stages and the RFF bias model exactly as the assets do, and prints per stage and axis the
-in-contact RMSE against the true eraser wrench (1 kHz, and 10 ms means, the rollouts' truth) and
+in-contact RMSE against the true eraser wrench (1 kHz; 10 ms means, the rollouts' truth; and
+against the truth one sample earlier, the newest force a causal observer's momentum carries) and
 the held-out noise floor, for the chosen estimator and the paper's, then the cost of the estimator
 online per 1 kHz sample and its offline throughput.
 
@@ -182,7 +183,7 @@ def main() -> int:
     for name, dyn_cfg in (("dynamic (chosen)", chosen), ("paper (static)", None)):
         est, nf, dyn = chain(model, payload, dyn_cfg, train, held)
         err = {st: [] for st in ident.STAGES}
-        err10 = []
+        err10, err_prev = [], []
         for rec in demos:
             q, dq, tau, hold = inputs(rec)
             stages = est.estimate(q, dq, tau, hold=hold)
@@ -192,14 +193,20 @@ def main() -> int:
                 err[st].append((stages.stage(st) - truth)[contact])
             c10 = np.linalg.norm(mean_10ms(truth)[:, :3], axis=1) > 0.5
             err10.append((mean_10ms(stages.final) - mean_10ms(truth))[c10])
+            # sample k's momentum carries the force up to sample k - 1 (the rig's truth at k acts from k to k + 1)
+            prev = np.linalg.norm(truth[:-1, :3], axis=1) > 0.5
+            err_prev.append((stages.final[1:] - truth[:-1])[prev])
         rmse = {st: np.sqrt(np.mean(np.concatenate(e) ** 2, 0)) for st, e in err.items()}
         rmse10 = np.sqrt(np.mean(np.concatenate(err10) ** 2, 0))
+        rmse_prev = np.sqrt(np.mean(np.concatenate(err_prev) ** 2, 0))
         results[name] = (rmse, rmse10, nf, dyn, est)
         print(f"\n== {name}: in-contact RMSE against the true eraser wrench (N, N m), {len(demos)} demonstrations")
         print("stage         " + "".join(f"{a:>8s}" for a in AXES))
         for st in ident.STAGES:
             print(f"{st:13s} " + "".join(f"{v:8.3f}" for v in rmse[st]))
         print(f"{'final, 10 ms':13s} " + "".join(f"{v:8.3f}" for v in rmse10))
+        print(f"{'final, k - 1':13s} " + "".join(f"{v:8.3f}" for v in rmse_prev)
+              + "   (against the truth one sample earlier)")
         print(f"{'noise floor':13s} " + "".join(f"{v:8.3f}" for v in nf.sigma))
         if dyn.config is not None:
             print("dynamics axes " + " ".join(a for a, on in zip(AXES, dyn.stage_axes["dynamics"]) if on))
