@@ -888,9 +888,8 @@ class WrenchDynamicsModel:
                 "stage_axes": {k: np.asarray(v).tolist() for k, v in self.stage_axes.items()},
                 "heldout_rms": {k: np.asarray(v).tolist() for k, v in self.heldout_rms.items()},
                 "alternatives": {k: np.asarray(v).tolist() for k, v in self.alternatives.items()},
-                "transient_scale": None if self.transient_scale is None else np.asarray(self.transient_scale).tolist(),
-                "transient_gap_rms": None if self.transient_gap_rms is None else
-                np.asarray(self.transient_gap_rms).tolist()}
+                **{k: None if getattr(self, k, None) is None else np.asarray(getattr(self, k)).tolist()
+                   for k in ("transient_scale", "transient_gap_rms")}}
 
 
 def _session(s) -> tuple:
