@@ -427,3 +427,22 @@ def test_on_the_simulated_rig_each_stage_lowers_the_held_out_error():
     err_slow = np.sqrt(np.mean((st.friction - truth)[contact, :3] ** 2, 0))
     err_trn = np.sqrt(np.mean((st.transient - truth)[contact, :3] ** 2, 0))
     assert np.all(err_trn < 0.95 * err_slow)
+
+
+def test_a_config_pickled_before_the_transient_fields_loads_with_their_defaults(model):
+    import pickle
+
+    cfg = DynamicsConfig(observer_gain=80.0)
+    state = dict(cfg.__dict__)
+    for name in ("fast_gain", "transient_sigmas", "transient_window_s"):
+        state.pop(name)
+    old = DynamicsConfig.__new__(DynamicsConfig)
+    old.__setstate__(state)
+    assert old.observer_gain == 80.0 and old.fast_gain == DynamicsConfig().fast_gain and old.transient
+    assert pickle.loads(pickle.dumps(DynamicsConfig(fast_gain=None))).fast_gain is None
+    # an identified model from before the stage: the estimator runs without it
+    from compliance.identification.wrench import WrenchDynamicsModel
+
+    dyn = WrenchDynamicsModel(config=old)
+    del dyn.__dict__["transient_scale"]
+    assert dyn.estimator(model, None).transient_scale is None and dyn.to_dict()["transient_scale"] is None
