@@ -124,13 +124,14 @@ def stiction_split(est, demos, v_stick: float | None = None) -> None:
         q, dq, tau, hold = inputs(rec)
         truth = rec["truth.contact_wrench"]
         contact = np.linalg.norm(truth[:, :3], axis=1) > 0.5
-        final = est.estimate(q, dq, tau, hold=hold).final
+        stages = est.estimate(q, dq, tau, hold=hold)
+        final = stages.final
         err = final - truth
         stick = (np.abs(dq[:, big]) < v_stick).any(1)
         parts["sticking"].append(err[contact & stick])
         parts["sliding"].append(err[contact & ~stick])
         # the observer is a first-order filter of bandwidth K: what it can follow at best
-        slow = est.estimate(q, dq, tau, hold=hold).friction
+        slow = stages.friction
         parts["slow stage (friction) vs truth low-passed by the observer"].append((slow - lowpass.filter(truth))[contact])
     n = {k: sum(len(e) for e in v) for k, v in parts.items()}
     total = n["sliding"] + n["sticking"]
