@@ -9,11 +9,17 @@ the held-out noise floor, for the chosen estimator and the paper's, then the cos
 online per 1 kHz sample and its offline throughput.
 
     python benchmarks/bench_wrench.py [--seed 0]
+
+``--remove`` takes error sources out of the simulated rig (the sensor's white noise or offset drift,
+the arms' inertial or friction mismatch; repeat it, or ``--remove all``): run once per source for
+the estimator's error budget. With every source removed the noise floor is zero and what is left in
+contact is what the causal observers cannot follow. ``--no-labels`` skips the label metrics.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -29,9 +35,24 @@ from compliance.robot_model import Fr3Model  # noqa: E402
 from compliance.session import SessionSpec  # noqa: E402
 from hardware.fake import MemorySink  # noqa: E402
 from hardware.mujoco_fr3 import MujocoRig, MujocoRigConfig  # noqa: E402
+from hardware.mujoco_fr3.scene import MISMATCH_PARTS  # noqa: E402
 
 STILL = (0, 1)
+SENSOR_PARTS = ("sensor_noise", "sensor_drift")
+ERROR_SOURCES = SENSOR_PARTS + MISMATCH_PARTS
 AXES = ("fx", "fy", "fz", "tx", "ty", "tz")
+
+
+def rig_config(remove: set[str]) -> MujocoRigConfig:
+    """The benchmark's rig with the error sources in ``remove`` (names from ``ERROR_SOURCES``) taken out."""
+    cfg = MujocoRigConfig(cameras=[])
+    sensor = cfg.torque_sensor
+    if "sensor_noise" in remove:
+        sensor = dataclasses.replace(sensor, noise_std=(0.0,) * 7)
+    if "sensor_drift" in remove:
+        sensor = dataclasses.replace(sensor, drift_std=(0.0,) * 7)
+    parts = tuple(p for p in MISMATCH_PARTS if p not in remove)
+    return dataclasses.replace(cfg, torque_sensor=sensor, mismatch_parts=parts)
 
 
 def record(rig, spec):
@@ -155,9 +176,15 @@ def main() -> int:
                     help="momentum-observer gain K (1/s) of the chosen estimator (default: DynamicsConfig's)")
     ap.add_argument("--fast-gain", type=float, default=None,
                     help="the transient stage's fast-observer gain (1/s; 0: no transient stage; default: DynamicsConfig's)")
+    ap.add_argument("--remove", action="append", default=[], choices=ERROR_SOURCES + ("all",),
+                    help="take an error source out of the simulated rig (repeatable)")
+    ap.add_argument("--no-labels", action="store_true", help="skip the label metrics and their replays")
     args = ap.parse_args()
+    remove = set(ERROR_SOURCES) if "all" in args.remove else set(args.remove)
     t0 = time.perf_counter()
-    rig = MujocoRig(MujocoRigConfig(cameras=[]))
+    print("simulated rig: every error source" if not remove else
+          "simulated rig without: " + ", ".join(s for s in ERROR_SOURCES if s in remove))
+    rig = MujocoRig(rig_config(remove))
     rig.connect()
     s = args.seed
     calib = record(rig, SessionSpec("calib", "static_calibration", seed=100 + s, cameras=False))
@@ -222,18 +249,19 @@ def main() -> int:
     rmse, rmse10, nf, dyn, est = results["dynamic (chosen)"]
     prmse, _, pnf, _, pest = results["paper (static)"]
     stiction_split(est, demos)
-    print("\n== labels (contact frame x y z rx ry rz): coverage in contact, masked-in labels at a bound, "
-          "at-bound K_x labels whose window straddles a stroke reversal, label replay RMS error")
-    # the truth row (chosen noise floor) is the best any estimator can do on this metric
-    for name, e, sig in (("paper (static)", pest, pnf.sigma), ("dynamic (chosen)", est, nf.sigma),
-                         ("true wrench", None, nf.sigma)):
-        cov, bound, rev, rep, (f_demo, f_rep) = label_metrics(rig, demos, e, sig, replay=True)
-        print(f"{name:17s} coverage " + " ".join(f"{v:.2f}" for v in cov) + "  at bound "
-              + " ".join(f"{v:.2f}" for v in bound) + f"  reversal share {rev:.2f}  replay RMS {rep:.2f} N"
-              + f"  (mean normal force demonstrated {f_demo:.2f}, replayed {f_rep:.2f} N)")
+    if not args.no_labels:
+        print("\n== labels (contact frame x y z rx ry rz): coverage in contact, masked-in labels at a bound, "
+              "at-bound K_x labels whose window straddles a stroke reversal, label replay RMS error")
+        # the truth row (chosen noise floor) is the best any estimator can do on this metric
+        for name, e, sig in (("paper (static)", pest, pnf.sigma), ("dynamic (chosen)", est, nf.sigma),
+                             ("true wrench", None, nf.sigma)):
+            cov, bound, rev, rep, (f_demo, f_rep) = label_metrics(rig, demos, e, sig, replay=True)
+            print(f"{name:17s} coverage " + " ".join(f"{v:.2f}" for v in cov) + "  at bound "
+                  + " ".join(f"{v:.2f}" for v in bound) + f"  reversal share {rev:.2f}  replay RMS {rep:.2f} N"
+                  + f"  (mean normal force demonstrated {f_demo:.2f}, replayed {f_rep:.2f} N)")
     print("\nratios paper / chosen (final stage, in contact): " + " ".join(
-        f"{a} {p / c:.2f}x" for a, p, c in zip(AXES[:3], prmse["rff"][:3], rmse["rff"][:3])))
-    print("noise floor paper / chosen: " + " ".join(f"{a} {p / c:.2f}x" for a, p, c in zip(AXES[:3], pnf.sigma[:3],
+        f"{a} {p / max(c, 1e-9):.2f}x" for a, p, c in zip(AXES[:3], prmse["rff"][:3], rmse["rff"][:3])))
+    print("noise floor paper / chosen: " + " ".join(f"{a} {p / max(c, 1e-9):.2f}x" for a, p, c in zip(AXES[:3], pnf.sigma[:3],
                                                                                           nf.sigma[:3])))
     # cost online and offline
     rec = demos[0]

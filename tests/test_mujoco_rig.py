@@ -99,6 +99,23 @@ def test_model_compiles_and_steps_without_warnings():
     assert np.all(model.jnt_actgravcomp[:14] == 1)
 
 
+def test_mismatch_parts_remove_exactly_their_part():
+    full = ModelMismatch.sample(3)
+    no_inertials = full.only(("viscous", "coulomb"))
+    assert np.all(no_inertials.mass_scale == 1.0) and np.all(no_inertials.com_shift == 0.0)
+    assert np.array_equal(no_inertials.viscous, full.viscous) and np.array_equal(no_inertials.coulomb, full.coulomb)
+    no_coulomb = full.only(("inertials", "viscous"))
+    assert np.all(no_coulomb.coulomb == 0.0) and np.array_equal(no_coulomb.mass_scale, full.mass_scale)
+    assert np.array_equal(no_coulomb.viscous, full.viscous) and not np.all(full.coulomb == 0.0)
+    model, _ = build_model(SceneConfig(), no_coulomb, [])
+    assert np.all(model.dof_frictionloss[:14] == 0.0) and np.allclose(model.dof_damping[:7], full.viscous[0])
+    with pytest.raises(ValueError, match="mismatch_parts.*masses"):
+        MujocoRigConfig(cameras=[], mismatch_parts=("masses",))
+    rig_ = MujocoRig(MujocoRigConfig(cameras=[], mismatch_parts=("coulomb",)))
+    assert rig_.settings.description["model_mismatch"]["parts"] == ["coulomb"]
+    assert np.all(rig_.mismatch.mass_scale == 1.0) and np.array_equal(rig_.mismatch.coulomb, ModelMismatch.sample(7).coulomb)
+
+
 def test_simulated_kinematics_match_the_nominal_model():
     rig_ = MujocoRig(MujocoRigConfig(cameras=[]))
     rig_.connect()

@@ -36,7 +36,7 @@ from hardware.mujoco_fr3.cameras import RigCameras
 from hardware.mujoco_fr3.ink import BoardInk, InkBoard
 from hardware.mujoco_fr3.operator import OPERATORS
 from hardware.mujoco_fr3.pad import PadContact
-from hardware.mujoco_fr3.scene import TAU_MAX, TIMESTEP, ModelMismatch, SceneConfig, build_model
+from hardware.mujoco_fr3.scene import MISMATCH_PARTS, TAU_MAX, TIMESTEP, ModelMismatch, SceneConfig, build_model
 from hardware.mujoco_fr3.session_loop import run_session
 from hardware.mujoco_fr3.sessions import LEADER_KD, LEADER_KP, WORKSPACE_BOX, Postures, SessionProgram, build_program
 from hardware.mujoco_fr3.torque_sensor import StreamingSensorError, TorqueSensorConfig, true_joint_torque
@@ -58,6 +58,8 @@ class MujocoRigConfig(RigConfig):
 
     ``mismatch_seed`` draws how the simulated arms differ from the nominal model
     (``model_mismatch=False`` makes them identical and frictionless, for tests).
+    ``mismatch_parts`` names the parts of that draw the simulator applies (default all of
+    ``MISMATCH_PARTS``; fewer give an estimator's error budget, see ``benchmarks/bench_wrench.py``).
     ``firmware_load`` is the end-effector load configured in the follower's firmware (it enters
     the firmware's external-torque estimate, not the true dynamics).
     """
@@ -67,6 +69,7 @@ class MujocoRigConfig(RigConfig):
     torque_sensor: TorqueSensorConfig = field(default_factory=TorqueSensorConfig)
     model_mismatch: bool = True
     mismatch_seed: int = 7
+    mismatch_parts: tuple[str, ...] = MISMATCH_PARTS
     firmware_load: EndEffectorLoad = field(default_factory=lambda: EndEffectorLoad(0.4, (0.0, 0.0, 0.035)))
     ink_rate: float = 0.5  # per (N m): ink *= exp(-rate F_n ds)
     ink_hz: float = 100.0
@@ -77,6 +80,9 @@ class MujocoRigConfig(RigConfig):
             raise ValueError(f"control_hz: the simulated rig runs at {1.0 / TIMESTEP:.0f} Hz, found {self.control_hz}")
         if not 0.0 < self.ink_hz <= self.control_hz:
             raise ValueError(f"ink_hz: expected in (0, {self.control_hz}], found {self.ink_hz}")
+        unknown = sorted(set(self.mismatch_parts) - set(MISMATCH_PARTS))
+        if unknown:
+            raise ValueError(f"mismatch_parts: expected names from {MISMATCH_PARTS}, found {unknown}")
         names = [c.name for c in self.cameras]
         if len(set(names)) != len(names):
             raise ValueError(f"cameras: duplicate names {names}")
@@ -97,7 +103,8 @@ class MujocoRig(SimulatedRig):
         super().__init__(config)
         self.config: MujocoRigConfig = config
         self.scene = config.scene
-        self.mismatch = ModelMismatch.sample(config.mismatch_seed) if config.model_mismatch else ModelMismatch.none()
+        self.mismatch = (ModelMismatch.sample(config.mismatch_seed).only(tuple(config.mismatch_parts))
+                         if config.model_mismatch else ModelMismatch.none())
         self.dt = TIMESTEP
         self.model: mujoco.MjModel | None = None
         self.data: mujoco.MjData | None = None
@@ -140,7 +147,7 @@ class MujocoRig(SimulatedRig):
                 "scene": self.scene.to_settings(),
                 "coupling": cp.to_settings(),
                 "torque_sensor": c.torque_sensor.to_settings(),
-                "model_mismatch": self.mismatch.to_settings(),
+                "model_mismatch": self.mismatch.to_settings() | {"parts": list(c.mismatch_parts)},
                 "leader_joint_driver": {"kp": LEADER_KP.tolist(), "kd": LEADER_KD.tolist()},
                 "workspace_box_m": WORKSPACE_BOX.tolist(),
                 "ink": {"rate_per_N_m": c.ink_rate, "update_hz": c.ink_hz, "min_force_N": 0.5},

@@ -234,6 +234,9 @@ class SceneConfig:
         }
 
 
+MISMATCH_PARTS = ("inertials", "viscous", "coulomb")  # what the simulated arms may get wrong
+
+
 @dataclass(frozen=True)
 class ModelMismatch:
     """How the simulated arms differ from the nominal pinocchio model, per arm and link.
@@ -272,6 +275,23 @@ class ModelMismatch:
         """No mismatch and no friction: the simulated arms equal the nominal model."""
         z = np.zeros((2, N_JOINTS))
         return cls(-1, np.ones((2, N_JOINTS)), np.zeros((2, N_JOINTS, 3)), z.copy(), z.copy())
+
+    def only(self, parts: tuple[str, ...]) -> ModelMismatch:
+        """This draw with the parts not in ``parts`` (names from ``MISMATCH_PARTS``) removed:
+        ``inertials`` (masses and CoMs), ``viscous`` and ``coulomb`` (link-side friction).
+        Removing parts one at a time gives an error budget of an estimator."""
+        unknown = sorted(set(parts) - set(MISMATCH_PARTS))
+        if unknown:
+            raise ValueError(f"mismatch parts: expected names from {MISMATCH_PARTS}, found {unknown}")
+        keep = set(parts)
+        z = np.zeros_like(self.viscous)
+        return ModelMismatch(
+            self.seed,
+            self.mass_scale.copy() if "inertials" in keep else np.ones_like(self.mass_scale),
+            self.com_shift.copy() if "inertials" in keep else np.zeros_like(self.com_shift),
+            self.viscous.copy() if "viscous" in keep else z.copy(),
+            self.coulomb.copy() if "coulomb" in keep else z.copy(),
+        )
 
     def to_settings(self) -> dict:
         return {
