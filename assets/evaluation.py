@@ -381,7 +381,9 @@ def evaluation_tables(context: dg.AssetExecutionContext, policy_rollouts: dict[s
                                 "their ink, what the camera scores; `grid_mean_removal_pct`: mean ink removed), "
                                 "true contact force and in-contact fraction "
                                 "(|f| > 2 N, 10 ms means) against the estimate's; `false_contact_free`: share of the "
-                                "free-motion time (no eraser contact) the estimate reads as contact.",
+                                "free-motion time (no eraser contact) the estimate reads as contact; `false_contact_settled`: the "
+                                "same share 50 ms or more after the last contact (without the causal estimate's "
+                                "decay after a lift-off).",
              "per_instruction": "Live rollouts per instruction cell; `demo_k_x`: the cell's demonstrations (geometric "
                                 "mean of per-episode K_x), `grid_other_pct`: ink removed from the other mark.",
              "closed_loop_pose": "From each rollout's recording, in the demonstrations' contact frame: fraction of the "

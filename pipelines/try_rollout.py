@@ -27,7 +27,7 @@ __all__ = ["evaluation_seeds", "rollout_with_pose", "run_checkpoint_rollout", "r
 
 #: Rollout metrics printed beside the pose figures.
 METRICS = ("success", "removal", "grid_removal", "grid_mean_removal", "peak_est", "peak_true", "rms_est", "rms_true",
-           "contact_frac_est", "contact_frac_true", "false_contact_free", "cmd_k_x")
+           "contact_frac_est", "contact_frac_true", "false_contact_free", "false_contact_settled", "cmd_k_x")
 
 
 def rollout_with_pose(sim, policy_fn, *, referent: str, manner: str, seed: int, duration_s: float, config,

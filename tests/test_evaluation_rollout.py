@@ -265,8 +265,18 @@ def test_rollout_metrics_count_false_contact_in_free_motion_only():
     assert m["false_contact_free"] == pytest.approx(2 / 6)
     assert m["contact_frac_est"] == pytest.approx(5 / 10) and m["contact_frac_true"] == pytest.approx(3 / 10)
     assert m["cmd_k_x"] == pytest.approx(100.0)
+    # settled free motion: 50 ms (5 rows at 100 Hz) after the last true force, or before any
+    assert m["false_contact_settled"] == pytest.approx(2 / 6)
+    f_true2 = np.array([0.0, 3.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    f_est2 = np.array([2.5, 3.0, 2.5, 0.0, 0.0, 0.0, 0.0, 2.1, 0.0, 0.0])
+    m2 = rollout_metrics(traces | {"f_true_norm": f_true2, "f_est_norm": f_est2})
+    assert m2["false_contact_free"] == pytest.approx(3 / 9)
+    assert m2["false_contact_settled"] == pytest.approx(2 / 5)  # rows 0 and 6..9; row 2 is 10 ms after the touch
+    assert rollout_metrics(traces | {"f_true_norm": f_true2, "f_est_norm": f_est2},
+                           settle_s=0.08)["false_contact_settled"] == pytest.approx(1 / 2)  # rows 0 and 9
     traces["f_true_norm"] = np.full(10, 3.0)  # never free: no free motion to judge
     assert np.isnan(rollout_metrics(traces)["false_contact_free"])
+    assert np.isnan(rollout_metrics(traces)["false_contact_settled"])
 
 
 def test_rollout_cli_cells_are_the_evaluations_and_summarise_by_manner():

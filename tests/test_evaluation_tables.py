@@ -164,7 +164,7 @@ def test_truth_table_and_summary_by_hand():
     for i, r in enumerate(rows):
         r.update(grid_removal=0.5, grid_removal_other=0.1 * (i % 2), grid_mean_removal=0.6, rms_true=8.0 + i,
                  contact_frac_true=0.5, contact_frac_est=0.5 + 0.05 * i, other_contact_frac=0.0,
-                 false_contact_free=0.01 * i,
+                 false_contact_free=0.01 * i, false_contact_settled=0.002 * i,
                  joint_limit_frac=0.25 if i == 0 else 0.0, policy_log_k=True)
     t = table_truth(rows).iloc[0]
     live = [r for r in rows if not r["frozen"]]
@@ -174,6 +174,7 @@ def test_truth_table_and_summary_by_hand():
     assert t["rms_true_N"] == pytest.approx(np.mean([r["rms_true"] for r in live]))
     assert t["contact_gap_max"] == pytest.approx(0.25)
     assert t["false_contact_free"] == pytest.approx(np.mean([r["false_contact_free"] for r in live]))
+    assert t["false_contact_settled"] == pytest.approx(np.mean([r["false_contact_settled"] for r in live]))
     assert t["joint_limit"] == pytest.approx(0.25 / 6)
     s = summary(rows, {"firmly": [150.0, 160.0], "normally": [100.0, 110.0]}, ["ours"], plan="test")
     o = s["policies"]["ours"]

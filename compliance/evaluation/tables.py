@@ -255,7 +255,8 @@ def table_truth(results, policies: Sequence[str] | None = None) -> pd.DataFrame:
     their ink, what the camera's pixel score measures), the mark's mean ink removed (mean %), ink
     removed from the other mark (mean %), true RMS contact force (N), fraction of time in true
     contact, in estimated contact, the largest |estimated - true| contact fraction of a rollout, the
-    share of free-motion time read as contact by the estimate (``false_contact_free``), fraction of
+    share of free-motion time read as contact by the estimate (``false_contact_free``) and of settled
+    free motion, 50 ms or more after a lift-off (``false_contact_settled``), fraction of
     time another follower geom touches anything, fraction of time a joint is at its limit.
     """
     df = results_frame(results)
@@ -273,6 +274,7 @@ def table_truth(results, policies: Sequence[str] | None = None) -> pd.DataFrame:
             "contact_true": float(ct.mean()), "contact_est": float(ce.mean()),
             "contact_gap_max": float((ce - ct).abs().max()),
             "false_contact_free": float(col(g, "false_contact_free").mean()),
+            "false_contact_settled": float(col(g, "false_contact_settled").mean()),
             "other_geom_contact": float(col(g, "other_contact_frac").mean()),
             "joint_limit": float(col(g, "joint_limit_frac").mean()), "n": len(g),
         })

@@ -83,6 +83,7 @@ __all__ = [
 ]
 
 #: Fixed-K baseline stiffness (N/m x3, N m/rad x3).
+SETTLE_S = 0.05  # s after a lift-off: free motion from then on is "settled" (the observers' decay is over)
 FIXED_K = np.array([300.0, 300.0, 300.0, 20.0, 20.0, 20.0])
 
 
@@ -289,11 +290,14 @@ def _peak_rms(f: np.ndarray, contact: np.ndarray) -> tuple[float, float]:
     return peak, rms
 
 
-def rollout_metrics(traces: Mapping[str, np.ndarray], contact_force: float = 2.0) -> dict[str, float]:
+def rollout_metrics(traces: Mapping[str, np.ndarray], contact_force: float = 2.0, record_hz: float = 100.0,
+                    settle_s: float = SETTLE_S) -> dict[str, float]:
     """Peak and in-contact RMS (|f| > ``contact_force``) of the estimated and true force norms and
     normal components, in-contact fraction, the share of free-motion samples (true force exactly 0:
     no eraser contact in the whole 10 ms mean) read as contact by the estimate (``false_contact_free``,
-    NaN without free motion), and geometric means of the commanded K (6 axes)."""
+    NaN without free motion), the same share over settled free motion, at least ``settle_s`` after the
+    last true contact (``false_contact_settled``: without the causal estimate's decay after a
+    lift-off), and geometric means of the commanded K (6 axes). Trace rows at ``record_hz``."""
     out: dict[str, float] = {}
     contact = {}
     for src in ("est", "true"):
@@ -305,6 +309,11 @@ def rollout_metrics(traces: Mapping[str, np.ndarray], contact_force: float = 2.0
         out[f"contact_frac_{src}"] = float(c.mean()) if c.size else 0.0
     free = np.asarray(traces["f_true_norm"], float) == 0.0
     out["false_contact_free"] = float(contact["est"][free].mean()) if free.any() else float("nan")
+    # the last row with any true force before each row (-1: none yet, settled from the start)
+    idx = np.arange(free.size)
+    last = np.maximum.accumulate(np.where(free, -1, idx)) if free.size else idx
+    settled = free & ((last < 0) | (idx - last >= settle_s * record_hz))
+    out["false_contact_settled"] = float(contact["est"][settled].mean()) if settled.any() else float("nan")
     lk = np.asarray(traces["cmd_log_k"], float)
     axes = ("x", "y", "z", "rx", "ry", "rz")
     for i, a in enumerate(axes):
@@ -812,7 +821,7 @@ def _rollout_summary(traces: Mapping[str, np.ndarray], end: _LoopEnd, tl: _Timel
     """Metrics of the policy phase (:func:`rollout_metrics`, the 1 kHz peak of the estimate), the
     stop, the ink scores, the policy ``counts`` and the controller's tank and off-diagonal figures."""
     metrics = rollout_metrics({k.replace("_policy", ""): v for k, v in traces.items() if k.endswith("_policy")}
-                              | {"cmd_log_k": traces["cmd_log_k"]}, cfg.contact_force)
+                              | {"cmd_log_k": traces["cmd_log_k"]}, cfg.contact_force, cfg.record_hz)
     # the peak of the estimate at 1 kHz (the protective stop watches every cycle)
     f1 = traces["f_est_1khz"][tl.n_hold:end.k_end, :3]
     if f1.shape[0]:
