@@ -166,6 +166,36 @@ def test_transient_stage_follows_a_contact_step_and_keeps_the_slow_estimate_at_r
         DynamicsConfig(fast_gain=50.0)
 
 
+def test_transient_stage_follows_a_lift_off_after_a_rough_contact(model):
+    """A contact whose force swings by +-6 N at 25 Hz raises the switch-over's running mean; at the
+    lift-off the fast observer reads less force than the slow one, and the raised switch-over does
+    not hold the estimate on the slow observer's decay (it would without the rule, ``slow=None``).
+    No bias here: the slow stage is the one before the bias."""
+    from compliance.identification.wrench import transient_correction
+
+    pay = _payload()
+    n = 1000
+    t, q, dq, qdd = _trajectory(n, seed=14, amp=0.1)
+    w = np.zeros((n, 6))
+    k = np.arange(400, 700)
+    w[k, 2] = 10.0 + 6.0 * np.sign(np.sin(2 * np.pi * 25.0 * (k - 400) * DT))
+    rng = np.random.default_rng(9)
+    tau = _link_torque(model, pay, q, dq, qdd, w) + rng.normal(0, 0.05, (n, 7))
+    cfg = DynamicsConfig()
+    scale = np.array([0.7, 0.7, 0.7, 0.07, 0.07, 0.07])  # what the simulated rig's held-out sweeps give
+    st = WrenchEstimator(model, pay, dynamics=cfg, transient_scale=scale).estimate(q, dq, tau)
+    without_rule = st.friction + transient_correction(st.transient_gap, scale, cfg)
+    after = slice(702, 730)
+    err = np.abs(st.transient[after, 2]).mean()
+    err_without = np.abs(without_rule[after, 2]).mean()
+    lag = np.abs(st.friction[after, 2]).mean()
+    assert err < 0.3 * err_without and err_without > 0.3 * lag  # measured 0.18, 1.27 and 4.0 N
+    # where the rule acts, it never reads more force on an axis than the slow observer does
+    differs = np.abs(st.transient - without_rule) > 1e-12
+    assert differs[:, 2].sum() > 100
+    assert np.all(np.abs(st.transient[differs]) <= np.abs(st.friction[differs]) + 1e-12)
+
+
 def test_online_estimator_equals_the_offline_one_sample_for_sample(model):
     pay = _payload()
     n = 1500
@@ -246,7 +276,7 @@ def _reference_online(model, payload, friction, gain, q, dq, tau, steps, mu=1e-3
                 d2 = np.minimum(d**2, 4.0 * s2)  # TRANSIENT_CLIP
                 v = d2 if v is None else v + (1.0 - np.exp(-steps[i] / window)) * (d_prev2 - v)
                 d_prev2 = d2
-                s2 = s2 + sigmas**2 * v
+                s2 = np.where(np.abs(w + d) < np.abs(w), s2, s2 + sigmas**2 * v)  # where the fast reads more
             w = w + np.where(scale > 0, (1.0 - np.exp(-0.5 * d**2 / s2)) * d, 0.0)
         out.append(w)
     return np.array(out)

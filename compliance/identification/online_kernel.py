@@ -136,7 +136,8 @@ def online_step(Jt, C, p, tau_J, g, dq, st, par, fric, mix, tscale, tst, bias, o
                     else:
                         tst[TS_V, r] += par[P_BV] * (tst[TS_PREV, r] - tst[TS_V, r])
                     tst[TS_PREV, r] = d2
-                    s2 += par[P_C2] * tst[TS_V, r]
+                    if abs(s + d) >= abs(s):  # only where the fast one reads more force (s: before the bias)
+                        s2 += par[P_C2] * tst[TS_V, r]
                 s += -np.expm1(-0.5 * d * d / s2) * d
             out[0, r] = s - bias[r]
         else:

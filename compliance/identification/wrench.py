@@ -310,14 +310,19 @@ class _Terms:
 
 
 def transient_correction(gap: np.ndarray, scale: np.ndarray, config: DynamicsConfig | None = None,
-                         periods: np.ndarray | None = None) -> np.ndarray:
+                         periods: np.ndarray | None = None, slow: np.ndarray | None = None) -> np.ndarray:
     """The transient stage's correction (N, 6): ``(1 - exp(-gap^2 / (2 S^2))) gap`` from the
     fast-minus-slow difference ``gap`` (N, 6) and the per-axis ``scale`` (6,) ``c s`` (0: no
     correction there). ``S^2 = scale^2 + c^2 v`` with ``v`` the running mean of the previous
     ``min(gap^2, TRANSIENT_CLIP scale^2)`` over ``config.transient_window_s``
     (:mod:`~compliance.identification.dynamics`; ``periods`` (N,) s where the samples' periods vary);
     ``S = scale`` without a window. The clip keeps one large transient from raising its own
-    switch-over within its first few milliseconds; a sustained difference still does."""
+    switch-over within its first few milliseconds; a sustained difference still does. ``slow``
+    (N, 6) the slow stage before the session bias: where the fast observer reads less force on an
+    axis (``|slow + gap| < |slow|``) the window does not raise the switch-over. The window guards
+    against the fast observer's model error reading jerky free motion as contact, which following
+    it toward less force cannot do; after a lift-off the window, raised by the contact, would
+    otherwise leave the slow observer's 10 ms decay in the estimate."""
     gap = np.asarray(gap, float)
     scale = np.asarray(scale, float)
     on = scale > 0
@@ -325,7 +330,8 @@ def transient_correction(gap: np.ndarray, scale: np.ndarray, config: DynamicsCon
     if config is not None and config.transient_window_s is not None:
         v = FastObserverFilter(1.0 / config.transient_window_s, config.dt).filter(
             np.minimum(gap * gap, TRANSIENT_CLIP * s2), periods)
-        s2 = s2 + config.transient_sigmas**2 * v
+        raised = s2 + config.transient_sigmas**2 * v
+        s2 = raised if slow is None else np.where(np.abs(slow + gap) < np.abs(slow), s2, raised)
     return np.where(on, -np.expm1(-0.5 * gap * gap / s2) * gap, 0.0)
 
 
@@ -562,7 +568,7 @@ class WrenchEstimator:
                     tf_fast = FastObserverFilter(self.dynamics.fast_gain, self.dynamics.dt).filter(tf_raw, periods)
                     gap -= np.einsum("nij,nj->ni", P, tf_fast - tf) * ax_fr
                 if self.transient_scale is not None:
-                    trn = prev + transient_correction(gap, self.transient_scale, self.dynamics, periods)
+                    trn = prev + transient_correction(gap, self.transient_scale, self.dynamics, periods, slow=prev + b)
                     applied["transient_axes"] = (self.transient_scale > 0).tolist()
                     prev = trn
         if self.rff is not None:
@@ -965,7 +971,7 @@ def _select_transient(dyn: WrenchDynamicsModel, model, payload, held_out: list) 
     scale = dyn.config.transient_sigmas * gap_rms
     before = np.concatenate([h.friction for h in held])
     after = before + np.concatenate([transient_correction(h.transient_gap, scale, dyn.config,
-                                                          sample_periods(s[4], dyn.config))
+                                                          sample_periods(s[4], dyn.config), slow=h.friction + h.bias)
                                      for h, s in zip(held, sessions)])
     r_before, r_after = np.sqrt(np.mean(before**2, 0)), np.sqrt(np.mean(after**2, 0))
     on = (gap_rms > 0) & (r_after <= (1.0 + TRANSIENT_MAX_RISE) * r_before)
