@@ -34,7 +34,9 @@ noise (free space, steady contact) the slow, quiet estimate stands; at a contact
 quiet spell (touch-down, lift-off, a stroke reversal's friction flip) the estimate follows the
 fast one. The running term keeps it off in jerky free motion, where the fast observer reads the
 model's inertia error at accelerations the sweeps never reach (a rollout's chunk switches: 12-22
-rad/s^2 against the sweeps' 1-3).
+rad/s^2 against the sweeps' 1-3). It applies only where the fast observer reads more force than the
+slow one: following it toward less force cannot read free motion as contact, and after a lift-off
+from a rough contact the raised switch-over would leave the slow observer's decay in the estimate.
 """
 
 from __future__ import annotations
@@ -78,14 +80,15 @@ class DynamicsConfig:
     ``fast_gain`` (1/s) the transient stage's fast observer (None: no transient stage; observer
     only), ``transient_sigmas`` its switch-over ``c`` in held-out RMS of the fast-slow difference,
     ``transient_window_s`` (s) the time constant of the running mean that raises the switch-over
-    while the difference stays large (None: the held-out scale alone).
-    Measured on ``benchmarks/bench_wrench.py``'s campaign (slow gain 100 /s; in-contact RMSE fx fy fz
+    while the difference stays large, where the fast observer reads more force (None: the held-out
+    scale alone). Measured on ``benchmarks/bench_wrench.py``'s campaign (slow gain 100 /s; in-contact RMSE fx fy fz
     at 1 kHz against the true eraser wrench, then the held-out noise floor): no transient stage
     0.55 0.36 0.46 N, 0.27 0.12 0.21 N; fast 2000 /s, c = 3, window 0.3 s: 0.42 0.29 0.33 N, 0.28
     0.12 0.21 N; no window: 0.42 0.28 0.32 N, 0.28 0.12 0.22 N, but in the demo's jerky rollouts it
     reads free motion as contact 1.1-4.8 times as often as the slow observer (the window: less often
     than it); fast 500 /s: 0.45 0.30 0.36 N; 4000 /s as 2000; c = 2: 0.42 0.28 0.32 N, 0.28 0.12 0.22 N;
-    c = 4: 0.43 0.30 0.34 N (``docs/results/wrench/README.md``).
+    c = 4: 0.43 0.30 0.34 N; the window only where the fast observer reads more force (the default
+    since it was measured): 0.41 0.28 0.32 N, 0.28 0.12 0.21 N (``docs/results/wrench/README.md``).
     """
 
     method: str = "observer"

@@ -12,9 +12,10 @@ the wrench BY the tool ON the environment):
 * ``dynamics``: the nominal rigid-body dynamics ``M qdd + C dq`` (with the payload) removed by a
   generalized-momentum observer (or filtered RNEA), :mod:`compliance.identification.dynamics`;
 * ``friction``: minus the identified joint friction (viscous + smooth Coulomb);
-* ``transient``: where a fast observer parts from the slow one by more than its noise, the fast
-  one's estimate (a contact's touch-down, lift-off and friction flips, which the slow observer
-  lags; :mod:`compliance.identification.dynamics`);
+* ``transient``: where a fast observer parts from the slow one by more than its noise (more than
+  its recent difference too, where it reads more force), the fast one's estimate (a contact's
+  touch-down, lift-off and friction flips, which the slow observer lags;
+  :mod:`compliance.identification.dynamics`);
 * ``rff``: minus the random-Fourier-feature ridge model of the remaining bias on ``(q, dq)``.
 
 The paper's estimator is ``raw -> payload -> session_bias -> rff`` (``dynamics=None``): the
