@@ -81,8 +81,8 @@ class DynamicsConfig:
     only), ``transient_sigmas`` its switch-over ``c`` in held-out RMS of the fast-slow difference,
     ``transient_window_s`` (s) the time constant of the running mean that raises the switch-over
     while the difference stays large, where the fast observer reads more force (None: the held-out
-    scale alone). Measured on ``benchmarks/bench_wrench.py``'s campaign (slow gain 100 /s; in-contact RMSE fx fy fz
-    at 1 kHz against the true eraser wrench, then the held-out noise floor): no transient stage
+    scale alone). Measured on ``benchmarks/bench_wrench.py``'s campaign (slow gain 100 /s; in-contact
+    RMSE fx fy fz at 1 kHz against the true eraser wrench, then the held-out noise floor): no transient stage
     0.55 0.36 0.46 N, 0.27 0.12 0.21 N; fast 2000 /s, c = 3, window 0.3 s: 0.42 0.29 0.33 N, 0.28
     0.12 0.21 N; no window: 0.42 0.28 0.32 N, 0.28 0.12 0.22 N, but in the demo's jerky rollouts it
     reads free motion as contact 1.1-4.8 times as often as the slow observer (the window: less often

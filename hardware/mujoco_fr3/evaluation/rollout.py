@@ -82,8 +82,8 @@ __all__ = [
     "rollout_metrics",
 ]
 
-#: Fixed-K baseline stiffness (N/m x3, N m/rad x3).
 SETTLE_S = 0.05  # s after a lift-off: free motion from then on is "settled" (the observers' decay is over)
+#: Fixed-K baseline stiffness (N/m x3, N m/rad x3).
 FIXED_K = np.array([300.0, 300.0, 300.0, 20.0, 20.0, 20.0])
 
 
