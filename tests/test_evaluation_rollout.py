@@ -78,6 +78,13 @@ def test_protective_stop_on_deep_target(rig):
     pol = scripted_press_policy(rig, "right", depth=0.08, k=[1500, 1500, 1500, 20, 20, 20], approach_s=1.0)
     r = run_rollout(rig, pol, referent="right", manner="firmly", duration_s=4.0, seed=2, config=CFG)
     assert r.metrics["stop_posthoc"] and not r.metrics["stopped"]  # the paper's rule: counted, not enforced
+    # the trace rows hold the period means of the 1 kHz estimate, as they hold the truth's
+    tr = r.traces
+    m = min(len(tr["t"]), tr["f_est_1khz"].shape[0] // 10)
+    means = tr["f_est_1khz"][: m * 10, :3].reshape(m, 10, 3).mean(1)
+    late = tr["t"][:m] >= 0.5
+    assert late.sum() > 100
+    np.testing.assert_allclose(tr["f_est_norm"][:m][late], np.linalg.norm(means, axis=1)[late], rtol=1e-9, atol=1e-9)
     assert r.metrics["duration_s"] == pytest.approx(4.0, abs=2e-3)
     pol = scripted_press_policy(rig, "right", depth=0.08, k=[1500, 1500, 1500, 20, 20, 20], approach_s=1.0)
     r = run_rollout(rig, pol, referent="right", manner="firmly", duration_s=4.0, seed=2,

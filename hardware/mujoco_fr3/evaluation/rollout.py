@@ -34,9 +34,10 @@ bias model on the axes where each was selected, minus the session bias), sampled
 first query's history is repeated for the whole rollout; ``task`` "wipe the {referent} mark
 {manner}"; ``t`` (s since the policy phase began) and ``query`` (index).
 
-Recorded (:class:`RolloutResult`): at ``record_hz`` (100 Hz) the estimated force (latest 1 kHz
-estimate) and the TRUE contact force (mean of the 1 kHz sensor over each period: the rigid pad
-makes the instantaneous force impulsive), each as norm and normal component (contact-frame z), the
+Recorded (:class:`RolloutResult`): at ``record_hz`` (100 Hz) the estimated force and the TRUE
+contact force, each the mean of its 1 kHz samples over the period (the rigid pad makes the
+instantaneous force impulsive, and contact is judged on like against like), each as norm and
+normal component (contact-frame z), the
 applied contact-frame K (6,), the tank energy and the dropped off-diagonal fraction; at 30 Hz the
 commanded log K of every executed action step. Metrics: peak and RMS (over in-contact samples,
 |f| > ``contact_force``) of both forces, in-contact fractions of both, stop flags, ink removal,
@@ -465,8 +466,8 @@ class RolloutRecorder:
     """Everything a rollout keeps: 1 kHz estimated wrench, ``record_hz`` traces, commanded log K,
     video-strip frames, and (with a sink) the rig state, truth channels, policy frames and events.
 
-    Trace rows at ``record_hz``: the latest estimated wrench and the true contact wrench averaged
-    over the period, each as norm and contact-frame normal (``z_c`` (3,), the contact frame's z in
+    Trace rows at ``record_hz``: the estimated and the true contact wrench, each averaged over the
+    period (the 1 kHz estimate is kept whole), each as norm and contact-frame normal (``z_c`` (3,), the contact frame's z in
     the base frame), tank energy, dropped off-diagonal fraction, applied K (6,).
     """
 
@@ -485,6 +486,7 @@ class RolloutRecorder:
         self.n = 0
         self.z_c = z_c
         self._w_true_acc = np.zeros(6)
+        self._w_est_acc = np.zeros(6)
         self.cmd_t: list[float] = []
         self.cmd_log_k: list[np.ndarray] = []
         self.strip_frames: list[np.ndarray] = []
@@ -539,12 +541,15 @@ class RolloutRecorder:
         self.strip_t.append(self.timeline.policy_time(k))
 
     def cycle(self, k: int, w_est: np.ndarray, w_true: np.ndarray, tank: float, dropped: float, k_app: np.ndarray) -> None:
-        """After the step of cycle ``k``: accumulate the true wrench, add a trace row every period."""
+        """After the step of cycle ``k``: accumulate the estimated and true wrench, add a trace row every period."""
         self._w_true_acc += w_true
+        self._w_est_acc += w_est
         if (k + 1) % self.every:
             return
         wt = self._w_true_acc / self.every
         self._w_true_acc[:] = 0.0
+        w_est = self._w_est_acc / self.every
+        self._w_est_acc[:] = 0.0
         i = self.n
         if i >= self.t.shape[0]:
             return
