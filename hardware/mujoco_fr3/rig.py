@@ -36,7 +36,8 @@ from hardware.mujoco_fr3.cameras import RigCameras
 from hardware.mujoco_fr3.ink import BoardInk, InkBoard
 from hardware.mujoco_fr3.operator import OPERATORS
 from hardware.mujoco_fr3.pad import PadContact
-from hardware.mujoco_fr3.scene import MISMATCH_PARTS, TAU_MAX, TIMESTEP, ModelMismatch, SceneConfig, build_model
+from hardware.mujoco_fr3.scene import (MISMATCH_PARTS, TAU_MAX, TIMESTEP, ModelMismatch, SceneConfig, build_model,
+                                       check_mismatch_parts)
 from hardware.mujoco_fr3.session_loop import run_session
 from hardware.mujoco_fr3.sessions import LEADER_KD, LEADER_KP, WORKSPACE_BOX, Postures, SessionProgram, build_program
 from hardware.mujoco_fr3.torque_sensor import StreamingSensorError, TorqueSensorConfig, true_joint_torque
@@ -80,9 +81,7 @@ class MujocoRigConfig(RigConfig):
             raise ValueError(f"control_hz: the simulated rig runs at {1.0 / TIMESTEP:.0f} Hz, found {self.control_hz}")
         if not 0.0 < self.ink_hz <= self.control_hz:
             raise ValueError(f"ink_hz: expected in (0, {self.control_hz}], found {self.ink_hz}")
-        unknown = sorted(set(self.mismatch_parts) - set(MISMATCH_PARTS))
-        if unknown:
-            raise ValueError(f"mismatch_parts: expected names from {MISMATCH_PARTS}, found {unknown}")
+        check_mismatch_parts(self.mismatch_parts)
         names = [c.name for c in self.cameras]
         if len(set(names)) != len(names):
             raise ValueError(f"cameras: duplicate names {names}")

@@ -237,6 +237,13 @@ class SceneConfig:
 MISMATCH_PARTS = ("inertials", "viscous", "coulomb")  # what the simulated arms may get wrong
 
 
+def check_mismatch_parts(parts, name: str = "mismatch_parts") -> None:
+    """Raise ValueError naming ``name`` unless every entry of ``parts`` is in ``MISMATCH_PARTS``."""
+    unknown = sorted(set(parts) - set(MISMATCH_PARTS))
+    if unknown:
+        raise ValueError(f"{name}: expected names from {MISMATCH_PARTS}, found {unknown}")
+
+
 @dataclass(frozen=True)
 class ModelMismatch:
     """How the simulated arms differ from the nominal pinocchio model, per arm and link.
@@ -280,9 +287,7 @@ class ModelMismatch:
         """This draw with the parts not in ``parts`` (names from ``MISMATCH_PARTS``) removed:
         ``inertials`` (masses and CoMs), ``viscous`` and ``coulomb`` (link-side friction).
         Removing parts one at a time gives an error budget of an estimator."""
-        unknown = sorted(set(parts) - set(MISMATCH_PARTS))
-        if unknown:
-            raise ValueError(f"mismatch parts: expected names from {MISMATCH_PARTS}, found {unknown}")
+        check_mismatch_parts(parts, "parts")
         keep = set(parts)
         z = np.zeros_like(self.viscous)
         return ModelMismatch(

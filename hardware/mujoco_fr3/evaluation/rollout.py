@@ -312,7 +312,7 @@ def rollout_metrics(traces: Mapping[str, np.ndarray], contact_force: float = 2.0
     out["false_contact_free"] = float(contact["est"][free].mean()) if free.any() else float("nan")
     # the last row with any true force before each row (-1: none yet, settled from the start)
     idx = np.arange(free.size)
-    last = np.maximum.accumulate(np.where(free, -1, idx)) if free.size else idx
+    last = np.maximum.accumulate(np.where(free, -1, idx))
     settled = free & ((last < 0) | (idx - last >= settle_s * record_hz))
     out["false_contact_settled"] = float(contact["est"][settled].mean()) if settled.any() else float("nan")
     lk = np.asarray(traces["cmd_log_k"], float)
