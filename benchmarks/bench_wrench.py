@@ -5,7 +5,9 @@ held-out free-space sweeps, two demonstrations), identifies the payload, the dyn
 stages and the RFF bias model exactly as the assets do, and prints per stage and axis the
 in-contact RMSE against the true eraser wrench (1 kHz; 10 ms means, the rollouts' truth; and
 against the truth one sample earlier, the newest force a causal observer's momentum carries) and
-the held-out noise floor, for the chosen estimator and the paper's, then the cost of the estimator
+the held-out noise floor, the demonstrations' own free motion (the simulator's truth zero, 50 ms
+after a lift-off: the floor where and how the demonstrations move), for the chosen estimator and
+the paper's, then the cost of the estimator
 online per 1 kHz sample and its offline throughput.
 
     python benchmarks/bench_wrench.py [--seed 0]
@@ -35,6 +37,7 @@ from compliance.robot_model import Fr3Model  # noqa: E402
 from compliance.session import SessionSpec  # noqa: E402
 from hardware.fake import MemorySink  # noqa: E402
 from hardware.mujoco_fr3 import MujocoRig, MujocoRigConfig  # noqa: E402
+from hardware.mujoco_fr3.evaluation.rollout import SETTLE_S  # noqa: E402
 from hardware.mujoco_fr3.scene import MISMATCH_PARTS  # noqa: E402
 
 STILL = (0, 1)
@@ -164,6 +167,14 @@ def stiction_split(est, demos, v_stick: float | None = None) -> None:
         print(f"{k:13s} {n[k] / max(total, 1):5.2f}" + "".join(f"{x:8.3f}" for x in np.sqrt(np.mean(e ** 2, 0))))
 
 
+def settled_free(contact: np.ndarray, settle_steps: float) -> np.ndarray:
+    """Samples (bool (N,)) out of contact and at least ``settle_steps`` samples after the last contact
+    sample (from the start, where there was none); ``contact`` bool (N,)."""
+    idx = np.arange(contact.size)
+    last = np.maximum.accumulate(np.where(contact, idx, -(10**9)))
+    return ~contact & (idx - last >= settle_steps)
+
+
 def mean_10ms(x):
     n = x.shape[0] // 10 * 10
     return x[:n].reshape(-1, 10, x.shape[1]).mean(1)
@@ -211,7 +222,7 @@ def main() -> int:
     for name, dyn_cfg in (("dynamic (chosen)", chosen), ("paper (static)", None)):
         est, nf, dyn = chain(model, payload, dyn_cfg, train, held)
         err = {st: [] for st in ident.STAGES}
-        err10, err_prev = [], []
+        err10, err_prev, free, free10 = [], [], [], []
         for rec in demos:
             q, dq, tau, hold = inputs(rec)
             stages = est.estimate(q, dq, tau, hold=hold)
@@ -224,9 +235,15 @@ def main() -> int:
             # sample k's momentum carries the force up to sample k - 1 (the rig's truth at k acts from k to k + 1)
             prev = np.linalg.norm(truth[:-1, :3], axis=1) > 0.5
             err_prev.append((stages.final[1:] - truth[:-1])[prev])
+            # the demonstrations' own free motion (truth zero, the observers' lift-off decay over): the
+            # floor of the demonstrations' workspace and motion, which the held-out sweeps do not visit
+            settled = settled_free(contact, SETTLE_S / rig.dt)
+            free.append(stages.final[settled])
+            free10.append(mean_10ms(stages.final)[settled[: c10.size * 10].reshape(-1, 10).all(1)])
         rmse = {st: np.sqrt(np.mean(np.concatenate(e) ** 2, 0)) for st, e in err.items()}
         rmse10 = np.sqrt(np.mean(np.concatenate(err10) ** 2, 0))
         rmse_prev = np.sqrt(np.mean(np.concatenate(err_prev) ** 2, 0))
+        rms_free, rms_free10 = (np.sqrt(np.mean(np.concatenate(x) ** 2, 0)) for x in (free, free10))
         results[name] = (rmse, rmse10, nf, dyn, est)
         print(f"\n== {name}: in-contact RMSE against the true eraser wrench (N, N m), {len(demos)} demonstrations")
         print("stage         " + "".join(f"{a:>8s}" for a in AXES))
@@ -235,7 +252,9 @@ def main() -> int:
         print(f"{'final, 10 ms':13s} " + "".join(f"{v:8.3f}" for v in rmse10))
         print(f"{'final, k - 1':13s} " + "".join(f"{v:8.3f}" for v in rmse_prev)
               + "   (against the truth one sample earlier)")
-        print(f"{'noise floor':13s} " + "".join(f"{v:8.3f}" for v in nf.sigma))
+        print(f"{'noise floor':13s} " + "".join(f"{v:8.3f}" for v in nf.sigma) + "   (held-out sweeps, 1 kHz)")
+        print(f"{'demo free':13s} " + "".join(f"{v:8.3f}" for v in rms_free) + "   (the demonstrations out of "
+              "contact, 1 kHz; in 10 ms means " + " ".join(f"{v:.3f}" for v in rms_free10[:3]) + " N)")
         if dyn.config is not None:
             print("dynamics axes " + " ".join(a for a, on in zip(AXES, dyn.stage_axes["dynamics"]) if on))
             print("friction axes " + " ".join(a for a, on in zip(AXES, dyn.stage_axes["friction"]) if on))
