@@ -7,8 +7,7 @@ in-contact RMSE against the true eraser wrench (1 kHz; 10 ms means, the rollouts
 against the truth one sample earlier, the newest force a causal observer's momentum carries) and
 the held-out noise floor, the demonstrations' own free motion (the simulator's truth zero, 50 ms
 after a lift-off: the floor where and how the demonstrations move), for the chosen estimator and
-the paper's, then the cost of the estimator
-online per 1 kHz sample and its offline throughput.
+the paper's, then the cost of the estimator online per 1 kHz sample and its offline throughput.
 
     python benchmarks/bench_wrench.py [--seed 0]
 
