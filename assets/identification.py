@@ -205,7 +205,7 @@ def free_space_noise_floor(context: dg.AssetExecutionContext, recorded_session: 
     for ref in held:
         _, stages = _sweep_stages(ref, payload_calibration, rff_bias_model, wrench_dynamics,
                                   rff_axes=np.ones(6, bool))
-        raw.append(stages.before_rff)
+        raw.append(stages.without_rff)
         corr.append(stages.rff)
         paper.append(stages.session_bias)
     nf = ident.noise_floor(raw, corr)

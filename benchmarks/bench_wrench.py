@@ -86,7 +86,7 @@ def chain(model, payload, dynamics, train, held):
     rff = ident.fit_bias_model(q, dq, w)
     full = dyn.estimator(model, payload, rff, np.ones(6, bool))
     hs = [full.estimate(*inputs(r)[:3], hold=inputs(r)[3]) for r in held]
-    nf = ident.noise_floor([h.before_rff for h in hs], [h.rff for h in hs])
+    nf = ident.noise_floor([h.without_rff for h in hs], [h.rff for h in hs])
     return dyn.estimator(model, payload, rff, nf.used_corrected), nf, dyn
 
 

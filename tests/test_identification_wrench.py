@@ -177,6 +177,34 @@ def test_rff_bias_model_removes_configuration_dependent_bias(model):
         WrenchEstimator(model, rff=RffRidge(n_features=8).fit(np.zeros((4, 3)) + np.arange(4)[:, None], np.zeros(4)))
 
 
+def test_noise_floor_raw_is_the_estimate_without_rff(model):
+    """An RFF model that reads a force where the held-out session holds still, and helps nowhere:
+    the raw side of the noise floor must be the estimator without it (its own session bias), not
+    the stage before it inside the full estimate (whose bias carries the RFF's reading at the hold)."""
+    _, q_s, dq_s = _trajectory(6000, seed=12, amp=0.3)
+    # a fitted "bias" the held-out session does not have: 1.5 N on fx plus a posture term
+    fake = np.zeros((q_s.shape[0], 6))
+    fake[:, 0] = 1.5 + 2.0 * (q_s[:, 0] - Q_HOME[0])
+    rff = fit_bias_model([q_s], [dq_s], [fake])
+    _, q_h, dq_h = _trajectory(4000, seed=13, amp=0.3)
+    q_h[:1000], dq_h[:1000] = q_h[1000], 0.0  # a 1 s still hold first
+    rng = np.random.default_rng(3)
+    tau_h = _torques(model, q_h, np.zeros((4000, 6)), extra=0.02 * rng.standard_normal((4000, 7)))
+    hold = np.arange(1000)
+    full = WrenchEstimator(model, payload=_payload(), rff=rff).estimate(q_h, dq_h, tau_h, hold=hold)
+    bare = WrenchEstimator(model, payload=_payload()).estimate(q_h, dq_h, tau_h, hold=hold)
+    np.testing.assert_allclose(full.without_rff, bare.final, atol=1e-9)
+    np.testing.assert_allclose(full.rff_at_hold, rff.predict(np.hstack([q_h, dq_h]))[hold].mean(0), atol=1e-9)
+    assert full.rff_at_hold[0] > 0.5
+    nf = noise_floor(full.without_rff, full.rff)
+    assert not nf.used_corrected[0]  # the RFF only adds its posture term on fx
+    assert nf.rms_corrected[0] > 2 * nf.rms_raw[0]
+    # the stage before the RFF inside the full estimate carries the 1.5 N offset the RFF "removes"
+    assert np.sqrt(np.mean(full.before_rff[:, 0] ** 2)) > 1.0
+    assert bare.rff_at_hold is None and WrenchEstimator(model, payload=_payload(), rff=rff).estimate(
+        q_h, dq_h, tau_h, bias=np.zeros(6)).rff_at_hold is None
+
+
 def test_noise_floor_takes_per_axis_minimum():
     rng = np.random.default_rng(0)
     raw = rng.standard_normal((5000, 6)) * [1, 1, 1, 0.1, 0.1, 0.1] + [2, 0, 0, 0.3, 0, 0]

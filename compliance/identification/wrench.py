@@ -249,6 +249,9 @@ class WrenchStages:
     friction: np.ndarray | None = None
     transient: np.ndarray | None = None
     transient_gap: np.ndarray | None = None
+    rff_at_hold: np.ndarray | None = None
+    """(6,) the RFF correction's mean over the hold, which the session bias carries (zero without
+    RFF or with a given bias)."""
 
     def __post_init__(self) -> None:
         # estimates without the dynamics stages (the paper's) repeat the session-bias stage
@@ -266,8 +269,17 @@ class WrenchStages:
 
     @property
     def before_rff(self) -> np.ndarray:
-        """The stage the RFF model corrects (N, 6): what it is fitted on and the noise floor's "raw"."""
+        """The stage the RFF model corrects (N, 6): what it is fitted on. Its session bias is the
+        full estimate's, taken after the RFF correction; see :attr:`without_rff`."""
         return self.transient
+
+    @property
+    def without_rff(self) -> np.ndarray:
+        """The estimate without the RFF stage, its session bias from the same hold (N, 6): what the
+        estimator without an RFF model gives, the noise floor's "raw". :attr:`before_rff` differs by
+        the RFF correction's mean over the hold (the full estimate's bias removes it, so an RFF
+        model reading a force at the hold posture would shift the raw estimate by it)."""
+        return self.transient if self.rff_at_hold is None else self.transient - self.rff_at_hold
 
     def stage(self, name: str) -> np.ndarray:
         if name not in STAGES:
@@ -579,17 +591,20 @@ class WrenchEstimator:
             applied["rff_axes"] = axes.tolist()
         else:
             rff = prev
+        rff_at_hold = None
         if bias is None and hold is not None:
             # the paper's session bias: the mean estimated wrench over the still hold, here the fully
             # corrected one, so the estimate reads zero at rest; every stage after payload loses it
             b = session_bias(rff, hold)
+            if self.rff is not None:
+                rff_at_hold = session_bias(prev - rff, hold)
             sb = sb - b
             dyn = None if dyn is None else dyn - b
             fric = None if fric is None else fric - b
             trn = None if trn is None else trn - b
             rff = rff - b
         return WrenchStages(raw=raw, payload=pay, session_bias=sb, rff=rff, bias=b, applied=applied,
-                            dynamics=dyn, friction=fric, transient=trn, transient_gap=gap)
+                            dynamics=dyn, friction=fric, transient=trn, transient_gap=gap, rff_at_hold=rff_at_hold)
 
     def online(self, bias: np.ndarray | None = None) -> OnlineWrenchEstimator:
         """The same estimator, causal, one 1 kHz sample at a time (see :class:`OnlineWrenchEstimator`)."""
@@ -815,8 +830,9 @@ class NoiseFloor:
 def noise_floor(raw: np.ndarray | list[np.ndarray], corrected: np.ndarray | list[np.ndarray]) -> NoiseFloor:
     """Noise floor from held-out free-space residuals (any wrench there is error).
 
-    ``raw``: estimate without the RFF correction (``session_bias`` stage), (N, 6) or a list of
-    per-session arrays; ``corrected``: the same samples after the RFF correction.
+    ``raw``: estimate without the RFF correction, with its own session bias
+    (:attr:`WrenchStages.without_rff`), (N, 6) or a list of per-session arrays; ``corrected``: the
+    same samples after the RFF correction.
     """
     R = np.concatenate(raw, 0) if isinstance(raw, (list, tuple)) else np.asarray(raw, float)
     C = np.concatenate(corrected, 0) if isinstance(corrected, (list, tuple)) else np.asarray(corrected, float)
