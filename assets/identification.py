@@ -207,7 +207,7 @@ def free_space_noise_floor(context: dg.AssetExecutionContext, recorded_session: 
                                   rff_axes=np.ones(6, bool))
         raw.append(stages.without_rff)
         corr.append(stages.rff)
-        paper.append(stages.session_bias)
+        paper.append(stages.session_bias if stages.rff_at_hold is None else stages.session_bias - stages.rff_at_hold)
     nf = ident.noise_floor(raw, corr)
     if not np.all(np.isfinite(nf.sigma)):
         raise dg.Failure(f"free_space_noise_floor: non-finite noise floor on axes "
