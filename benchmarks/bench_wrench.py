@@ -270,7 +270,8 @@ def main() -> int:
     if not args.no_labels:
         print("\n== labels (contact frame x y z rx ry rz): coverage in contact, masked-in labels at a bound, "
               "at-bound K_x labels whose window straddles a stroke reversal, label replay RMS error")
-        # the truth row (chosen noise floor) is the best any estimator can do on this metric
+        # the truth row (chosen noise floor): what labels from an exact estimate give, the reference to
+        # approach, not a bound (an estimate's error can pass the force condition and raise coverage)
         for name, e, sig in (("paper (static)", pest, pnf.sigma), ("dynamic (chosen)", est, nf.sigma),
                              ("true wrench", None, nf.sigma)):
             cov, bound, rev, rep, (f_demo, f_rep) = label_metrics(rig, demos, e, sig, replay=True)
