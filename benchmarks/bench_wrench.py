@@ -261,6 +261,10 @@ def main() -> int:
                 print("transient axes " + " ".join(a for a, on in zip(AXES, dyn.stage_axes["transient"]) if on)
                       + f" (fast observer {dyn_cfg.fast_gain:g} /s, switch-over scale "
                       + " ".join(f"{v:.3f}" for v in dyn.transient_scale[:3]) + " N)")
+            if dyn.friction_widths:
+                print(f"friction tanh width {dyn.friction.v_smooth:g} rad/s of " + ", ".join(
+                    f"{w:g} ({np.sqrt(np.sum(r[:3] ** 2)):.3f} N)" for w, r in dyn.friction_widths.items())
+                      + " (held-out force RMS)")
             print("variants (held-out RMS with friction): " + "; ".join(
                 f"{k} " + " ".join(f"{v:.3f}" for v in r[:3]) for k, r in dyn.alternatives.items()))
         print("RFF axes      " + " ".join(a for a, on in zip(AXES, nf.used_corrected) if on))

@@ -13,6 +13,7 @@ from compliance.identification.dynamics import (
 )
 from compliance.identification.payload import PayloadEstimate
 from compliance.identification.wrench import (
+    FRICTION_WIDTHS,
     WrenchEstimator,
     WrenchStages,
     identify_wrench_dynamics,
@@ -441,6 +442,14 @@ def test_on_the_simulated_rig_each_stage_lowers_the_held_out_error():
     assert np.linalg.norm(r["friction"][:3]) < 0.6 * np.linalg.norm(r["dynamics"][:3])  # friction: the larger term
     alt = dyn.alternatives
     assert np.linalg.norm(alt["observer"][:3]) < np.linalg.norm(alt["rnea"][:3])
+    # the friction's tanh width: the held-out best of the grid; the simulator's dry friction switches
+    # within far less than the former fixed 0.02 rad/s
+    widths = dyn.friction_widths
+    assert tuple(widths) == FRICTION_WIDTHS
+    force_ms = {w: float(np.sum(r[:3] ** 2)) for w, r in widths.items()}
+    assert dyn.friction.v_smooth == min(force_ms, key=force_ms.get) < 0.02
+    assert force_ms[dyn.friction.v_smooth] < 0.8 * force_ms[0.02]
+    np.testing.assert_allclose(alt["observer"], widths[dyn.friction.v_smooth])
     # the transient stage: its cost in free space bounded, its gain in contact against the true wrench
     on = dyn.stage_axes["transient"]
     assert np.all(on[:3]) and np.all(r["transient"] <= 1.1 * r["friction"] + 1e-12)

@@ -62,6 +62,7 @@ from compliance.identification.dynamics import (
     fit_joint_friction,
 )
 from compliance.identification.wrench import (
+    FRICTION_WIDTHS,
     PAPER_STAGES,
     STAGES,
     TRANSIENT_MAX_RISE,
@@ -115,7 +116,7 @@ __all__ = [
     "StiffnessFit", "fit_stiffness", "fit_stiffness_reference", "window_condition_number",
     "DynamicsConfig", "FastObserverFilter", "JointFriction", "ObserverFilter", "fit_joint_friction",
     "PAPER_STAGES", "OnlineWrenchEstimator", "select_stage_axes", "WrenchDynamicsModel",
-    "identify_wrench_dynamics",
+    "identify_wrench_dynamics", "FRICTION_WIDTHS",
     "STAGES", "NoiseFloor", "RffRidge", "WrenchEstimator", "WrenchStages", "estimate_wrench_from_recording",
     "fit_bias_model", "initial_hold_mask", "noise_floor", "session_bias", "stage_rmse", "TRANSIENT_MAX_RISE",
     "transient_correction",

@@ -21,7 +21,11 @@ remove the dynamics from the nominal model (with the identified payload added to
 Joint friction ``tau_fric,j = f_v,j dq_j + f_c,j tanh(dq_j / v_s)`` (viscous, smooth Coulomb) is
 identified by linear least squares on free-space sweeps, where ``w = 0``: the dynamics residual is
 friction plus a per-session constant offset (the torque sensors' drift), both fitted together.
-Under the observer the friction regressors pass through the same low-pass as the residual.
+Under the observer the friction regressors pass through the same low-pass as the residual. The
+width ``v_s`` is chosen on the held-out sweeps (:data:`~compliance.identification.wrench.FRICTION_WIDTHS`,
+0.1 to 20 mrad/s): a width wider than the joints' own stick-slip transition reads the Coulomb
+torque as missing at every slow joint and stroke reversal (measured on the simulated rig: 0.2
+mrad/s against the former fixed 20 lowers the in-contact error by a quarter on fx and fz).
 
 Beyond the issue's stages, the transient stage (``DynamicsConfig.fast_gain``): a second, fast
 observer (gain ``fast_gain``, per-step factor ``1 - exp(-K h)``, stable at any period) runs beside

@@ -52,6 +52,7 @@ from compliance.identification.payload import PayloadEstimate
 from compliance.robot_model import N_JOINTS, Fr3Model
 
 __all__ = [
+    "FRICTION_WIDTHS",
     "STAGES",
     "RffRidge",
     "WrenchStages",
@@ -880,7 +881,8 @@ class WrenchDynamicsModel:
     its held-out RMS of the friction stage on every axis (``"observer"``, ``"rnea"``).
     ``transient_scale`` (6,) the transient stage's switch-over scale per axis (0 where it is not
     applied), None: no transient stage; ``transient_gap_rms`` (6,) the held-out RMS of the
-    fast-minus-slow difference it is set from.
+    fast-minus-slow difference it is set from. ``friction_widths`` {tanh width (rad/s): (6,)
+    held-out RMS of the friction stage} for the widths tried (empty: the width was given).
     """
 
     config: DynamicsConfig | None
@@ -890,6 +892,7 @@ class WrenchDynamicsModel:
     alternatives: dict = field(default_factory=dict)
     transient_scale: np.ndarray | None = None
     transient_gap_rms: np.ndarray | None = None
+    friction_widths: dict = field(default_factory=dict)
 
     @property
     def variant(self) -> str:
@@ -911,6 +914,8 @@ class WrenchDynamicsModel:
                 "stage_axes": {k: np.asarray(v).tolist() for k, v in self.stage_axes.items()},
                 "heldout_rms": {k: np.asarray(v).tolist() for k, v in self.heldout_rms.items()},
                 "alternatives": {k: np.asarray(v).tolist() for k, v in self.alternatives.items()},
+                # models pickled before the width was selected carry no such attribute
+                "friction_widths": {str(k): np.asarray(v).tolist() for k, v in getattr(self, "friction_widths", {}).items()},
                 **{k: None if getattr(self, k, None) is None else np.asarray(getattr(self, k)).tolist()
                    for k in ("transient_scale", "transient_gap_rms")}}
 
@@ -922,7 +927,22 @@ def _session(s) -> tuple:
     return tuple(s) if len(s) == 5 else (*s, None)
 
 
-def _fit_friction(model, payload, config, train, v_smooth) -> JointFriction:
+#: Tanh widths (rad/s) of the smooth Coulomb term tried on the held-out sweeps. The simulated
+#: joints' dry friction switches within about 1e-3 rad/s; a real arm's velocity noise may favour a
+#: wider one, which the selection then picks.
+FRICTION_WIDTHS = (0.0001, 0.0002, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02)
+
+
+def _fit_friction(data: tuple[list, list, list], config: DynamicsConfig, v_smooth: float) -> JointFriction:
+    """Joint friction of tanh width ``v_smooth`` from :func:`_friction_data`'s ``data``."""
+    dqs, residuals, steps = data
+    lowpass = ObserverFilter(config.observer_gain, config.dt) if config.method == "observer" else None
+    return fit_joint_friction(dqs, residuals, v_smooth=v_smooth, lowpass=lowpass, steps=steps)
+
+
+def _friction_data(model, payload, config, train) -> tuple[list, list, list]:
+    """The friction fit's inputs from free-space sessions, per session: joint velocities (N, 7),
+    dynamics residuals (N, 7) and the observer's sample periods (N,) s or None."""
     est = WrenchEstimator(model, payload, dynamics=config)
     dqs, residuals, steps = [], [], []
     for q, dq, tau, _, t in map(_session, train):
@@ -937,40 +957,64 @@ def _fit_friction(model, payload, config, train, v_smooth) -> JointFriction:
             residuals.append(tau_pay - terms.tau_inertial)
         dqs.append(dq)
         steps.append(h)
-    lowpass = ObserverFilter(config.observer_gain, config.dt) if config.method == "observer" else None
-    return fit_joint_friction(dqs, residuals, v_smooth=v_smooth, lowpass=lowpass, steps=steps)
+    return dqs, residuals, steps
 
 
 def identify_wrench_dynamics(model: Fr3Model, payload: PayloadEstimate | None, train: list, held_out: list,
-                             config: DynamicsConfig | None = None, *, v_smooth: float = 0.02) -> WrenchDynamicsModel:
+                             config: DynamicsConfig | None = None, *, v_smooth: float | None = None
+                             ) -> WrenchDynamicsModel:
     """Fit joint friction on free-space ``train`` sessions and select the dynamics and friction
     stages per axis on ``held_out`` ones.
 
     Sessions are ``(q, dq, tau_J, hold)`` tuples ((N, 7) arrays and the initial-hold mask or None),
     or ``(q, dq, tau_J, hold, t)`` with the sample times (N,) s (see :meth:`WrenchEstimator.estimate`).
-    ``config`` the dynamics (default the observer). The other variant (``"rnea"`` beside the
-    observer) is fitted the same way and its held-out RMS of the friction stage on every axis is
+    ``config`` the dynamics (default the observer). ``v_smooth`` the friction's tanh width (rad/s);
+    None: the one of ``FRICTION_WIDTHS`` whose friction stage has the smallest held-out mean squared
+    force error (fx, fy, fz together: one width per arm moves every axis), each width's held-out RMS
+    (6,) kept in ``friction_widths``. The other variant (``"rnea"`` beside the observer) is fitted
+    the same way with the chosen width and its held-out RMS of the friction stage on every axis is
     reported beside the chosen one's in ``alternatives``.
     """
     config = config or DynamicsConfig()
     if not train or not held_out:
         raise ValueError(f"identify_wrench_dynamics: expected training and held-out free-space sessions, "
                          f"found {len(train)} and {len(held_out)}")
-    alternatives = {}
+    if v_smooth is not None and not v_smooth > 0:
+        raise ValueError(f"v_smooth: expected None or > 0 rad/s, found {v_smooth}")
+    held_sessions = list(map(_session, held_out))
+
+    def held_out_stages(cfg, friction):
+        full = WrenchEstimator(model, payload, dynamics=cfg, friction=friction)
+        return [full.estimate(q, dq, tau, hold=hold, t=t) for q, dq, tau, hold, t in held_sessions]
+
+    def friction_rms(held):
+        return np.sqrt(np.mean(np.concatenate([h.friction for h in held]) ** 2, 0))
+
+    alternatives, widths = {}, {}
     chosen = None
     other = "rnea" if config.method == "observer" else "observer"
     for cfg in (config, DynamicsConfig(method=other, observer_gain=config.observer_gain, cutoff_hz=config.cutoff_hz,
                                        dt=config.dt)):
-        friction = _fit_friction(model, payload, cfg, train, v_smooth)
-        full = WrenchEstimator(model, payload, dynamics=cfg, friction=friction)
-        held = [full.estimate(q, dq, tau, hold=hold, t=t) for q, dq, tau, hold, t in map(_session, held_out)]
-        alternatives[cfg.method] = np.sqrt(np.mean(np.concatenate([h.friction for h in held]) ** 2, 0))
+        data = _friction_data(model, payload, cfg, train)
+        if chosen is None and v_smooth is None:
+            best = None
+            for width in FRICTION_WIDTHS:
+                friction = _fit_friction(data, cfg, width)
+                held = held_out_stages(cfg, friction)
+                widths[width] = friction_rms(held)
+                if best is None or np.sum(widths[width][:3] ** 2) < np.sum(widths[best[0]][:3] ** 2):
+                    best = width, friction, held
+            v_smooth, friction, held = best
+        else:
+            friction = _fit_friction(data, cfg, v_smooth)
+            held = held_out_stages(cfg, friction)
+        alternatives[cfg.method] = friction_rms(held)
         if chosen is None:
             chosen = friction, held
     friction, held = chosen
     axes, rms = select_stage_axes(held, stages=("dynamics", "friction"))
     dyn = WrenchDynamicsModel(config=config, friction=friction, stage_axes=axes, heldout_rms=rms,
-                              alternatives=alternatives)
+                              alternatives=alternatives, friction_widths=widths)
     if config.transient:
         _select_transient(dyn, model, payload, held_out)
     return dyn
