@@ -36,7 +36,7 @@ from compliance.robot_model import Fr3Model  # noqa: E402
 from compliance.session import SessionSpec  # noqa: E402
 from hardware.fake import MemorySink  # noqa: E402
 from hardware.mujoco_fr3 import MujocoRig, MujocoRigConfig  # noqa: E402
-from hardware.mujoco_fr3.evaluation.rollout import SETTLE_S  # noqa: E402
+from hardware.mujoco_fr3.evaluation.rollout import SETTLE_S, settled_free  # noqa: E402
 from hardware.mujoco_fr3.scene import MISMATCH_PARTS  # noqa: E402
 
 STILL = (0, 1)
@@ -164,14 +164,6 @@ def stiction_split(est, demos, v_stick: float | None = None) -> None:
     for k, v in parts.items():
         e = np.concatenate(v) if n[k] else np.zeros((1, 6))
         print(f"{k:13s} {n[k] / max(total, 1):5.2f}" + "".join(f"{x:8.3f}" for x in np.sqrt(np.mean(e ** 2, 0))))
-
-
-def settled_free(contact: np.ndarray, settle_steps: float) -> np.ndarray:
-    """Samples (bool (N,)) out of contact and at least ``settle_steps`` samples after the last contact
-    sample (from the start, where there was none); ``contact`` bool (N,)."""
-    idx = np.arange(contact.size)
-    last = np.maximum.accumulate(np.where(contact, idx, -(10**9)))
-    return ~contact & (idx - last >= settle_steps)
 
 
 def mean_10ms(x):

@@ -81,6 +81,7 @@ __all__ = [
     "predictor_policy",
     "scripted_press_policy",
     "rollout_metrics",
+    "settled_free",
 ]
 
 SETTLE_S = 0.05  # s after a lift-off: free motion from then on is "settled" (the observers' decay is over)
@@ -291,6 +292,14 @@ def _peak_rms(f: np.ndarray, contact: np.ndarray) -> tuple[float, float]:
     return peak, rms
 
 
+def settled_free(touch: np.ndarray, settle_steps: float) -> np.ndarray:
+    """Samples (bool (N,)) without contact and at least ``settle_steps`` samples after the last one
+    with contact (settled from the start where there was none yet); ``touch`` bool (N,)."""
+    idx = np.arange(touch.size)
+    last = np.maximum.accumulate(np.where(touch, idx, -1))
+    return ~touch & ((last < 0) | (idx - last >= settle_steps))
+
+
 def rollout_metrics(traces: Mapping[str, np.ndarray], contact_force: float = 2.0, record_hz: float = 100.0,
                     settle_s: float = SETTLE_S) -> dict[str, float]:
     """Peak and in-contact RMS (|f| > ``contact_force``) of the estimated and true force norms and
@@ -310,10 +319,7 @@ def rollout_metrics(traces: Mapping[str, np.ndarray], contact_force: float = 2.0
         out[f"contact_frac_{src}"] = float(c.mean()) if c.size else 0.0
     free = np.asarray(traces["f_true_norm"], float) == 0.0
     out["false_contact_free"] = float(contact["est"][free].mean()) if free.any() else float("nan")
-    # the last row with any true force before each row (-1: none yet, settled from the start)
-    idx = np.arange(free.size)
-    last = np.maximum.accumulate(np.where(free, -1, idx))
-    settled = free & ((last < 0) | (idx - last >= settle_s * record_hz))
+    settled = settled_free(~free, settle_s * record_hz)
     out["false_contact_settled"] = float(contact["est"][settled].mean()) if settled.any() else float("nan")
     lk = np.asarray(traces["cmd_log_k"], float)
     axes = ("x", "y", "z", "rx", "ry", "rz")
