@@ -1,13 +1,15 @@
 """Wrench estimation against the simulator's truth: the dynamic estimator against the paper's.
 
 Records a small seeded campaign on the MuJoCo rig (one static calibration, two training and two
-held-out free-space sweeps, two demonstrations), identifies the payload, the dynamics and friction
-stages and the RFF bias model exactly as the assets do, and prints per stage and axis the
+held-out free-space sweeps, two demonstrations, four long held-out sweeps), identifies the payload,
+the dynamics and friction stages and the RFF bias model exactly as the assets do, and prints per stage and axis the
 in-contact RMSE against the true eraser wrench (1 kHz; 10 ms means, the rollouts' truth; and
 against the truth one sample earlier, the newest force a causal observer's momentum carries) and
 the held-out noise floor, the demonstrations' own free motion (the simulator's truth zero, 50 ms
 after a lift-off: the floor where and how the demonstrations move), for the chosen estimator and
 the paper's, then the cost of the estimator online per 1 kHz sample and its offline throughput.
+Four more held-out sweeps as long as the demonstrations (never used to select a stage) give the
+free-space error at the contact samples' own times since the session bias (``--long-sweeps``).
 
     python benchmarks/bench_wrench.py [--seed 0]
 
@@ -166,6 +168,62 @@ def stiction_split(est, demos, v_stick: float | None = None) -> None:
         print(f"{k:13s} {n[k] / max(total, 1):5.2f}" + "".join(f"{x:8.3f}" for x in np.sqrt(np.mean(e ** 2, 0))))
 
 
+def since_bias(rec) -> np.ndarray:
+    """Seconds (N,) since the end of the session's bias hold (negative during it)."""
+    hold = inputs(rec)[3]
+    t = np.asarray(rec.t, dtype=float)
+    return t - t[hold][-1]
+
+
+def matched_floor(est, demos, sweeps, bin_s: float = 4.0) -> None:
+    """In-contact error against held-out free-space error at the same time since the session bias.
+
+    The sensor's offset drifts away from the bias taken at the hold, so a session's error grows with
+    the time since it: the noise floor's 12 s sweeps sit closer to their bias than the
+    demonstrations' contact does. Long held-out sweeps (never used to select a stage) binned by that
+    time, each bin weighted by the contact samples in it, give the free-space error the contact
+    samples would have at their own times since the bias."""
+    edges = np.arange(0.0, 1e3, bin_s)
+    c_err, c_t, f_err, f_t = [], [], [], []
+    for rec in demos:
+        q, dq, tau, hold = inputs(rec)
+        truth = rec["truth.contact_wrench"]
+        contact = np.linalg.norm(truth[:, :3], axis=1) > 0.5
+        err = est.estimate(q, dq, tau, hold=hold).final - truth
+        c_err.append(err[contact, :3])
+        c_t.append(since_bias(rec)[contact])
+    for rec in sweeps:
+        q, dq, tau, hold = inputs(rec)
+        ts = since_bias(rec)
+        f_err.append(est.estimate(q, dq, tau, hold=hold).final[ts > 0, :3])
+        f_t.append(ts[ts > 0])
+    c_err, c_t, f_err, f_t = (np.concatenate(x) for x in (c_err, c_t, f_err, f_t))
+    c_bin, f_bin = np.digitize(c_t, edges) - 1, np.digitize(f_t, edges) - 1
+    n_bins = int(max(c_bin.max(), f_bin.max())) + 1
+    print(f"\n== in contact and on {len(sweeps)} long held-out sweeps ({f_t.max():.0f} s) by time since the "
+          f"session bias (chosen estimator, 1 kHz, N)")
+    print("seconds     contact n      fx      fy      fz   held-out n      fx      fy      fz")
+    w, floor2 = [], []
+    for b in range(n_bins):
+        cm, fm = c_bin == b, f_bin == b
+        if not (cm.any() or fm.any()):
+            continue
+        rc = np.sqrt(np.mean(c_err[cm] ** 2, 0)) if cm.any() else np.full(3, np.nan)
+        rf = np.sqrt(np.mean(f_err[fm] ** 2, 0)) if fm.any() else np.full(3, np.nan)
+        print(f"{edges[b]:4.0f}-{edges[b] + bin_s:<4.0f} {cm.sum():11d}" + "".join(f"{v:8.3f}" for v in rc)
+              + f" {fm.sum():12d}" + "".join(f"{v:8.3f}" for v in rf))
+        if cm.any() and fm.any():
+            w.append(cm.sum())
+            floor2.append(rf ** 2)
+    w = np.asarray(w, float)
+    matched = np.sqrt(np.average(np.asarray(floor2), axis=0, weights=w))
+    covered = w.sum() / c_t.size
+    contact = np.sqrt(np.mean(c_err ** 2, 0))
+    print("in contact " + " ".join(f"{v:.3f}" for v in contact) + " N; held-out at the same times since the bias "
+          + " ".join(f"{v:.3f}" for v in matched) + f" N ({covered:.0%} of the contact samples in bins the sweeps "
+          "reach); ratio " + " ".join(f"{c / m:.2f}x" for c, m in zip(contact, matched)))
+
+
 def mean_10ms(x):
     n = x.shape[0] // 10 * 10
     return x[:n].reshape(-1, 10, x.shape[1]).mean(1)
@@ -181,6 +239,9 @@ def main() -> int:
     ap.add_argument("--remove", action="append", default=[], choices=ERROR_SOURCES + ("all",),
                     help="take an error source out of the simulated rig (repeatable)")
     ap.add_argument("--no-labels", action="store_true", help="skip the label metrics and their replays")
+    ap.add_argument("--long-sweeps", type=int, default=4,
+                    help="long held-out sweeps (as long as the demonstrations) for the error by time since the "
+                         "session bias (0: skip)")
     args = ap.parse_args()
     remove = set(ERROR_SOURCES) if "all" in args.remove else set(args.remove)
     t0 = time.perf_counter()
@@ -198,6 +259,11 @@ def main() -> int:
     demos = [record(rig, SessionSpec(f"demo-{m}", "demonstration", seed=400 + 10 * s + i, operator="op0",
                                      referent="left", manner=m, duration_s=30.0, cameras=False))
              for i, m in enumerate(("firmly", "normally"))]
+    # never used to select a stage: the free-space error as far from the bias as the contact is
+    long_s = float(max(np.ptp(d.t) for d in demos))
+    long_sweeps = [record(rig, SessionSpec(f"sweep-{('slow', 'fast')[i % 2]}-{i}-long", "free_space_sweep",
+                                           seed=500 + 10 * s + i, duration_s=long_s, speed=("slow", "fast")[i % 2],
+                                           cameras=False, held_out=True)) for i in range(args.long_sweeps)]
     t_rec = time.perf_counter() - t0
     model = Fr3Model(tcp_offset=rig.tcp_offset)
     poses = ident.static_pose_means_from_recording(calib)
@@ -263,6 +329,8 @@ def main() -> int:
     rmse, rmse10, nf, dyn, est = results["dynamic (chosen)"]
     prmse, _, pnf, _, pest = results["paper (static)"]
     stiction_split(est, demos)
+    if long_sweeps:
+        matched_floor(est, demos, long_sweeps)
     if not args.no_labels:
         print("\n== labels (contact frame x y z rx ry rz): coverage in contact, masked-in labels at a bound, "
               "at-bound K_x labels whose window straddles a stroke reversal, label replay RMS error")
