@@ -217,6 +217,7 @@ def free_space_noise_floor(context: dg.AssetExecutionContext, recorded_session: 
                          f"{[a for a, v in zip(figures.FORCE_AXES, nf.sigma) if not np.isfinite(v)]}")
     rms_static = np.sqrt(np.mean(np.concatenate(paper) ** 2, 0))
     png = figures.noise_floor_bars(nf.rms_raw, nf.rms_corrected, nf.used_corrected)
+    ids = [r.session_id for r in held]
     context.add_output_metadata({
         "sigma_f": json_metadata(nf.sigma.round(4)),
         "rms_raw": json_metadata(nf.rms_raw.round(4)),
@@ -224,13 +225,18 @@ def free_space_noise_floor(context: dg.AssetExecutionContext, recorded_session: 
         "rms_static_estimator": json_metadata(rms_static.round(4)),
         "estimator": wrench_dynamics.variant,
         "bias_model_helped": json_metadata(nf.used_corrected),
-        "sessions": [r.session_id for r in held],
+        "sessions": ids,
+        # each held-out sweep alone: how far a few sweeps pin the floor down
+        "sigma_f_per_session": json_metadata({i: v.round(4) for i, v in zip(ids, nf.sigma_per_session)}),
+        "samples_per_session": json_metadata(dict(zip(ids, nf.samples_per_session))),
         "figure": png_metadata(storage, "free_space_noise_floor", "noise_floor.png", png),
         "preview": dg.MetadataValue.md(md_table(["axis", "static (paper, before RFF)", "before RFF", "after RFF",
-                                                  "sigma_f"],
-                                                 [[a, f"{p:.3f}", f"{r:.3f}", f"{c:.3f}", f"{s:.3f}"]
-                                                  for a, p, r, c, s in zip(figures.FORCE_AXES, rms_static, nf.rms_raw,
-                                                                           nf.rms_corrected, nf.sigma)])),
+                                                  "sigma_f", *ids],
+                                                 [[a, f"{p:.3f}", f"{r:.3f}", f"{c:.3f}", f"{s:.3f}",
+                                                   *(f"{v:.3f}" for v in nf.sigma_per_session[:, i])]
+                                                  for i, (a, p, r, c, s) in enumerate(zip(figures.FORCE_AXES, rms_static,
+                                                                                          nf.rms_raw, nf.rms_corrected,
+                                                                                          nf.sigma))])),
     })
     return nf
 

@@ -222,6 +222,21 @@ def test_noise_floor_takes_per_axis_minimum():
         noise_floor(raw, corrected[:10])
 
 
+def test_noise_floor_per_session_pools_to_the_floor():
+    rng = np.random.default_rng(1)
+    quiet, loud = rng.standard_normal((1000, 6)) * 0.1, rng.standard_normal((3000, 6)) * 0.3
+    raw = [quiet + 0.5, loud + 0.5]  # a bias the correction removes on every axis but the last
+    corrected = [r - [0.5, 0.5, 0.5, 0.5, 0.5, -1.0] for r in raw]
+    nf = noise_floor(raw, corrected)
+    chosen = [np.where(nf.used_corrected, c, r) for r, c in zip(raw, corrected)]
+    np.testing.assert_allclose(nf.sigma_per_session, [np.sqrt(np.mean(x**2, 0)) for x in chosen])
+    assert nf.samples_per_session == (1000, 3000)
+    pooled = np.sqrt(np.average(nf.sigma_per_session**2, axis=0, weights=nf.samples_per_session))
+    np.testing.assert_allclose(pooled, nf.sigma)
+    assert nf.sigma_per_session[0, 0] < 0.15 < 0.25 < nf.sigma_per_session[1, 0]  # the spread shows
+    assert noise_floor(np.vstack(raw), np.vstack(corrected)).sigma_per_session is None
+
+
 def test_initial_hold_mask_and_bias():
     t = np.arange(4000) / 1000.0
     phase = np.full(4000, float(Phase.WIPING))

@@ -86,6 +86,11 @@ def test_dynamics_and_friction_lower_the_noise_floor(materialized):
     static = np.asarray(meta["free_space_noise_floor"]["rms_static_estimator"])
     sigma = np.asarray(meta["free_space_noise_floor"]["sigma_f"])
     assert np.all(sigma[:3] < 0.7 * static[:3])  # at least 30 % lower on fx, fy, fz
+    per = meta["free_space_noise_floor"]["sigma_f_per_session"]
+    n = meta["free_space_noise_floor"]["samples_per_session"]
+    assert set(per) == set(n) == set(meta["free_space_noise_floor"]["sessions"]) and len(per) >= 2
+    pooled = np.sqrt(sum(n[s] * np.asarray(per[s]) ** 2 for s in per) / sum(n.values()))
+    np.testing.assert_allclose(pooled, sigma, rtol=1e-3)  # the per-sweep floors pool to sigma_f (rounded)
     assert meta["wrench_dynamics"]["variant"] == "dynamic:observer"
 
 

@@ -821,11 +821,19 @@ class NoiseFloor:
     rms_corrected: np.ndarray
     used_corrected: np.ndarray
     n_samples: int
+    sigma_per_session: np.ndarray | None = None
+    """(S, 6) the same floor on each held-out session alone (the chosen side per axis), given a list;
+    its spread is how far two sweeps pin the floor down."""
+    samples_per_session: tuple[int, ...] | None = None
 
     def to_dict(self) -> dict:
-        return {"sigma": self.sigma.tolist(), "rms_raw": self.rms_raw.tolist(),
-                "rms_corrected": self.rms_corrected.tolist(), "used_corrected": self.used_corrected.tolist(),
-                "n_samples": self.n_samples}
+        out = {"sigma": self.sigma.tolist(), "rms_raw": self.rms_raw.tolist(),
+               "rms_corrected": self.rms_corrected.tolist(), "used_corrected": self.used_corrected.tolist(),
+               "n_samples": self.n_samples}
+        if getattr(self, "sigma_per_session", None) is not None:
+            out["sigma_per_session"] = self.sigma_per_session.tolist()
+            out["samples_per_session"] = list(self.samples_per_session)
+        return out
 
 
 def noise_floor(raw: np.ndarray | list[np.ndarray], corrected: np.ndarray | list[np.ndarray]) -> NoiseFloor:
@@ -842,8 +850,13 @@ def noise_floor(raw: np.ndarray | list[np.ndarray], corrected: np.ndarray | list
     rr = np.sqrt(np.mean(R**2, axis=0))
     rc = np.sqrt(np.mean(C**2, axis=0))
     used = rc < rr
+    per, n_per = None, None
+    if isinstance(raw, (list, tuple)) and isinstance(corrected, (list, tuple)):
+        per = np.array([np.sqrt(np.mean(np.where(used, np.asarray(c, float), np.asarray(r, float)) ** 2, axis=0))
+                        for r, c in zip(raw, corrected) if len(r)])
+        n_per = tuple(int(len(r)) for r in raw if len(r))
     return NoiseFloor(sigma=np.where(used, rc, rr), rms_raw=rr, rms_corrected=rc, used_corrected=used,
-                      n_samples=int(R.shape[0]))
+                      n_samples=int(R.shape[0]), sigma_per_session=per, samples_per_session=n_per)
 
 
 def select_stage_axes(held_out: list[WrenchStages], stages: tuple[str, ...] = ("dynamics", "friction", "rff"),
