@@ -235,6 +235,9 @@ def test_noise_floor_per_session_pools_to_the_floor():
     np.testing.assert_allclose(pooled, nf.sigma)
     assert nf.sigma_per_session[0, 0] < 0.15 < 0.25 < nf.sigma_per_session[1, 0]  # the spread shows
     assert noise_floor(np.vstack(raw), np.vstack(corrected)).sigma_per_session is None
+    empty = noise_floor([raw[0], raw[0][:0], raw[1]], [corrected[0], corrected[0][:0], corrected[1]])
+    assert empty.samples_per_session == (1000, 0, 3000) and np.isnan(empty.sigma_per_session[1]).all()
+    np.testing.assert_allclose(empty.sigma_per_session[[0, 2]], nf.sigma_per_session)
 
 
 def test_initial_hold_mask_and_bias():

@@ -841,7 +841,8 @@ def noise_floor(raw: np.ndarray | list[np.ndarray], corrected: np.ndarray | list
 
     ``raw``: estimate without the RFF correction, with its own session bias
     (:attr:`WrenchStages.without_rff`), (N, 6) or a list of per-session arrays; ``corrected``: the
-    same samples after the RFF correction.
+    same samples after the RFF correction. Given lists, ``sigma_per_session`` holds the floor of
+    each session alone (the side chosen on the pooled samples).
     """
     R = np.concatenate(raw, 0) if isinstance(raw, (list, tuple)) else np.asarray(raw, float)
     C = np.concatenate(corrected, 0) if isinstance(corrected, (list, tuple)) else np.asarray(corrected, float)
@@ -852,9 +853,10 @@ def noise_floor(raw: np.ndarray | list[np.ndarray], corrected: np.ndarray | list
     used = rc < rr
     per, n_per = None, None
     if isinstance(raw, (list, tuple)) and isinstance(corrected, (list, tuple)):
+        # one row per session, in order (NaN for an empty one), so rows line up with session ids
         per = np.array([np.sqrt(np.mean(np.where(used, np.asarray(c, float), np.asarray(r, float)) ** 2, axis=0))
-                        for r, c in zip(raw, corrected) if len(r)])
-        n_per = tuple(int(len(r)) for r in raw if len(r))
+                        if len(r) else np.full(6, np.nan) for r, c in zip(raw, corrected)])
+        n_per = tuple(int(len(r)) for r in raw)
     return NoiseFloor(sigma=np.where(used, rc, rr), rms_raw=rr, rms_corrected=rc, used_corrected=used,
                       n_samples=int(R.shape[0]), sigma_per_session=per, samples_per_session=n_per)
 
