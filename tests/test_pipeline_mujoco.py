@@ -126,8 +126,16 @@ def test_noise_floor_check_sees_every_axis(materialized):
     assert m["axes_without_labels_or_floor"] == []
 
 
-@pytest.mark.xfail(strict=True, reason="kept in-plane labels saturate at the 50 N/m floor: measured 26-54 % on x "
-                   "and 73-100 % on y (0 % on the normal) against the 20 % threshold")
+@pytest.mark.xfail(strict=True, reason="kept in-plane labels saturate at the 50 N/m floor: measured 22-25 % on x "
+                   "and 66-100 % on y (0 % on the normal) against the 20 % threshold (make demo: 13 % and 69 %)")
 def test_kept_labels_rarely_sit_at_a_bound(materialized):
     _, checks, _ = materialized
     assert all(checks["labels_finite_in_bounds"])
+
+
+def test_kept_normal_labels_never_sit_at_a_bound(materialized):
+    # what the xfail above leaves standing: the saturation is in-plane friction, not the normal spring
+    _, checks, _ = materialized
+    kept = np.array([m["kept_at_bound_fraction"] for m in checks["labels_finite_in_bounds.metadata"]])
+    assert kept.shape[1] == 6 and np.all(kept[:, 2] == 0.0)
+    assert all(m["finite"] for m in checks["labels_finite_in_bounds.metadata"])
