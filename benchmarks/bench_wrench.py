@@ -168,10 +168,9 @@ def stiction_split(est, demos, v_stick: float | None = None) -> None:
         print(f"{k:13s} {n[k] / max(total, 1):5.2f}" + "".join(f"{x:8.3f}" for x in np.sqrt(np.mean(e ** 2, 0))))
 
 
-def since_bias(rec) -> np.ndarray:
-    """Seconds (N,) since the end of the session's bias hold (negative during it)."""
-    hold = inputs(rec)[3]
-    t = np.asarray(rec.t, dtype=float)
+def since_bias(t: np.ndarray, hold: np.ndarray) -> np.ndarray:
+    """Seconds (N,) since the end of the bias hold ``hold`` (bool (N,)) at sample times ``t`` (N,) s."""
+    t = np.asarray(t, dtype=float)
     return t - t[hold][-1]
 
 
@@ -191,10 +190,10 @@ def matched_floor(est, demos, sweeps, bin_s: float = 4.0) -> None:
         contact = np.linalg.norm(truth[:, :3], axis=1) > 0.5
         err = est.estimate(q, dq, tau, hold=hold).final - truth
         c_err.append(err[contact, :3])
-        c_t.append(since_bias(rec)[contact])
+        c_t.append(since_bias(rec.t, hold)[contact])
     for rec in sweeps:
         q, dq, tau, hold = inputs(rec)
-        ts = since_bias(rec)
+        ts = since_bias(rec.t, hold)
         f_err.append(est.estimate(q, dq, tau, hold=hold).final[ts > 0, :3])
         f_t.append(ts[ts > 0])
     c_err, c_t, f_err, f_t = (np.concatenate(x) for x in (c_err, c_t, f_err, f_t))

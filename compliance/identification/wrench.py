@@ -830,7 +830,7 @@ class NoiseFloor:
         out = {"sigma": self.sigma.tolist(), "rms_raw": self.rms_raw.tolist(),
                "rms_corrected": self.rms_corrected.tolist(), "used_corrected": self.used_corrected.tolist(),
                "n_samples": self.n_samples}
-        if getattr(self, "sigma_per_session", None) is not None:
+        if self.sigma_per_session is not None:  # a class default: older pickles read None
             out["sigma_per_session"] = self.sigma_per_session.tolist()
             out["samples_per_session"] = list(self.samples_per_session)
         return out
