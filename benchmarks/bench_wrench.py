@@ -174,6 +174,25 @@ def since_bias(t: np.ndarray, hold: np.ndarray) -> np.ndarray:
     return t - t[hold][-1]
 
 
+def _binned_floor(c_err, c_t, f_err, f_t, edges):
+    """Per time bin (contact n, contact RMS, free n, free RMS), the free-space RMS weighted by the contact
+    samples per bin, the share of contact samples in bins the sweeps reach, and the contact RMS."""
+    c_bin, f_bin = np.digitize(c_t, edges) - 1, np.digitize(f_t, edges) - 1
+    rows, w, floor2 = [], [], []
+    for b in range(int(max(c_bin.max(), f_bin.max())) + 1):
+        cm, fm = c_bin == b, f_bin == b
+        if not (cm.any() or fm.any()):
+            continue
+        rc = np.sqrt(np.mean(c_err[cm] ** 2, 0)) if cm.any() else np.full(3, np.nan)
+        rf = np.sqrt(np.mean(f_err[fm] ** 2, 0)) if fm.any() else np.full(3, np.nan)
+        rows.append((edges[b], int(cm.sum()), rc, int(fm.sum()), rf))
+        if cm.any() and fm.any():
+            w.append(cm.sum())
+            floor2.append(rf ** 2)
+    matched = np.sqrt(np.average(np.asarray(floor2), axis=0, weights=np.asarray(w, float)))
+    return rows, matched, float(np.sum(w)) / c_t.size, np.sqrt(np.mean(c_err ** 2, 0))
+
+
 def matched_floor(est, demos, sweeps, bin_s: float = 4.0) -> None:
     """In-contact error against held-out free-space error at the same time since the session bias.
 
@@ -181,46 +200,42 @@ def matched_floor(est, demos, sweeps, bin_s: float = 4.0) -> None:
     the time since it: the noise floor's 12 s sweeps sit closer to their bias than the
     demonstrations' contact does. Long held-out sweeps (never used to select a stage) binned by that
     time, each bin weighted by the contact samples in it, give the free-space error the contact
-    samples would have at their own times since the bias."""
+    samples would have at their own times since the bias. Printed at 1 kHz (binned) and in 10 ms
+    means on both sides (the rollouts' contact unit: the truth's millisecond ringing, which no causal
+    estimate follows, is averaged out there, the free-space error hardly changes)."""
     edges = np.arange(0.0, 1e3, bin_s)
-    c_err, c_t, f_err, f_t = [], [], [], []
+    err = {"1 kHz": ([], [], [], []), "10 ms means": ([], [], [], [])}
     for rec in demos:
         q, dq, tau, hold = inputs(rec)
-        truth = rec["truth.contact_wrench"]
-        contact = np.linalg.norm(truth[:, :3], axis=1) > 0.5
-        err = est.estimate(q, dq, tau, hold=hold).final - truth
-        c_err.append(err[contact, :3])
-        c_t.append(since_bias(rec.t, hold)[contact])
+        truth, ts = rec["truth.contact_wrench"], since_bias(rec.t, hold)
+        final = est.estimate(q, dq, tau, hold=hold).final
+        for key, (e, t, x) in (("1 kHz", (final - truth, ts, truth)),
+                               ("10 ms means", (mean_10ms(final) - mean_10ms(truth), mean_10ms(ts[:, None])[:, 0],
+                                                mean_10ms(truth)))):
+            contact = np.linalg.norm(x[:, :3], axis=1) > 0.5
+            err[key][0].append(e[contact, :3])
+            err[key][1].append(t[contact])
     for rec in sweeps:
         q, dq, tau, hold = inputs(rec)
         ts = since_bias(rec.t, hold)
-        f_err.append(est.estimate(q, dq, tau, hold=hold).final[ts > 0, :3])
-        f_t.append(ts[ts > 0])
-    c_err, c_t, f_err, f_t = (np.concatenate(x) for x in (c_err, c_t, f_err, f_t))
-    c_bin, f_bin = np.digitize(c_t, edges) - 1, np.digitize(f_t, edges) - 1
-    n_bins = int(max(c_bin.max(), f_bin.max())) + 1
-    print(f"\n== in contact and on {len(sweeps)} long held-out sweeps ({f_t.max():.0f} s) by time since the "
+        final = est.estimate(q, dq, tau, hold=hold).final
+        for key, (f, t) in (("1 kHz", (final, ts)), ("10 ms means", (mean_10ms(final), mean_10ms(ts[:, None])[:, 0]))):
+            err[key][2].append(f[t > 0, :3])
+            err[key][3].append(t[t > 0])
+    results = {k: _binned_floor(*(np.concatenate(x) for x in v), edges) for k, v in err.items()}
+    rows = results["1 kHz"][0]
+    f_max = np.concatenate(err["1 kHz"][3]).max()
+    print(f"\n== in contact and on {len(sweeps)} long held-out sweeps ({f_max:.0f} s) by time since the "
           f"session bias (chosen estimator, 1 kHz, N)")
     print("seconds     contact n      fx      fy      fz   held-out n      fx      fy      fz")
-    w, floor2 = [], []
-    for b in range(n_bins):
-        cm, fm = c_bin == b, f_bin == b
-        if not (cm.any() or fm.any()):
-            continue
-        rc = np.sqrt(np.mean(c_err[cm] ** 2, 0)) if cm.any() else np.full(3, np.nan)
-        rf = np.sqrt(np.mean(f_err[fm] ** 2, 0)) if fm.any() else np.full(3, np.nan)
-        print(f"{edges[b]:4.0f}-{edges[b] + bin_s:<4.0f} {cm.sum():11d}" + "".join(f"{v:8.3f}" for v in rc)
-              + f" {fm.sum():12d}" + "".join(f"{v:8.3f}" for v in rf))
-        if cm.any() and fm.any():
-            w.append(cm.sum())
-            floor2.append(rf ** 2)
-    w = np.asarray(w, float)
-    matched = np.sqrt(np.average(np.asarray(floor2), axis=0, weights=w))
-    covered = w.sum() / c_t.size
-    contact = np.sqrt(np.mean(c_err ** 2, 0))
-    print("in contact " + " ".join(f"{v:.3f}" for v in contact) + " N; held-out at the same times since the bias "
-          + " ".join(f"{v:.3f}" for v in matched) + f" N ({covered:.0%} of the contact samples in bins the sweeps "
-          "reach); ratio " + " ".join(f"{c / m:.2f}x" for c, m in zip(contact, matched)))
+    for lo, nc, rc, nf, rf in rows:
+        print(f"{lo:4.0f}-{lo + bin_s:<4.0f} {nc:11d}" + "".join(f"{v:8.3f}" for v in rc)
+              + f" {nf:12d}" + "".join(f"{v:8.3f}" for v in rf))
+    for key, (_, matched, covered, contact) in results.items():
+        print(("in contact " if key == "1 kHz" else "in 10 ms means: in contact ")
+              + " ".join(f"{v:.3f}" for v in contact) + " N; held-out at the same times since the bias "
+              + " ".join(f"{v:.3f}" for v in matched) + f" N ({covered:.0%} of the contact samples in bins the sweeps "
+              "reach); ratio " + " ".join(f"{c / m:.2f}x" for c, m in zip(contact, matched)))
 
 
 def mean_10ms(x):
