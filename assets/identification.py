@@ -149,12 +149,15 @@ def wrench_dynamics(context: dg.AssetExecutionContext, recorded_session: dict[st
     rows += [[f"{k} + friction, every axis", *[f"{v:.3f}" for v in r]] for k, r in dyn.alternatives.items()]
     rows += [[f"friction tanh width {w:g} rad/s" + (" (chosen)" if w == dyn.friction.v_smooth else ""),
               *[f"{v:.3f}" for v in r]] for w, r in dyn.friction_widths.items()]
+    rows += [[f"friction lead {1e3 * t:g} ms" + (" (chosen)" if t == dyn.friction.lead_s else ""),
+              *[f"{v:.3f}" for v in r]] for t, r in dyn.friction_leads.items()]
     context.add_output_metadata({
         "variant": dyn.variant,
         "config": json_metadata(dyn.config.to_dict()),
         "friction_viscous_Nms": json_metadata(dyn.friction.viscous.round(4)),
         "friction_coulomb_Nm": json_metadata(dyn.friction.coulomb.round(4)),
         "friction_tanh_width_rad_s": dyn.friction.v_smooth,
+        "friction_lead_ms": 1e3 * dyn.friction.lead_s,
         "friction_fit_rms_before_after_Nm": json_metadata([dyn.friction.rms_before.round(4), dyn.friction.rms_after.round(4)]),
         "dynamics_axes": _axes_row(dyn.stage_axes["dynamics"]),
         "friction_axes": _axes_row(dyn.stage_axes["friction"]),

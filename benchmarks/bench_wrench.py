@@ -337,6 +337,10 @@ def main() -> int:
                 print(f"friction tanh width {dyn.friction.v_smooth:g} rad/s of " + ", ".join(
                     f"{w:g} ({np.sqrt(np.sum(r[:3] ** 2)):.3f} N)" for w, r in dyn.friction_widths.items())
                       + " (held-out force RMS)")
+            if dyn.friction_leads:
+                print(f"friction lead {1e3 * dyn.friction.lead_s:g} ms of " + ", ".join(
+                    f"{1e3 * t:g} ms ({np.sqrt(np.sum(r[:3] ** 2)):.3f} N)" for t, r in dyn.friction_leads.items())
+                      + " (held-out force RMS)")
             print("variants (held-out RMS with friction): " + "; ".join(
                 f"{k} " + " ".join(f"{v:.3f}" for v in r[:3]) for k, r in dyn.alternatives.items()))
         print("RFF axes      " + " ".join(a for a, on in zip(AXES, nf.used_corrected) if on))

@@ -8,11 +8,13 @@ from compliance.identification.dynamics import (
     DynamicsConfig,
     JointFriction,
     ObserverFilter,
+    causal_acceleration,
     fit_joint_friction,
     payload_model,
 )
 from compliance.identification.payload import PayloadEstimate
 from compliance.identification.wrench import (
+    FRICTION_LEADS,
     FRICTION_WIDTHS,
     WrenchEstimator,
     WrenchStages,
@@ -56,9 +58,9 @@ def _link_torque(model, payload, q, dq, qdd, wrench, friction=None):
     return tau
 
 
-def _friction(viscous=0.1, coulomb=0.1):
+def _friction(viscous=0.1, coulomb=0.1, lead_s=0.0):
     return JointFriction(viscous=np.full(7, viscous), coulomb=np.full(7, coulomb), v_smooth=0.02,
-                         rms_before=np.zeros(7), rms_after=np.zeros(7), n_samples=0)
+                         rms_before=np.zeros(7), rms_after=np.zeros(7), n_samples=0, lead_s=lead_s)
 
 
 def _measured(model, payload, n, seed, noise_seed, wrench=None):
@@ -103,6 +105,44 @@ def test_friction_fit_recovers_viscous_and_coulomb_coefficients():
     np.testing.assert_allclose(fit.viscous, true.viscous, atol=1e-9)
     np.testing.assert_allclose(fit.coulomb, true.coulomb, atol=1e-9)
     assert np.all(fit.rms_after < 1e-9) and np.all(fit.rms_before > 1e-3)
+
+
+def test_friction_lead_turns_the_coulomb_term_with_the_velocity_ahead():
+    fr = _friction(viscous=0.2, coulomb=0.1, lead_s=0.005)
+    dq = np.array([[0.01, -0.02, 0.0, 0.001, 0.0, 0.0, 0.3]])
+    qdd = np.array([[-4.0, 2.0, 1.0, 0.0, -1.0, 0.0, 5.0]])
+    expected = 0.2 * dq + 0.1 * np.tanh((dq + 0.005 * qdd) / 0.02)
+    np.testing.assert_allclose(fr.torque(dq, qdd), expected, rtol=1e-15)
+    assert fr.torque(dq, qdd)[0, 0] < 0 < dq[0, 0]  # decelerating through zero: turned already
+    np.testing.assert_array_equal(fr.torque(dq), 0.2 * dq + 0.1 * np.tanh(dq / 0.02))  # no qdd: none
+    np.testing.assert_array_equal(_friction(0.2, 0.1).torque(dq, qdd), fr.torque(dq))  # no lead: qdd unused
+    # the backward difference, each sample by its own period
+    v = np.array([[0.0] * 7, [0.002] * 7, [0.001] * 7])
+    np.testing.assert_allclose(causal_acceleration(v), [[0.0] * 7, [2.0] * 7, [-1.0] * 7], rtol=1e-12)
+    np.testing.assert_allclose(causal_acceleration(v, np.array([1e-3, 2e-3, 4e-3])),
+                               [[0.0] * 7, [1.0] * 7, [-0.25] * 7], rtol=1e-12)
+
+
+def test_friction_fit_recovers_the_coefficients_under_a_lead():
+    rng = np.random.default_rng(3)
+    true = JointFriction(viscous=rng.uniform(0.05, 0.3, 7), coulomb=rng.uniform(0.05, 0.2, 7), v_smooth=0.001,
+                         rms_before=np.zeros(7), rms_after=np.zeros(7), n_samples=0, lead_s=0.005)
+    lp = ObserverFilter(100.0, DT)
+    dqs, qdds, res = [], [], []
+    for s in range(2):
+        _, _, dq, _ = _trajectory(3000, seed=10 + s)
+        qdd = causal_acceleration(dq)
+        dqs.append(dq)
+        qdds.append(qdd)
+        res.append(lp.filter(true.torque(dq, qdd)) + rng.normal(0, 0.1, 7))
+    fit = fit_joint_friction(dqs, res, v_smooth=0.001, lowpass=lp, lead_s=0.005, qdd=qdds)
+    np.testing.assert_allclose(fit.viscous, true.viscous, atol=1e-9)
+    np.testing.assert_allclose(fit.coulomb, true.coulomb, atol=1e-9)
+    assert fit.lead_s == 0.005 and fit.to_dict()["lead_s"] == 0.005
+    no_lead = fit_joint_friction(dqs, res, v_smooth=0.001, lowpass=lp)
+    assert np.all(no_lead.rms_after > 1e3 * fit.rms_after)  # the lead is what the residual holds
+    with pytest.raises(ValueError, match="qdd: a lead needs one acceleration array per session"):
+        fit_joint_friction(dqs, res, v_smooth=0.001, lead_s=0.005)
 
 
 def test_friction_fit_rejects_mismatched_sessions():
@@ -201,7 +241,7 @@ def test_online_estimator_equals_the_offline_one_sample_for_sample(model):
     pay = _payload()
     n = 1500
     q, dq, tau = _measured(model, pay, n, seed=5, noise_seed=0)
-    fr = _friction()
+    fr = _friction(lead_s=0.005)
     from compliance.identification.wrench import fit_bias_model
 
     rff = fit_bias_model(q, dq, np.random.default_rng(1).normal(0, 0.2, (n, 6)), n_features=64)
@@ -254,7 +294,7 @@ def _reference_online(model, payload, friction, gain, q, dq, tau, steps, mu=1e-3
         M = np.triu(M) + np.triu(M, 1).T
         u = C.T @ dq[i] + tau[i] - g
         p = M @ dq[i]
-        tf = friction.torque(dq[i])
+        tf = friction.torque(dq[i], None if i == 0 else (dq[i] - dq[i - 1]) / steps[i])
         if r is None:
             r, tf_f = u.copy(), tf.copy()
             r_fast, tf_fast = u.copy(), tf.copy()
@@ -292,6 +332,7 @@ def test_online_estimator_with_irregular_periods_equals_a_slow_reference(model):
     steps = np.random.default_rng(4).choice([1e-3, 2e-3, 3e-3], n)
     steps[200] = 0.05  # a gap longer than the observer's time constant
     cfg = DynamicsConfig()
+    fr = _friction(lead_s=0.005)
     on = WrenchEstimator(model, pay, dynamics=cfg, friction=fr).online()
     out = np.array([on.update(q[i], dq[i], tau[i], dt=steps[i]) for i in range(n)])
     ref = _reference_online(model, pay, fr, cfg.observer_gain, q, dq, tau, steps)
@@ -325,6 +366,7 @@ def test_offline_estimator_on_irregular_sample_times_equals_the_online_one(model
     fr = _friction()
     steps = np.random.default_rng(6).choice([1e-3, 1e-3, 2e-3, 4e-3], n)
     steps[300] = 0.03  # longer than 0.5 / K: clipped, as online
+    fr = _friction(lead_s=0.005)
     t = 2.0 + np.cumsum(steps)
     est = WrenchEstimator(model, pay, dynamics=DynamicsConfig(), friction=fr,
                           transient_scale=np.array([0.1, 0.1, 0.1, 0.01, 0.0, 0.01]))
@@ -449,7 +491,14 @@ def test_on_the_simulated_rig_each_stage_lowers_the_held_out_error():
     force_ms = {w: float(np.sum(r[:3] ** 2)) for w, r in widths.items()}
     assert dyn.friction.v_smooth == min(force_ms, key=force_ms.get) < 0.02
     assert force_ms[dyn.friction.v_smooth] < 0.8 * force_ms[0.02]
-    np.testing.assert_allclose(alt["observer"], widths[dyn.friction.v_smooth])
+    # then the Coulomb term's lead at that width: the held-out best of the candidates (here 5 ms: the
+    # simulator's dry friction turns with the load before the velocity does)
+    leads = dyn.friction_leads
+    assert tuple(leads) == FRICTION_LEADS
+    np.testing.assert_allclose(leads[0.0], widths[dyn.friction.v_smooth])
+    lead_ms = {t: float(np.sum(r[:3] ** 2)) for t, r in leads.items()}
+    assert dyn.friction.lead_s == min(lead_ms, key=lead_ms.get) > 0.0
+    np.testing.assert_allclose(alt["observer"], leads[dyn.friction.lead_s])
     # the transient stage: its cost in free space bounded, its gain in contact against the true wrench
     on = dyn.stage_axes["transient"]
     assert np.all(on[:3]) and np.all(r["transient"] <= 1.1 * r["friction"] + 1e-12)

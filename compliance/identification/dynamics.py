@@ -18,14 +18,25 @@ remove the dynamics from the nominal model (with the identified payload added to
   the instantaneous torque shows as error in fast motion; it is kept as the alternative measured
   against the observer (``benchmarks/bench_wrench.py``).
 
-Joint friction ``tau_fric,j = f_v,j dq_j + f_c,j tanh(dq_j / v_s)`` (viscous, smooth Coulomb) is
-identified by linear least squares on free-space sweeps, where ``w = 0``: the dynamics residual is
-friction plus a per-session constant offset (the torque sensors' drift), both fitted together.
-Under the observer the friction regressors pass through the same low-pass as the residual. The
-width ``v_s`` is chosen on the held-out sweeps (:data:`~compliance.identification.wrench.FRICTION_WIDTHS`,
+Joint friction ``tau_fric,j = f_v,j dq_j + f_c,j tanh((dq_j + T qdd_j) / v_s)`` (viscous, smooth
+Coulomb) is identified by linear least squares on free-space sweeps, where ``w = 0``: the dynamics
+residual is friction plus a per-session constant offset (the torque sensors' drift), both fitted
+together. Under the observer the friction regressors pass through the same low-pass as the residual.
+The width ``v_s`` is chosen on the held-out sweeps (:data:`~compliance.identification.wrench.FRICTION_WIDTHS`,
 0.1 to 20 mrad/s): a width wider than the joints' own stick-slip transition reads the Coulomb
 torque as missing at every slow joint and stroke reversal (measured on the simulated rig: 0.2
 mrad/s against the former fixed 20 lowers the in-contact error by a quarter on fx and fz).
+
+The lead ``T`` (s; ``qdd`` the causal backward difference of ``dq``) lets the Coulomb term turn with
+the velocity ``T`` ahead: a dry friction that holds a joint until the load turns it (stiction, and
+MuJoCo's soft friction constraint, which flips with the load about 10 ms before the velocity does)
+changes sign before the velocity. It is chosen on the held-out sweeps from
+:data:`~compliance.identification.wrench.FRICTION_LEADS` (0 or 5 ms), after the width. Measured on
+the simulated rig (``benchmarks/bench_wrench.py``'s campaign and the demo campaign, 10 ms means): 5
+ms lowers the held-out error on every axis, in contact fx by 4-7 % and fz by 2 %, raises fy in
+contact by 4 %, and takes the demo's learned rollouts' free motion above 2 N from 8 settled 10 ms
+steps to none; 10 ms reads the held-out sweeps slightly better still but raises fy in contact by 12-15
+% (the lead then turns loaded joints at the stroke reversals too early), so the candidates stop at 5.
 
 Beyond the issue's stages, the transient stage (``DynamicsConfig.fast_gain``): a second, fast
 observer (gain ``fast_gain``, per-step factor ``1 - exp(-K h)``, stable at any period) runs beside
@@ -64,6 +75,7 @@ __all__ = [
     "ObserverFilter",
     "FastObserverFilter",
     "sample_periods",
+    "causal_acceleration",
 ]
 
 DYNAMICS_METHODS = ("observer", "rnea")
@@ -256,43 +268,75 @@ class JointFriction:
     rms_before: np.ndarray
     rms_after: np.ndarray
     n_samples: int
+    lead_s: float = 0.0
+    """The Coulomb term's lead T (s); 0 (and for models pickled before it existed): none."""
 
-    def regressors(self, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def regressors(self, dq: np.ndarray, qdd: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Viscous and Coulomb regressors (..., 7) at ``dq`` (rad/s) and ``qdd`` (rad/s^2, None: 0)."""
         dq = np.asarray(dq, float)
-        return dq, np.tanh(dq / self.v_smooth)
+        lead = getattr(self, "lead_s", 0.0)
+        v = dq if qdd is None or lead == 0.0 else dq + lead * np.asarray(qdd, float)
+        return dq, np.tanh(v / self.v_smooth)
 
-    def torque(self, dq: np.ndarray) -> np.ndarray:
-        """Friction torque (..., 7) N m at joint velocities ``dq`` (..., 7) rad/s."""
-        v, s = self.regressors(dq)
+    def torque(self, dq: np.ndarray, qdd: np.ndarray | None = None) -> np.ndarray:
+        """Friction torque (..., 7) N m at joint velocities ``dq`` (..., 7) rad/s and accelerations
+        ``qdd`` (..., 7) rad/s^2 (:func:`causal_acceleration`; None: at zero acceleration)."""
+        v, s = self.regressors(dq, qdd)
         return self.viscous * v + self.coulomb * s
 
     def to_dict(self) -> dict:
         return {"viscous": self.viscous.tolist(), "coulomb": self.coulomb.tolist(), "v_smooth": self.v_smooth,
-                "rms_before": self.rms_before.tolist(), "rms_after": self.rms_after.tolist(),
-                "n_samples": self.n_samples}
+                "lead_s": float(getattr(self, "lead_s", 0.0)), "rms_before": self.rms_before.tolist(),
+                "rms_after": self.rms_after.tolist(), "n_samples": self.n_samples}
+
+
+def causal_acceleration(dq: np.ndarray, periods: np.ndarray | None = None, dt: float = 1e-3) -> np.ndarray:
+    """Backward difference of ``dq`` (N, 7) rad/s: ``(dq_i - dq_{i-1}) / h_i`` (N, 7) rad/s^2, 0 at
+    the first sample; ``h_i`` the period before sample i (``periods`` (N,) s, :func:`sample_periods`)
+    or ``dt``. What the online estimator computes from the previous sample."""
+    dq = np.asarray(dq, float)
+    out = np.zeros_like(dq)
+    if dq.shape[0] > 1:
+        h = dt if periods is None else np.asarray(periods, float)[1:, None]
+        out[1:] = np.diff(dq, axis=0) / h
+    return out
 
 
 def fit_joint_friction(dq: list[np.ndarray], residual: list[np.ndarray], *, v_smooth: float = 0.02,
-                       lowpass: ObserverFilter | None = None, steps: list | None = None) -> JointFriction:
+                       lowpass: ObserverFilter | None = None, steps: list | None = None, lead_s: float = 0.0,
+                       qdd: list[np.ndarray] | None = None) -> JointFriction:
     """Least-squares friction from free-space sessions.
 
     ``dq`` and ``residual`` lists of per-session (N_s, 7) arrays: joint velocities (rad/s) and the
     dynamics-stage joint torque residual (N m), where friction and a constant offset per session
     are all that is left. ``lowpass`` the filter the residual went through (the observer's), applied
     to the regressors too; None for an unfiltered residual. ``steps`` per session the periods
-    (:func:`observer_steps`, None: the configured one) the filter ran with.
+    (:func:`observer_steps`, None: the configured one) the filter ran with. ``lead_s`` the Coulomb
+    term's lead (s) with ``qdd`` per session the accelerations (N_s, 7) it needs
+    (:func:`causal_acceleration`).
     """
     if len(dq) != len(residual) or not dq:
         raise ValueError(f"dq, residual: expected equal non-empty lists of sessions, found {len(dq)} and {len(residual)}")
     if not v_smooth > 0:
         raise ValueError(f"v_smooth: expected > 0 rad/s, found {v_smooth}")
+    if not (lead_s >= 0 and np.isfinite(lead_s)):
+        raise ValueError(f"lead_s: expected a finite lead >= 0 s, found {lead_s}")
+    if lead_s > 0 and (qdd is None or len(qdd) != len(dq)):
+        raise ValueError(f"qdd: a lead needs one acceleration array per session, found "
+                         f"{None if qdd is None else len(qdd)} for {len(dq)} sessions")
     n_s = len(dq)
     regs, ys = [], []
     for i, (v, r) in enumerate(zip(dq, residual)):
         v, r = np.asarray(v, float), np.asarray(r, float)
         if v.ndim != 2 or v.shape[1] != N_JOINTS or r.shape != v.shape:
             raise ValueError(f"session {i}: expected dq and residual of shape (N, {N_JOINTS}), found {v.shape} and {r.shape}")
-        a_v, a_c = v, np.tanh(v / v_smooth)
+        v_c = v
+        if lead_s > 0:
+            a = np.asarray(qdd[i], float)
+            if a.shape != v.shape:
+                raise ValueError(f"session {i}: expected qdd of shape {v.shape} like dq, found {a.shape}")
+            v_c = v + lead_s * a
+        a_v, a_c = v, np.tanh(v_c / v_smooth)
         if lowpass is not None:
             h = None if steps is None else steps[i]
             a_v, a_c = lowpass.filter(a_v, h), lowpass.filter(a_c, h)
@@ -315,4 +359,4 @@ def fit_joint_friction(dq: list[np.ndarray], residual: list[np.ndarray], *, v_sm
         before[j] = np.sqrt(np.mean((y - offsets) ** 2))
         after[j] = np.sqrt(np.mean((y - A @ x) ** 2))
     return JointFriction(viscous=viscous, coulomb=coulomb, v_smooth=float(v_smooth), rms_before=before,
-                         rms_after=after, n_samples=int(n))
+                         rms_after=after, n_samples=int(n), lead_s=float(lead_s))

@@ -15,18 +15,18 @@ from numba import njit
 
 #: Rows of the state array ``st`` (N_ST, 7): the five torque columns the solve maps to wrenches
 #: (payload stage, observer residual r, filtered friction torque, and the fast observer's residual
-#: and filtered friction torque), then the previous sample's observer input u, momentum p and
-#: friction torque.
-ST_B0, ST_B1, ST_B2, ST_B3, ST_B4, ST_U_PREV, ST_P_PREV, ST_TF_PREV = range(8)
-N_ST = 8
+#: and filtered friction torque), then the previous sample's observer input u, momentum p,
+#: friction torque and joint velocity (for the friction's lead).
+ST_B0, ST_B1, ST_B2, ST_B3, ST_B4, ST_U_PREV, ST_P_PREV, ST_TF_PREV, ST_DQ_PREV = range(9)
+N_ST = 9
 #: Entries of the scalar array ``par``: observer factor a = 1 - K dt, K, K dt, dt (clipped), first
 #: sample (1.0 or 0.0), mu^2 of the damped pseudo-inverse, 1 / v_smooth of the friction's tanh,
 #: stage switches (dynamics, friction, transient; 1.0 or 0.0), the fast observer's factor
 #: b = 1 - exp(-K_f h), the period h (s, unclipped), the transient switch-over's running-mean
 #: factor 1 - exp(-h / window), c^2, whether the running mean is on (1.0 or 0.0) and the clip of
-#: its input in squared scales.
-P_A, P_K, P_KDT, P_STEP, P_FIRST, P_MU2, P_INV_VS, P_DYN, P_FRIC, P_TRN, P_BF, P_H, P_BV, P_C2, P_WIN, P_CLIP = range(16)
-N_PAR = 16
+#: its input in squared scales, and the friction's Coulomb lead T (s).
+P_A, P_K, P_KDT, P_STEP, P_FIRST, P_MU2, P_INV_VS, P_DYN, P_FRIC, P_TRN, P_BF, P_H, P_BV, P_C2, P_WIN, P_CLIP, P_LEAD = range(17)
+N_PAR = 17
 #: Rows of the transient stage's state ``tst`` (2, 6): the running mean of the fast-slow
 #: difference squared, and the previous sample's squared difference.
 TS_V, TS_PREV = range(2)
@@ -73,8 +73,13 @@ def online_step(Jt, C, p, tau_J, g, dq, st, par, fric, mix, tscale, tst, bias, o
         if frc:
             ncol = 3
             inv_vs = par[P_INV_VS]
+            lead = par[P_LEAD]
             for j in range(n):
-                tf = fric[0, j] * dq[j] + fric[1, j] * np.tanh(dq[j] * inv_vs)
+                v = dq[j]
+                if lead != 0.0 and not first:  # the velocity T ahead, from the backward difference
+                    v = dq[j] + lead * ((dq[j] - st[ST_DQ_PREV, j]) / h)
+                st[ST_DQ_PREV, j] = dq[j]
+                tf = fric[0, j] * dq[j] + fric[1, j] * np.tanh(v * inv_vs)
                 if first:
                     st[ST_B2, j] = tf
                     st[ST_B4, j] = tf

@@ -40,6 +40,7 @@ from compliance.identification.dynamics import (
     JointFriction,
     FastObserverFilter,
     ObserverFilter,
+    causal_acceleration,
     fit_joint_friction,
     observer_steps,
     sample_periods,
@@ -566,7 +567,8 @@ class WrenchEstimator:
             prev = dyn
             tf_raw = tf = None
             if self.friction is not None:
-                tf_raw = self.friction.torque(dq)
+                lead = getattr(self.friction, "lead_s", 0.0)
+                tf_raw = self.friction.torque(dq, causal_acceleration(dq, periods, self.dynamics.dt) if lead else None)
                 tf = tf_raw
                 if self.dynamics.method == "observer":
                     tf = ObserverFilter(self.dynamics.observer_gain, self.dynamics.dt).filter(tf_raw, steps)
@@ -692,6 +694,7 @@ class OnlineWrenchEstimator:
             fr = estimator.friction
             self._fric[0], self._fric[1] = fr.viscous, fr.coulomb
             self._par[_kernel.P_INV_VS] = 1.0 / float(fr.v_smooth)
+            self._par[_kernel.P_LEAD] = float(getattr(fr, "lead_s", 0.0))
         self.reset()
 
     def _set_steps(self, v: tuple) -> None:
@@ -897,7 +900,8 @@ class WrenchDynamicsModel:
     ``transient_scale`` (6,) the transient stage's switch-over scale per axis (0 where it is not
     applied), None: no transient stage; ``transient_gap_rms`` (6,) the held-out RMS of the
     fast-minus-slow difference it is set from. ``friction_widths`` {tanh width (rad/s): (6,)
-    held-out RMS of the friction stage} for the widths tried (empty: the width was given).
+    held-out RMS of the friction stage} for the widths tried (empty: the width was given);
+    ``friction_leads`` the same for the Coulomb term's leads (s) tried at that width.
     """
 
     config: DynamicsConfig | None
@@ -908,6 +912,7 @@ class WrenchDynamicsModel:
     transient_scale: np.ndarray | None = None
     transient_gap_rms: np.ndarray | None = None
     friction_widths: dict = field(default_factory=dict)
+    friction_leads: dict = field(default_factory=dict)
 
     @property
     def variant(self) -> str:
@@ -931,6 +936,7 @@ class WrenchDynamicsModel:
                 "alternatives": {k: np.asarray(v).tolist() for k, v in self.alternatives.items()},
                 # models pickled before the width was selected carry no such attribute
                 "friction_widths": {str(k): np.asarray(v).tolist() for k, v in getattr(self, "friction_widths", {}).items()},
+                "friction_leads": {str(k): np.asarray(v).tolist() for k, v in getattr(self, "friction_leads", {}).items()},
                 **{k: None if getattr(self, k, None) is None else np.asarray(getattr(self, k)).tolist()
                    for k in ("transient_scale", "transient_gap_rms")}}
 
@@ -948,18 +954,26 @@ def _session(s) -> tuple:
 FRICTION_WIDTHS = (0.0001, 0.0002, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02)
 
 
-def _fit_friction(data: tuple[list, list, list], config: DynamicsConfig, v_smooth: float) -> JointFriction:
-    """Joint friction of tanh width ``v_smooth`` from :func:`_friction_data`'s ``data``."""
-    dqs, residuals, steps = data
+#: Leads (s) of the Coulomb term tried on the held-out sweeps, at the chosen width (module
+#: docstring of :mod:`~compliance.identification.dynamics`: longer ones trade the in-contact fy).
+FRICTION_LEADS = (0.0, 0.005)
+
+
+def _fit_friction(data: tuple[list, list, list, list], config: DynamicsConfig, v_smooth: float,
+                  lead_s: float = 0.0) -> JointFriction:
+    """Joint friction of tanh width ``v_smooth`` and lead ``lead_s`` from :func:`_friction_data`'s ``data``."""
+    dqs, residuals, steps, qdds = data
     lowpass = ObserverFilter(config.observer_gain, config.dt) if config.method == "observer" else None
-    return fit_joint_friction(dqs, residuals, v_smooth=v_smooth, lowpass=lowpass, steps=steps)
+    return fit_joint_friction(dqs, residuals, v_smooth=v_smooth, lowpass=lowpass, steps=steps, lead_s=lead_s,
+                              qdd=qdds)
 
 
-def _friction_data(model, payload, config, train) -> tuple[list, list, list]:
+def _friction_data(model, payload, config, train) -> tuple[list, list, list, list]:
     """The friction fit's inputs from free-space sessions, per session: joint velocities (N, 7),
-    dynamics residuals (N, 7) and the observer's sample periods (N,) s or None."""
+    dynamics residuals (N, 7), the observer's sample periods (N,) s or None, and the joint
+    accelerations (N, 7) as the estimator computes them (:func:`causal_acceleration`)."""
     est = WrenchEstimator(model, payload, dynamics=config)
-    dqs, residuals, steps = [], [], []
+    dqs, residuals, steps, qdds = [], [], [], []
     for q, dq, tau, _, t in map(_session, train):
         terms = est._terms(_check_joint("q", q), _check_joint("dq", dq))
         tau_pay = _check_joint("tau_J", tau) - terms.g0
@@ -972,12 +986,13 @@ def _friction_data(model, payload, config, train) -> tuple[list, list, list]:
             residuals.append(tau_pay - terms.tau_inertial)
         dqs.append(dq)
         steps.append(h)
-    return dqs, residuals, steps
+        qdds.append(causal_acceleration(dq, sample_periods(t, config), config.dt))
+    return dqs, residuals, steps, qdds
 
 
 def identify_wrench_dynamics(model: Fr3Model, payload: PayloadEstimate | None, train: list, held_out: list,
-                             config: DynamicsConfig | None = None, *, v_smooth: float | None = None
-                             ) -> WrenchDynamicsModel:
+                             config: DynamicsConfig | None = None, *, v_smooth: float | None = None,
+                             lead_s: float | None = None) -> WrenchDynamicsModel:
     """Fit joint friction on free-space ``train`` sessions and select the dynamics and friction
     stages per axis on ``held_out`` ones.
 
@@ -986,7 +1001,9 @@ def identify_wrench_dynamics(model: Fr3Model, payload: PayloadEstimate | None, t
     ``config`` the dynamics (default the observer). ``v_smooth`` the friction's tanh width (rad/s);
     None: the one of ``FRICTION_WIDTHS`` whose friction stage has the smallest held-out mean squared
     force error (fx, fy, fz together: one width per arm moves every axis), each width's held-out RMS
-    (6,) kept in ``friction_widths``. The other variant (``"rnea"`` beside the observer) is fitted
+    (6,) kept in ``friction_widths``. ``lead_s`` the Coulomb term's lead (s); None: the one of
+    ``FRICTION_LEADS`` with the smallest held-out force error at that width (each lead's held-out RMS
+    in ``friction_leads``). The other variant (``"rnea"`` beside the observer) is fitted
     the same way with the chosen width and its held-out RMS of the friction stage on every axis is
     reported beside the chosen one's in ``alternatives``.
     """
@@ -996,6 +1013,8 @@ def identify_wrench_dynamics(model: Fr3Model, payload: PayloadEstimate | None, t
                          f"found {len(train)} and {len(held_out)}")
     if v_smooth is not None and not v_smooth > 0:
         raise ValueError(f"v_smooth: expected None or > 0 rad/s, found {v_smooth}")
+    if lead_s is not None and not (lead_s >= 0 and np.isfinite(lead_s)):
+        raise ValueError(f"lead_s: expected None or a finite lead >= 0 s, found {lead_s}")
     held_sessions = list(map(_session, held_out))
 
     def held_out_stages(cfg, friction):
@@ -1005,23 +1024,46 @@ def identify_wrench_dynamics(model: Fr3Model, payload: PayloadEstimate | None, t
     def friction_rms(held):
         return np.sqrt(np.mean(np.concatenate([h.friction for h in held]) ** 2, 0))
 
-    alternatives, widths = {}, {}
+    alternatives, widths, leads = {}, {}, {}
     chosen = None
     other = "rnea" if config.method == "observer" else "observer"
+
+    def force_mse(rms):
+        return np.sum(rms[:3] ** 2)
+
     for cfg in (config, DynamicsConfig(method=other, observer_gain=config.observer_gain, cutoff_hz=config.cutoff_hz,
                                        dt=config.dt)):
         data = _friction_data(model, payload, cfg, train)
+        lead = 0.0 if lead_s is None else lead_s
+        best = None
         if chosen is None and v_smooth is None:
-            best = None
             for width in FRICTION_WIDTHS:
-                friction = _fit_friction(data, cfg, width)
+                friction = _fit_friction(data, cfg, width, lead)
                 held = held_out_stages(cfg, friction)
                 widths[width] = friction_rms(held)
-                if best is None or np.sum(widths[width][:3] ** 2) < np.sum(widths[best[0]][:3] ** 2):
+                if best is None or force_mse(widths[width]) < force_mse(widths[best[0]]):
                     best = width, friction, held
-            v_smooth, friction, held = best
+            v_smooth = best[0]
+        if chosen is None and lead_s is None:
+            # the lead after the width, each lead's fit at that width (the zero lead's is the width's)
+            if best is None:
+                friction = _fit_friction(data, cfg, v_smooth, 0.0)
+                best = v_smooth, friction, held_out_stages(cfg, friction)
+            leads[0.0] = friction_rms(best[2])
+            best_lead = 0.0, best[1], best[2]
+            for cand in FRICTION_LEADS:
+                if cand == 0.0:
+                    continue
+                friction = _fit_friction(data, cfg, v_smooth, cand)
+                held = held_out_stages(cfg, friction)
+                leads[cand] = friction_rms(held)
+                if force_mse(leads[cand]) < force_mse(leads[best_lead[0]]):
+                    best_lead = cand, friction, held
+            lead_s, friction, held = best_lead
+        elif best is not None:
+            _, friction, held = best
         else:
-            friction = _fit_friction(data, cfg, v_smooth)
+            friction = _fit_friction(data, cfg, v_smooth, lead)
             held = held_out_stages(cfg, friction)
         alternatives[cfg.method] = friction_rms(held)
         if chosen is None:
@@ -1029,7 +1071,7 @@ def identify_wrench_dynamics(model: Fr3Model, payload: PayloadEstimate | None, t
     friction, held = chosen
     axes, rms = select_stage_axes(held, stages=("dynamics", "friction"))
     dyn = WrenchDynamicsModel(config=config, friction=friction, stage_axes=axes, heldout_rms=rms,
-                              alternatives=alternatives, friction_widths=widths)
+                              alternatives=alternatives, friction_widths=widths, friction_leads=leads)
     if config.transient:
         _select_transient(dyn, model, payload, held_out)
     return dyn
