@@ -29,7 +29,7 @@ mrad/s against the former fixed 20 lowers the in-contact error by a quarter on f
 
 The lead ``T`` (s; ``qdd`` the causal backward difference of ``dq``) lets the Coulomb term turn with
 the velocity ``T`` ahead: a dry friction that holds a joint until the load turns it (stiction, and
-MuJoCo's soft friction constraint, which flips with the load about 10 ms before the velocity does)
+MuJoCo's soft friction constraint, which flips with the load 10-15 ms before the velocity does)
 changes sign before the velocity. It is chosen on the held-out sweeps from
 :data:`~compliance.identification.wrench.FRICTION_LEADS` (0 or 5 ms), after the width. Measured on
 the simulated rig (``benchmarks/bench_wrench.py``'s campaign and the demo campaign, 10 ms means): 5
