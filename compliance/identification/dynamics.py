@@ -269,13 +269,12 @@ class JointFriction:
     rms_after: np.ndarray
     n_samples: int
     lead_s: float = 0.0
-    """The Coulomb term's lead T (s); 0 (and for models pickled before it existed): none."""
+    """The Coulomb term's lead T (s); 0: none (a class default, so models pickled before it read 0)."""
 
     def regressors(self, dq: np.ndarray, qdd: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Viscous and Coulomb regressors (..., 7) at ``dq`` (rad/s) and ``qdd`` (rad/s^2, None: 0)."""
         dq = np.asarray(dq, float)
-        lead = getattr(self, "lead_s", 0.0)
-        v = dq if qdd is None or lead == 0.0 else dq + lead * np.asarray(qdd, float)
+        v = dq if qdd is None or self.lead_s == 0.0 else dq + self.lead_s * np.asarray(qdd, float)
         return dq, np.tanh(v / self.v_smooth)
 
     def torque(self, dq: np.ndarray, qdd: np.ndarray | None = None) -> np.ndarray:
@@ -286,7 +285,7 @@ class JointFriction:
 
     def to_dict(self) -> dict:
         return {"viscous": self.viscous.tolist(), "coulomb": self.coulomb.tolist(), "v_smooth": self.v_smooth,
-                "lead_s": float(getattr(self, "lead_s", 0.0)), "rms_before": self.rms_before.tolist(),
+                "lead_s": float(self.lead_s), "rms_before": self.rms_before.tolist(),
                 "rms_after": self.rms_after.tolist(), "n_samples": self.n_samples}
 
 

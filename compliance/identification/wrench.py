@@ -567,8 +567,8 @@ class WrenchEstimator:
             prev = dyn
             tf_raw = tf = None
             if self.friction is not None:
-                lead = getattr(self.friction, "lead_s", 0.0)
-                tf_raw = self.friction.torque(dq, causal_acceleration(dq, periods, self.dynamics.dt) if lead else None)
+                qdd = causal_acceleration(dq, periods, self.dynamics.dt) if self.friction.lead_s else None
+                tf_raw = self.friction.torque(dq, qdd)
                 tf = tf_raw
                 if self.dynamics.method == "observer":
                     tf = ObserverFilter(self.dynamics.observer_gain, self.dynamics.dt).filter(tf_raw, steps)
@@ -694,7 +694,7 @@ class OnlineWrenchEstimator:
             fr = estimator.friction
             self._fric[0], self._fric[1] = fr.viscous, fr.coulomb
             self._par[_kernel.P_INV_VS] = 1.0 / float(fr.v_smooth)
-            self._par[_kernel.P_LEAD] = float(getattr(fr, "lead_s", 0.0))
+            self._par[_kernel.P_LEAD] = float(fr.lead_s)
         self.reset()
 
     def _set_steps(self, v: tuple) -> None:
@@ -1028,46 +1028,39 @@ def identify_wrench_dynamics(model: Fr3Model, payload: PayloadEstimate | None, t
     chosen = None
     other = "rnea" if config.method == "observer" else "observer"
 
-    def force_mse(rms):
-        return np.sum(rms[:3] ** 2)
+    def held_out_fit(cfg, data, width, lead):
+        friction = _fit_friction(data, cfg, width, lead)
+        return friction, held_out_stages(cfg, friction)
+
+    def best_of(table, candidates, fit):
+        """Each candidate's held-out RMS into ``table``; the (candidate, friction, held-out stages) with
+        the least force error (fx, fy, fz together)."""
+        best = None
+        for c in candidates:
+            friction, held = fit(c)
+            table[c] = friction_rms(held)
+            if best is None or np.sum(table[c][:3] ** 2) < np.sum(table[best[0]][:3] ** 2):
+                best = c, friction, held
+        return best
 
     for cfg in (config, DynamicsConfig(method=other, observer_gain=config.observer_gain, cutoff_hz=config.cutoff_hz,
                                        dt=config.dt)):
         data = _friction_data(model, payload, cfg, train)
-        lead = 0.0 if lead_s is None else lead_s
-        best = None
-        if chosen is None and v_smooth is None:
-            for width in FRICTION_WIDTHS:
-                friction = _fit_friction(data, cfg, width, lead)
-                held = held_out_stages(cfg, friction)
-                widths[width] = friction_rms(held)
-                if best is None or force_mse(widths[width]) < force_mse(widths[best[0]]):
-                    best = width, friction, held
-            v_smooth = best[0]
-        if chosen is None and lead_s is None:
-            # the lead after the width, each lead's fit at that width (the zero lead's is the width's)
-            if best is None:
-                friction = _fit_friction(data, cfg, v_smooth, 0.0)
-                best = v_smooth, friction, held_out_stages(cfg, friction)
-            leads[0.0] = friction_rms(best[2])
-            best_lead = 0.0, best[1], best[2]
-            for cand in FRICTION_LEADS:
-                if cand == 0.0:
-                    continue
-                friction = _fit_friction(data, cfg, v_smooth, cand)
-                held = held_out_stages(cfg, friction)
-                leads[cand] = friction_rms(held)
-                if force_mse(leads[cand]) < force_mse(leads[best_lead[0]]):
-                    best_lead = cand, friction, held
-            lead_s, friction, held = best_lead
-        elif best is not None:
-            _, friction, held = best
-        else:
-            friction = _fit_friction(data, cfg, v_smooth, lead)
-            held = held_out_stages(cfg, friction)
-        alternatives[cfg.method] = friction_rms(held)
         if chosen is None:
+            lead = 0.0 if lead_s is None else lead_s
+            if v_smooth is None:
+                v_smooth, friction, held = best_of(widths, FRICTION_WIDTHS,
+                                                   lambda w: held_out_fit(cfg, data, w, lead))
+            else:
+                friction, held = held_out_fit(cfg, data, v_smooth, lead)
+            if lead_s is None:  # the lead after the width; the zero lead's fit is the one just made
+                lead_s, friction, held = best_of(
+                    leads, FRICTION_LEADS,
+                    lambda t, zero=(friction, held): zero if t == 0.0 else held_out_fit(cfg, data, v_smooth, t))
             chosen = friction, held
+        else:
+            friction, held = held_out_fit(cfg, data, v_smooth, lead_s)
+        alternatives[cfg.method] = friction_rms(held)
     friction, held = chosen
     axes, rms = select_stage_axes(held, stages=("dynamics", "friction"))
     dyn = WrenchDynamicsModel(config=config, friction=friction, stage_axes=axes, heldout_rms=rms,
